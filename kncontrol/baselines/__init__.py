@@ -1,0 +1,42 @@
+"""Reference controllers for the comparison tables.
+
+- :func:`lqr` — LQR on the linearisation (continuous- or discrete-time Riccati),
+  an explicit linear law.
+- :class:`NonlinearMPC` — MPC on the true model: do-mpc (collocation, IPOPT),
+  as in the paper, or a native CasADi multiple-shooting formulation (SQP with
+  OSQP, or IPOPT).
+- :class:`LinearMPC` — MPC on the discrete linearisation, a sparse QP solved
+  by OSQP.
+
+Every MPC controller derives from :class:`MPCController` (statistics,
+``reset()``, ``summary()``, fallback on a failed solve). Submodules are
+imported on first use, so ``import kncontrol.baselines`` is cheap.
+"""
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    "lqr": "lqr",
+    "lqr_gain": "lqr",
+    "NonlinearMPC": "nmpc",
+    "LinearMPC": "linear_mpc",
+    "MPCController": "_mpc_common",
+    "SolveOutcome": "_mpc_common",
+    "SparseOCPQP": "_mpc_common",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name):
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'kncontrol.baselines' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

@@ -1,0 +1,103 @@
+"""The ``kncontrol`` command line.
+
+``kncontrol models`` lists the registered plants; ``kncontrol study NAME``
+runs a paper study; ``kncontrol compare cstr`` builds the comparison table.
+Every command imports its machinery lazily so that ``--help`` is instant.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+STUDIES = {
+    "tank": "kncontrol.studies.tank",
+    "cstr-synthesis": "kncontrol.studies.cstr_synthesis",
+    "landau-stuart": "kncontrol.studies.landau_stuart",
+}
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="kncontrol",
+        description="Koopman-Nemytskii controller synthesis: studies, comparison tables and exports.")
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"kncontrol {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    sub.add_parser("models", help="list the registered plant models")
+
+    st = sub.add_parser("study", help="run a study of the paper (tank, cstr-synthesis, landau-stuart)")
+    st.add_argument("name", choices=sorted(STUDIES), help="which study")
+    st.add_argument("--out", default=None, help="output folder (default: results/<name>)")
+    st.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
+    st.add_argument("--m", type=_positive_int, default=1000, help="number of snapshots (default 1000)")
+    st.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+    cp = sub.add_parser("compare", help="side-by-side comparison table of control strategies")
+    cp.add_argument("model", choices=["cstr"], help="which plant (the paper's table is for the CSTR)")
+    cp.add_argument("--out", default="results/compare-cstr", help="output folder (default results/compare-cstr)")
+    cp.add_argument("--orbits", type=_positive_int, default=12, help="initial states (default 12)")
+    cp.add_argument("--steps", type=_positive_int, default=50, help="closed-loop steps per orbit (default 50)")
+    cp.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
+    cp.add_argument("--m", type=_positive_int, default=1000, help="snapshots for the learned models (default 1000)")
+    cp.add_argument("--workers", type=_positive_int, default=1, help="local worker processes (default 1)")
+    cp.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a dask.distributed scheduler")
+    cp.add_argument("--sweep", default=None, metavar="seeds=A:B", help="aggregate tables over seeds A..B-1")
+    cp.add_argument("--only", default=None, help="comma-separated strategy keys to run (default all)")
+    cp.add_argument("--no-figures", action="store_true", help="skip the orbit figure")
+    cp.add_argument("--cache", default=None, help="folder to cache learned artefacts, keyed by data hash")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "models":
+        from models import available_models, get_model
+
+        for name in available_models():
+            mod = get_model(name)
+            doc = (mod.__doc__ or "").strip().splitlines()[0]
+            print(f"{name:15s} {doc}")
+        return 0
+    if args.command == "study":
+        import importlib
+
+        mod = importlib.import_module(STUDIES[args.name])
+        out = args.out or f"results/{args.name}"
+        mod.run(out=out, seed=args.seed, m=args.m, figures=not args.no_figures)
+        return 0
+    if args.command == "compare":
+        from .compare import run_from_cli
+
+        try:
+            return run_from_cli(args)
+        except ValueError as exc:
+            parser.error(str(exc))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""Explicit feedback laws: a policy family with fixed parameters, and their export.
+
+Every controller in a comparison answers ``controller(x) -> a``. An
+:class:`ExplicitController` also exports itself as a CasADi Function, a JSON
+file that reloads bit for bit, and C code through CasADi's code generator.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ._validation import as_batch
+from .policy import PolicyFamily, _safe
+
+__all__ = ["ExplicitController", "FORMAT"]
+
+FORMAT = "kncontrol.explicit-controller/1"
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+class ExplicitController:
+    """The law ``x -> u(x | v)`` for fixed ``v``.
+
+    Parameters
+    ----------
+    family : PolicyFamily
+    params : the fixed parameters ``v`` (inside ``family.bounds``).
+    name : label; defaults to the family's name.
+    metadata : free-form JSON-able dict (source, data hash, ...); the
+        toolbox version and creation time are added.
+
+    Examples
+    --------
+    >>> from kncontrol import PolicyFamily
+    >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([-0.546, 0.05], name="lqr")
+    >>> c([0.1, -0.2])
+    array([-0.0646])
+    >>> c([[0.1, -0.2], [0.0, 0.0]]).shape
+    (2, 1)
+    """
+
+    supports_batch = True
+
+    def __init__(self, family: PolicyFamily, params, name: str | None = None, metadata: dict | None = None):
+        if not isinstance(family, PolicyFamily):
+            raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
+        self.family = family
+        self.params = family.check_params(params, "params")[0].copy()
+        self.name = name or family.name
+        meta = {"kncontrol_version": _version(),
+                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+        meta.update(metadata or {})
+        self.metadata = meta
+        self._fun: ca.Function | None = None
+
+    @property
+    def n_states(self) -> int:
+        return self.family.n_states
+
+    @property
+    def n_actions(self) -> int:
+        return self.family.n_actions
+
+    def __call__(self, x) -> np.ndarray:
+        """Action for one state ``(n_states,)`` -> ``(n_actions,)``, or a batch ``(n, n_states)`` -> ``(n, n_actions)``."""
+        X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
+        V = np.broadcast_to(self.params, (X.shape[0], self.params.size))
+        A = self.family.eval_unchecked(X, V)
+        return A[0] if single else A
+
+    def to_casadi(self, name: str | None = None) -> ca.Function:
+        """A CasADi Function ``a = f(x)`` with the parameters baked in as constants."""
+        if self._fun is None or name is not None:
+            x = ca.SX.sym("x", self.n_states)
+            expr = self.family.function(x, ca.DM(self.params))
+            fun = ca.Function(_safe(name or self.name), [x], [expr], ["x"], ["a"])
+            if name is not None:
+                return fun
+            self._fun = fun
+        return self._fun
+
+    # ------------------------------------------------------------- JSON I/O
+    def to_dict(self) -> dict:
+        return {
+            "format": FORMAT,
+            "name": self.name,
+            "family": self.family.to_dict(),
+            "params": [float(p) for p in self.params],
+            # repr of a float round-trips exactly, so loaded actions are bit-identical
+            "params_hex": [float(p).hex() for p in self.params],
+            "metadata": self.metadata,
+        }
+
+    def save(self, path) -> Path:
+        """Write the controller as JSON (written to a temporary file, then renamed)."""
+        path = Path(path)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2))
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "ExplicitController":
+        """Read a controller written by :meth:`save`; a corrupt or foreign file raises ``ValueError``."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path} is not a readable kncontrol controller file: {exc}") from exc
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            got = d.get("format") if isinstance(d, dict) else type(d).__name__
+            raise ValueError(f"{path} is not a kncontrol controller file: expected format {FORMAT!r}, got {got!r}")
+        try:
+            family = PolicyFamily.from_dict(d["family"])
+            params = [float.fromhex(h) for h in d["params_hex"]]
+            c = cls(family, params, name=d["name"], metadata=None)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path} is a corrupt kncontrol controller file: {exc}") from exc
+        c.metadata = dict(d.get("metadata", {}))
+        return c
+
+    # ------------------------------------------------------------------ C
+    def generate_c(self, directory, name: str | None = None) -> dict:
+        """Write ``<name>.c`` and ``<name>.h`` through CasADi codegen.
+
+        The generated entry point is ``int <name>(const casadi_real** arg,
+        casadi_real** res, casadi_int* iw, casadi_real* w, int mem)``; the
+        header also declares a convenience wrapper
+        ``void <name>_eval(const double* x, double* a)``.
+        Returns a dict with the paths and the function name.
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        fname = _safe(name or self.name)
+        fun = self.to_casadi(fname)
+        gen = ca.CodeGenerator(f"{fname}.c", {"with_header": True, "casadi_real": "double",
+                                              "casadi_int": "long long int"})
+        gen.add(fun)
+        wrapper = (
+            f"\n/* Convenience wrapper: a = u(x) with the fixed parameters baked in. */\n"
+            f"void {fname}_eval(const double* x, double* a) {{\n"
+            f"  const double* arg[1]; double* res[1]; long long int iw[{max(fun.sz_iw(), 1)}]; "
+            f"double w[{max(fun.sz_w(), 1)}];\n"
+            f"  arg[0] = x; res[0] = a;\n"
+            f"  {fname}(arg, res, iw, w, 0);\n}}\n")
+        gen.add_include("math.h")
+        cwd = os.getcwd()
+        try:
+            os.chdir(directory)
+            gen.generate()
+        finally:
+            os.chdir(cwd)
+        c_path, h_path = directory / f"{fname}.c", directory / f"{fname}.h"
+        c_path.write_text(c_path.read_text() + wrapper)
+        h_path.write_text(h_path.read_text().replace(
+            "#ifdef __cplusplus\n} /* extern \"C\" */",
+            f"void {fname}_eval(const double* x, double* a);\n\n#ifdef __cplusplus\n}} /* extern \"C\" */", 1))
+        return {"c": c_path, "h": h_path, "function": fname,
+                "n_states": self.n_states, "n_actions": self.n_actions}
+
+    def __repr__(self) -> str:
+        p = ", ".join(f"{v:.4g}" for v in self.params)
+        return f"ExplicitController({self.name!r}, family={self.family.name!r}, params=[{p}])"

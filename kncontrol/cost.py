@@ -1,0 +1,91 @@
+"""Quadratic accumulated costs for policy evaluation and comparison."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._validation import check_positive
+
+__all__ = ["QuadraticCost"]
+
+
+def _psd(M, n: int, name: str) -> np.ndarray:
+    M = np.atleast_2d(np.asarray(M, dtype=float))
+    if M.shape == (1, 1) and n > 1:
+        M = M[0, 0] * np.eye(n)
+    if M.shape != (n, n):
+        raise ValueError(f"{name} must have shape ({n}, {n}); got {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError(f"{name} must be finite; got {M.tolist()}")
+    if not np.allclose(M, M.T, atol=1e-12):
+        raise ValueError(f"{name} must be symmetric; got {M.tolist()}")
+    ev = np.linalg.eigvalsh(M)
+    if ev.min() < -1e-12 * max(1.0, abs(ev).max()):
+        raise ValueError(f"{name} must be positive semidefinite; its smallest eigenvalue is {ev.min():.3g}")
+    return M
+
+
+@dataclass(frozen=True)
+class QuadraticCost:
+    """``sum_{t<horizon} discount^t (x_t'Q x_t + a_t'R a_t) + x_T'Qf x_T`` with ``T = horizon``.
+
+    The terminal term is *not* discounted, as in the paper's eq. (cost-to-go).
+
+    Examples
+    --------
+    >>> c = QuadraticCost.create(n_states=2, n_actions=1, horizon=25, Qf=3.0)
+    >>> c.Qf.tolist()
+    [[3.0, 0.0], [0.0, 3.0]]
+    """
+
+    Q: np.ndarray
+    R: np.ndarray
+    Qf: np.ndarray
+    horizon: int
+    discount: float = 1.0
+
+    @classmethod
+    def create(cls, n_states: int, n_actions: int, Q=1.0, R=1.0, Qf=0.0, horizon: int = 25,
+               discount: float = 1.0) -> "QuadraticCost":
+        """Build with scalars standing for multiples of the identity; shapes and PSD are checked."""
+        check_positive(horizon, "horizon", integer=True)
+        discount = check_positive(discount, "discount")
+        if discount > 1:
+            raise ValueError(f"discount must be in (0, 1]; got {discount}")
+        return cls(_psd(Q, n_states, "Q"), _psd(R, n_actions, "R"), _psd(Qf, n_states, "Qf"),
+                   int(horizon), float(discount))
+
+    def __post_init__(self):
+        nx, na = np.shape(self.Q)[0], np.shape(self.R)[0]
+        object.__setattr__(self, "Q", _psd(self.Q, nx, "Q"))
+        object.__setattr__(self, "R", _psd(self.R, na, "R"))
+        object.__setattr__(self, "Qf", _psd(self.Qf, nx, "Qf"))
+        check_positive(self.horizon, "horizon", integer=True)
+
+    @property
+    def n_states(self) -> int:
+        return self.Q.shape[0]
+
+    @property
+    def n_actions(self) -> int:
+        return self.R.shape[0]
+
+    def check_dims(self, n_states: int, n_actions: int, where: str = "cost") -> None:
+        if (self.n_states, self.n_actions) != (n_states, n_actions):
+            raise ValueError(
+                f"{where}: the cost is for {self.n_states} states and {self.n_actions} actions; "
+                f"the model has {n_states} states and {n_actions} actions")
+
+    def weights(self) -> np.ndarray:
+        """Stage weights ``discount^t`` for ``t = 0..horizon-1``."""
+        return self.discount ** np.arange(self.horizon)
+
+    def of_trajectory(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Cost of trajectories ``states (..., horizon+1, n_states)``, ``actions (..., horizon, n_actions)``."""
+        w = self.weights()
+        xs = states[..., : self.horizon, :]
+        stage = np.einsum("...ti,ij,...tj->...t", xs, self.Q, xs) + \
+            np.einsum("...ti,ij,...tj->...t", actions[..., : self.horizon, :], self.R, actions[..., : self.horizon, :])
+        xT = states[..., self.horizon, :]
+        return stage @ w + np.einsum("...i,ij,...j->...", xT, self.Qf, xT)

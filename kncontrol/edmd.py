@@ -1,0 +1,355 @@
+r"""The kernel-EDMD core shared by the closed-loop (KN) and input–state operators.
+
+Data ``(x_j, w_j, y_j)``, ``j = 1..m``, where ``w`` is a policy parameter
+(Koopman–Nemytskii) or an action (input–state operator). With a state kernel
+:math:`\kappa` and a second kernel :math:`\varkappa` (algorithms.md §2):
+
+* Gram :math:`G = K_X \circ K_W`, :math:`\Theta = (G + m\beta I)^{-1}`;
+* one step: :math:`\alpha = \Theta (k_X(x) \circ k_W(w))`, :math:`\hat x^+ = Y^\top \alpha`;
+* operator recursion: :math:`\alpha^{t+1} = \Theta (k_W(w_t) \circ (G_{XY} \alpha^t))`,
+  with :math:`G_{XY}[j, i] = \kappa(x_j, y_i)`.
+
+The fitted state keeps :math:`\Theta`, :math:`P = G_{XY}\Theta` and
+:math:`C = Y^\top\Theta`, from which every recursion is a product of small
+matrices. Subclasses only say which second kernel they use and how they read
+their data (:meth:`KernelEDMD._inputs`).
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from ._validation import NotFittedError, SolverError, as_batch, check_finite, check_no_kwargs
+from .kernels import LinearRadialKernel, RadialKernel
+from .scales import pairwise_distance_quantile
+
+__all__ = ["KernelEDMD", "FitInfo"]
+
+SCALE_RULES = ("auto", "sparsity", "fixed")
+
+
+@dataclass
+class FitInfo:
+    """What ``fit`` chose and measured (kept as ``fit_info_``)."""
+
+    state_scale: float
+    input_scale: float
+    regularization: float
+    loo_rmse: float | None
+    condition_number: float
+    jitter: float
+    n_dropped_origin: int
+    gram_sparsity: float
+    selection: list
+    seconds: float
+
+
+def _factor(H: np.ndarray):
+    """Cholesky of the regularised Gram with a jitter fallback: returns (factor, jitter)."""
+    scale = max(float(np.mean(np.diag(H))), 1e-300)
+    jitter = 0.0
+    for attempt in range(8):
+        try:
+            c = sla.cho_factor(H if jitter == 0 else H + jitter * np.eye(H.shape[0]), lower=True,
+                               check_finite=False)
+            return c, jitter
+        except np.linalg.LinAlgError:
+            jitter = scale * 10.0 ** (-12 + 2 * attempt)
+    raise SolverError("the regularised Gram matrix is not positive definite even with jitter "
+                      f"{jitter:.3g}; increase regularization")
+
+
+class KernelEDMD:
+    """Kernel EDMD of ``(x, w) -> y`` with a product kernel; base of both operators.
+
+    Parameters
+    ----------
+    state_kernel : kernel on states (default: linear–radial Wendland, ``k = 2``).
+    input_kernel : kernel on the second variable (default: radial Wendland, ``k = 2``).
+    regularization : ``beta`` in :math:`\\Theta = (G + m \\beta I)^{-1}`, or ``"auto"``
+        (chosen with the scales by leave-one-out error, relative to the mean
+        Gram diagonal).
+    rank : ``None`` for the full estimate, or ``r``: a rank-``r`` compression of
+        the multi-step propagator :math:`P = G_{XY}\\Theta`, from a rank-``r``
+        pivoted-Cholesky (Nyström) factorisation of the state kernel on the
+        states and successors, :math:`G_{XY} \\approx \\Phi_X \\Phi_Y^\\top`, so
+        :math:`P \\approx \\Phi_X (\\Theta\\Phi_Y)^\\top`. One-step predictions are
+        unchanged; policy evaluation becomes an ``r x r`` recursion per policy.
+    scales : ``"auto"`` (leave-one-out one-step error over a grid of support
+        radii around the sparsity rule), ``"sparsity"`` (the paper's rule:
+        Gram share of zeros = ``sparsity_target``) or ``"fixed"`` (the kernels'
+        own ``scale``).
+    """
+
+    _input_name = "w"
+
+    def __init__(self, state_kernel=None, input_kernel=None, regularization="auto", rank=None,
+                 scales="auto", sparsity_target=0.5,
+                 scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
+                 regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True,
+                 selection_subsample=600, seed=0):
+        self.state_kernel = state_kernel
+        self.input_kernel = input_kernel
+        self.regularization = regularization
+        self.rank = rank
+        self.scales = scales
+        self.sparsity_target = sparsity_target
+        self.scale_factors = scale_factors
+        self.regularization_grid = regularization_grid
+        self.drop_origin = drop_origin
+        self.selection_subsample = selection_subsample
+        self.seed = seed
+
+    # ------------------------------------------------------------ helpers
+    def _default_input_kernel(self):
+        return RadialKernel(k=2)
+
+    def _inputs(self, snapshots) -> np.ndarray:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _check_fitted(self):
+        if not hasattr(self, "Theta_"):
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call fit(snapshots) first")
+
+    def _validate_params(self):
+        if self.scales not in SCALE_RULES:
+            raise ValueError(f"scales must be one of {SCALE_RULES}; got {self.scales!r}")
+        if not (isinstance(self.regularization, str) and self.regularization == "auto"):
+            try:
+                beta = float(self.regularization)
+            except (TypeError, ValueError):
+                raise TypeError(f"regularization must be a number >= 0 or 'auto'; got {self.regularization!r}") from None
+            if not np.isfinite(beta) or beta < 0:
+                raise ValueError(f"regularization must be finite and >= 0; got {self.regularization!r}")
+        if self.rank is not None and (isinstance(self.rank, bool) or not isinstance(self.rank, (int, np.integer))
+                                      or self.rank < 1):
+            raise ValueError(f"rank must be None or a positive integer; got {self.rank!r}")
+        if not 0 < float(self.sparsity_target) < 1:
+            raise ValueError(f"sparsity_target must be in (0, 1); got {self.sparsity_target!r}")
+
+    # ---------------------------------------------------------------- fit
+    def fit(self, snapshots, **kwargs):
+        """Learn the operator from snapshots; returns ``self``."""
+        check_no_kwargs(kwargs, f"{type(self).__name__}.fit", self._fit_kwargs)
+        t0 = time.perf_counter()
+        self._validate_params()
+        from .snapshots import Snapshots
+
+        if not isinstance(snapshots, Snapshots):
+            raise TypeError(f"snapshots must be a kncontrol.Snapshots; got {type(snapshots).__name__}")
+        X, W, Y = snapshots.x, self._inputs(snapshots), snapshots.y
+        for arr, nm in ((X, "snapshots.x"), (W, f"snapshots.{self._input_name}"), (Y, "snapshots.y")):
+            check_finite(arr, nm)
+        skx = self.state_kernel if self.state_kernel is not None else LinearRadialKernel(k=2)
+        skw = self.input_kernel if self.input_kernel is not None else self._default_input_kernel()
+        skx, skw = skx.with_dim(X.shape[1]), skw.with_dim(W.shape[1])
+        n_drop = 0
+        if self.drop_origin and isinstance(skx, LinearRadialKernel):
+            # kappa(0, .) = 0: a datum at the origin is a zero row of G and carries no information.
+            keep = np.linalg.norm(X, axis=1) > 1e-14
+            n_drop = int((~keep).sum())
+            X, W, Y = X[keep], W[keep], Y[keep]
+        m = X.shape[0]
+        if m < 2:
+            raise ValueError(f"snapshots must hold at least 2 usable samples; got {m}")
+        self._extra_fit(snapshots, kwargs)
+
+        selection = []
+        if self.scales == "fixed":
+            sx, sw = float(np.max(skx.scale)), float(np.max(skw.scale))
+            candidates = [(skx, skw)]
+        else:
+            sx0 = pairwise_distance_quantile(X, 1 - self.sparsity_target)
+            sw0 = pairwise_distance_quantile(W, 1 - self.sparsity_target)
+            if self.scales == "sparsity":
+                candidates = [(skx.with_scale(sx0), skw.with_scale(sw0))]
+            else:
+                candidates = None
+        auto_reg = isinstance(self.regularization, str)
+        if candidates is not None and len(candidates) == 1 and not auto_reg:
+            kx, kw = candidates[0]
+            beta, loo = float(self.regularization), None
+        else:
+            kx, kw, beta, loo, selection = self._select(X, W, Y, skx, skw, candidates, auto_reg,
+                                                        None if candidates is not None else (sx0, sw0))
+        self._finish_fit(X, W, Y, kx, kw, beta)
+        self.fit_info_ = FitInfo(
+            state_scale=float(np.max(kx.scale)), input_scale=float(np.max(kw.scale)),
+            regularization=beta, loo_rmse=loo, condition_number=self._cond, jitter=self._jitter,
+            n_dropped_origin=n_drop, gram_sparsity=self._sparsity, selection=selection,
+            seconds=time.perf_counter() - t0)
+        self.data_hash_ = snapshots.data_hash()
+        return self
+
+    _fit_kwargs: tuple = ()
+
+    def _extra_fit(self, snapshots, kwargs):
+        """Hook for subclasses (e.g. to store the policy family)."""
+
+    def _loo_score(self, G, Y, ridge):
+        """Closed-form leave-one-out RMSE of kernel ridge: ``r_i = alpha_i / (H^{-1})_ii``."""
+        H = G + ridge * np.eye(G.shape[0])
+        c, info = sla.lapack.dpotrf(H, lower=1, clean=1)
+        if info != 0:
+            return np.inf
+        alpha = sla.cho_solve((c, True), Y, check_finite=False)
+        Hinv, info = sla.lapack.dpotri(c, lower=1)   # inverse from the factor: 2/3 of a full solve
+        if info != 0:
+            return np.inf
+        res = alpha / np.diag(Hinv)[:, None]
+        return float(np.sqrt(np.mean(res ** 2)))
+
+    def _select(self, X, W, Y, skx, skw, candidates, auto_reg, base):
+        """Leave-one-out search: over state scale (with the input scale at the
+        sparsity rule), then over the input scale, each with the regularisation grid."""
+        m = X.shape[0]
+        if self.selection_subsample and m > self.selection_subsample:
+            # The leave-one-out search costs O(m^3) per candidate; run it on a
+            # seeded subsample and refit on all data with the chosen scales.
+            idx = np.sort(np.random.default_rng(self.seed).choice(m, self.selection_subsample, replace=False))
+            X, W, Y = X[idx], W[idx], Y[idx]
+            m = X.shape[0]
+        regs = self.regularization_grid if auto_reg else (float(self.regularization),)
+        selection = []
+
+        def score(kx, kw):
+            G = kx.gram(X) * kw.gram(W)
+            if np.count_nonzero(G) <= np.count_nonzero(np.diag(G)):
+                return np.inf, None
+            d = float(np.mean(np.diag(G)))
+            best = (np.inf, None)
+            for r in regs:
+                # grid values are relative to the mean Gram diagonal when auto
+                beta = r * d / m if auto_reg else r
+                s = self._loo_score(G, Y, m * beta)
+                selection.append({"state_scale": float(np.max(kx.scale)), "input_scale": float(np.max(kw.scale)),
+                                  "regularization": beta, "loo_rmse": s})
+                if s < best[0]:
+                    best = (s, beta)
+            return best
+
+        if candidates is not None:
+            results = [(score(kx, kw), kx, kw) for kx, kw in candidates]
+        else:
+            sx0, sw0 = base
+            results = []
+            kw0 = skw.with_scale(sw0)
+            for f in self.scale_factors:
+                results.append((score(skx.with_scale(f * sx0), kw0), skx.with_scale(f * sx0), kw0))
+            (_, _), kx_best, _ = min(results, key=lambda r: r[0][0])
+            for f in self.scale_factors:
+                if f == 1.0:
+                    continue
+                kw = skw.with_scale(f * sw0)
+                results.append((score(kx_best, kw), kx_best, kw))
+            # one more pass over the state scale at the chosen input scale
+            (_, _), _, kw_best = min(results, key=lambda r: r[0][0])
+            if kw_best is not kw0:
+                for f in self.scale_factors:
+                    kx = skx.with_scale(f * sx0)
+                    results.append((score(kx, kw_best), kx, kw_best))
+        (loo, beta), kx, kw = min(results, key=lambda r: r[0][0])
+        if beta is None or not np.isfinite(loo):
+            raise ValueError("no candidate kernel scale gave a usable Gram matrix: the scales are so small "
+                             "that every point only sees itself; give larger scales or more data")
+        return kx, kw, beta, loo, selection
+
+    def _finish_fit(self, X, W, Y, kx, kw, beta):
+        m = X.shape[0]
+        KX = kx.gram(X)
+        KW = kw.gram(W)
+        G = KX * KW
+        offdiag = np.count_nonzero(G) - np.count_nonzero(np.diag(G))
+        if offdiag == 0:
+            raise ValueError(
+                f"the kernel scales (state {np.max(kx.scale):.3g}, {self._input_name} {np.max(kw.scale):.3g}) "
+                "are so small that the Gram matrix has no nonzero off-diagonal entry: each sample only "
+                "sees itself. Use larger scales.")
+        self._sparsity = float(np.mean(G == 0.0))
+        H = G + m * beta * np.eye(m)
+        c, self._jitter = _factor(H)
+        Theta = sla.cho_solve(c, np.eye(m), check_finite=False)
+        Theta = 0.5 * (Theta + Theta.T)
+        ev = sla.eigvalsh(H, check_finite=False)
+        self._cond = float(ev.max() / max(ev.min(), 1e-300))
+        self.state_kernel_, self.input_kernel_ = kx, kw
+        self._readout_cache = None
+        self.X_, self.W_, self.Y_ = X, W, Y
+        self.regularization_ = beta
+        self.Theta_ = Theta
+        self.C_ = Y.T @ Theta                      # readout: x_hat = C (k_X ∘ k_W)
+        self.GXY_ = kx.gram(X, Y)                  # G_XY[j, i] = kappa(x_j, y_i)
+        self.P_ = self.GXY_ @ Theta
+        if self.rank is not None:
+            # G_XY ~= Phi_X Phi_Y^T (pivoted Cholesky of the state kernel on X and Y),
+            # so P ~= Phi_X (Theta Phi_Y)^T: the error is that of the state-kernel
+            # approximation, not of the ill-conditioned Theta.
+            Phi, self.rank_residual_ = _pivoted_cholesky(kx, np.vstack([X, Y]), int(min(self.rank, 2 * m)))
+            self.propagator_factors_ = (Phi[:m], Theta @ Phi[m:], None)
+        self.n_states_ = X.shape[1]
+        self.n_inputs_ = W.shape[1]
+        self.n_samples_ = m
+        if self._cond > 1e12:
+            warnings.warn(f"{type(self).__name__}: the regularised Gram matrix is ill-conditioned "
+                          f"(condition number {self._cond:.2e}); consider a larger regularization",
+                          RuntimeWarning, stacklevel=3)
+
+    # -------------------------------------------------------- prediction
+    def _state_batch(self, x, name="x"):
+        X, single = as_batch(x, name, self.n_states_, allow_1d_as="point")
+        return X, single
+
+    def _input_batch(self, w, n, name):
+        Wq, _ = as_batch(w, name, self.n_inputs_, allow_1d_as="point")
+        if Wq.shape[0] == 1 and n > 1:
+            Wq = np.repeat(Wq, n, axis=0)
+        if Wq.shape[0] != n:
+            raise ValueError(f"{name} must have 1 or {n} rows (one per state); got {Wq.shape[0]}")
+        return Wq
+
+    def _features(self, X, Wq) -> np.ndarray:
+        """``k_X(x) ∘ k_W(w)`` for paired rows: shape ``(n, m)``."""
+        return self.state_kernel_.gram(X, self.X_) * self.input_kernel_.gram(Wq, self.W_)
+
+    def _predict_pairs(self, x, w, name):
+        self._check_fitted()
+        X, single = self._state_batch(x)
+        Wq = self._input_batch(w, X.shape[0], name)
+        Yhat = self._features(X, Wq) @ self.C_.T
+        return Yhat[0] if single else Yhat
+
+    def coefficients(self, x, w) -> np.ndarray:
+        """One-step RKHS coefficients ``alpha = Theta (k_X(x) ∘ k_W(w))``; shape ``(n, m)``."""
+        self._check_fitted()
+        X, _ = self._state_batch(x)
+        Wq = self._input_batch(w, X.shape[0], self._input_name)
+        return self._features(X, Wq) @ self.Theta_
+
+    def predict_observable_values(self, g_values: np.ndarray, x, w) -> np.ndarray:
+        """``sum_i alpha_i g(y_i)`` for given values ``g(y_i)`` (shape ``(m, p)``)."""
+        return self.coefficients(x, w) @ g_values
+
+
+def _pivoted_cholesky(kernel, Z: np.ndarray, r: int, tol: float = 0.0):
+    """Greedy pivoted Cholesky of ``kernel(Z, Z)``: ``K ~= L L^T`` with ``L`` of shape ``(n, r)``.
+
+    Only ``r`` kernel columns are formed. Returns ``(L, relative trace residual)``.
+    """
+    n = Z.shape[0]
+    d = np.asarray(kernel.diag(Z), dtype=float).copy()
+    total = float(d.sum())
+    L = np.zeros((n, r))
+    for i in range(r):
+        p = int(np.argmax(d))
+        if d[p] <= tol * max(total, 1e-300) or d[p] <= 0:
+            L = L[:, :i]
+            break
+        col = kernel.gram(Z, Z[p:p + 1])[:, 0] - L[:, :i] @ L[p, :i]
+        L[:, i] = col / np.sqrt(d[p])
+        d -= L[:, i] ** 2
+        np.maximum(d, 0.0, out=d)
+    return L, float(d.sum() / max(total, 1e-300))

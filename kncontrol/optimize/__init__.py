@@ -1,0 +1,9 @@
+"""Global optimisation of sampled objectives (paper §5.2).
+
+:func:`kernel_sos_minimize` estimates the global minimum and the minimiser of
+a function known only at sample points, by the kernel sum-of-squares method of
+Rudi, Marteau-Ferey and Bach.
+"""
+from .kernel_sos import KernelSOSResult, default_kernel_scale, estimate_nu, kernel_sos_minimize
+
+__all__ = ["KernelSOSResult", "kernel_sos_minimize", "default_kernel_scale", "estimate_nu"]

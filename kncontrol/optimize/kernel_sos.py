@@ -1,0 +1,972 @@
+r"""Kernel sum-of-squares global minimisation (Rudi, Marteau-Ferey & Bach; paper §5.2).
+
+Given samples :math:`u_1, \dots, u_n` of a box and values :math:`f_j = J(u_j)`,
+the problem of the paper's eq. (rudi) is
+
+.. math::
+
+    \max_{c,\ B \succeq 0}\ c - \lambda \operatorname{tr} B
+    \quad \text{s.t.} \quad f_j - c = \Phi_j^\top B \Phi_j, \quad j = 1..n,
+
+with kernel features :math:`K = \Phi^\top \Phi`; ``c`` estimates
+:math:`\min J` (to :math:`O(\lambda)` for smooth :math:`J`, paper Theorem 5).
+Eq. (rudi.2) adds a parabola of curvature :math:`\nu` and centre :math:`z`:
+:math:`f_j - c - \tfrac{\nu}{2}|u_j|^2 + \nu u_j^\top z = \Phi_j^\top B \Phi_j`,
+i.e. :math:`J(u_j) \ge m + \tfrac{\nu}{2}|u_j - z|^2` with :math:`m = c - \tfrac{\nu}{2}|z|^2`,
+so :math:`z` estimates the minimiser and :math:`m` the minimum.
+
+Both are solved through the dual (algorithms.md §3) with the log-det barrier
+:math:`t = \varepsilon / n`:
+
+.. math::
+
+    \min_{\mathbf 1^\top \alpha = 1}\ \sum_j \alpha_j f_j
+    - \tfrac{\nu}{2}\Big(\sum_j \alpha_j |u_j|^2 - \big|\sum_j \alpha_j u_j\big|^2\Big)
+    - t \log\det\big(\Phi \operatorname{diag}(\alpha) \Phi^\top + \lambda I\big),
+
+by damped Newton steps with the equality constraint eliminated. With
+:math:`W = \Phi^\top M^{-1} \Phi`, the gradient is
+:math:`f - t \operatorname{diag} W - \tfrac{\nu}{2}|u|^2 + \nu U z` and the
+Hessian :math:`t\, W \circ W + \nu U U^\top`. No step divides by
+:math:`\alpha_j`, so weights at or below zero are fine (``alpha`` is not sign
+constrained). Two exact forms of :math:`W` are implemented:
+
+* ``"inverse"`` (for a well-conditioned, full-rank ``K``): with
+  :math:`\Phi` the square Cholesky factor,
+  :math:`W = (\operatorname{diag}(\alpha) + \lambda K^{-1})^{-1}`; one
+  Cholesky factorisation and one triangular inverse per step, about
+  :math:`n^3` flops instead of :math:`3 n^3`;
+* ``"features"``: :math:`\Phi` from a pivoted Cholesky factorisation of ``K``
+  truncated at a relative residual ``rank_tol`` (rank :math:`r \le n`), one
+  :math:`r \times r` Cholesky of :math:`M` and triangular solves per step.
+  It is the fallback for ill-conditioned kernel matrices.
+
+The step is the damped Newton step :math:`1 / (1 + \sqrt{\delta^\top H
+\delta / t})` of self-concordance theory, as in newton-sos; with
+``tol = eps`` both take the same iterates.
+
+Units: by default (``normalize=True``) the values are mapped to
+:math:`(f - \min f) / (\max f - \min f)` before solving, so that ``lam``,
+``eps`` and ``tol`` are relative to the value range; all reported values
+(``minimum``, ``lower_bound``, ``nu``, residuals) are in the caller's units.
+Points are centred internally (the problem is translation invariant).
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from scipy.linalg import lapack
+from scipy.spatial import cKDTree
+
+from .._validation import SolverError, as_batch, as_box, check_finite, check_in_box, check_positive
+
+__all__ = [
+    "KernelSOSResult",
+    "kernel_sos_minimize",
+    "default_kernel_scale",
+    "estimate_nu",
+    "NU_FRACTION",
+    "NU_RADIUS_FACTOR",
+    "SCALE_NEIGHBOURS",
+]
+
+#: Safety fraction of the secant curvature estimate used as the automatic ``nu``.
+NU_FRACTION = 0.5
+#: Samples closer than this many mean nearest-neighbour distances to the best
+#: sample are left out of the secant estimate (they measure sampling error,
+#: not curvature).
+NU_RADIUS_FACTOR = 3.0
+#: Automatic nu: factor applied to nu after a failed basin check, and how often.
+NU_SHRINK = 0.25
+NU_RETRIES = 3
+#: Default kernel scale: expected number of other samples within the support
+#: radius of a sample, per dimension (see :func:`default_kernel_scale`).
+SCALE_NEIGHBOURS = {1: 12, 2: 30, 3: 60}
+#: ``linalg="auto"`` uses the inverse form when the estimated 1-norm condition
+#: number of K is below this.
+_INVERSE_COND_LIMIT = 1e10
+#: nu check: the parabola's vertex value may lie at most this share of the value
+#: range below the best sample.
+_GAP_TOL = 0.1
+#: nu check: end of the nearest-neighbour descent from z may exceed the best
+#: sample value by this share of the value range and still count as its basin.
+_BASIN_TOL = 1e-3
+
+
+# --------------------------------------------------------------------------- #
+# Result
+# --------------------------------------------------------------------------- #
+@dataclass(repr=False)
+class KernelSOSResult:
+    """Outcome of :func:`kernel_sos_minimize`; all values are in the caller's units.
+
+    Attributes
+    ----------
+    minimum : float
+        Estimate of :math:`\\min J`: ``c`` for ``nu = 0``; the vertex value
+        :math:`m = c - \\tfrac{\\nu}{2}|z|^2` of the certified parabola for ``nu > 0``.
+    lower_bound : float
+        The paper's ``c`` (eq. rudi, resp. rudi.2, in the caller's coordinates).
+        For ``nu = 0`` it equals ``minimum`` and satisfies
+        ``values[j] - lower_bound = Phi_j^T B Phi_j >= 0`` up to ``primal_residual``.
+    minimizer : ndarray (dim,) or None
+        Parabola centre ``z = sum_j alpha_j u_j`` (``nu > 0``); ``None`` for ``nu = 0``.
+    polished_minimizer, polished_minimum : ndarray (dim,), float, or None
+        Local minimum (within ``bounds``) of a kernel interpolant of the samples,
+        started from ``minimizer`` (or ``dual_mean``) and from the best sample,
+        and its interpolated value; ``None`` with ``polish=False``.
+    alpha : ndarray (n,)
+        Dual solution (sums to 1, not sign constrained).
+    dual_mean : ndarray (dim,)
+        ``sum_j alpha_j u_j`` for every ``nu`` (equals ``minimizer`` when ``nu > 0``).
+    nu : float
+        Curvature used (caller's units: value per squared point unit).
+    nu_rule : str
+        ``"given"``, or ``"auto"`` (secant rule, see :func:`estimate_nu`).
+    nu_history : list of dict
+        One entry per solve: ``nu``, ``iterations``, ``passed``, ``reason``.
+    iterations : int
+        Newton steps of the final solve.
+    total_iterations : int
+        Newton steps over all solves (several for the automatic ``nu``).
+    converged : bool
+        The final Newton solve reached ``newton_decrement <= tol``.
+    success : bool
+        ``converged`` and, for ``nu > 0``, the basin checks passed.
+    newton_decrement : float
+        Final squared Newton decrement :math:`\\delta^\\top H \\delta` (normalised
+        value units), the quantity compared with ``tol``.
+    status : str
+        Human-readable outcome, with the reason on failure.
+    primal_residual : float
+        :math:`\\max_j |f_j - c - \\tfrac{\\nu}{2}|u_j|^2 + \\nu u_j^\\top z - \\Phi_j^\\top B \\Phi_j|`
+        with :math:`B = t M(\\alpha)^{-1}`.
+    lam, eps, tol, t : float
+        Regularisation, barrier precision, stopping tolerance (normalised units)
+        and barrier weight ``t = eps / n`` (normalised units).
+    value_offset, value_scale : float
+        The solver saw ``(values - value_offset) / value_scale``.
+    kernel : object or callable
+        The kernel used (the default :class:`~kncontrol.kernels.RadialKernel` included).
+    kernel_scale : float or None
+        Support radius chosen by :func:`default_kernel_scale` (default kernel only).
+    linalg : str
+        ``"inverse"`` or ``"features"``.
+    rank : int
+        Number of kernel features (``n`` unless truncated).
+    kernel_condition : float
+        Estimated 1-norm condition number of ``K`` (``inf`` if it is singular).
+    sample_minimum, sample_minimizer : float, ndarray
+        Best sample, for reference.
+    bounds : ndarray (dim, 2)
+    time_s : float
+        Wall time of the whole call.
+    """
+
+    minimum: float
+    lower_bound: float
+    minimizer: np.ndarray | None
+    polished_minimizer: np.ndarray | None
+    polished_minimum: float | None
+    alpha: np.ndarray
+    dual_mean: np.ndarray
+    nu: float
+    nu_rule: str
+    nu_history: list
+    iterations: int
+    total_iterations: int
+    converged: bool
+    success: bool
+    newton_decrement: float
+    status: str
+    primal_residual: float
+    lam: float
+    eps: float
+    tol: float
+    t: float
+    value_offset: float
+    value_scale: float
+    kernel: Any
+    kernel_scale: float | None
+    linalg: str
+    rank: int
+    kernel_condition: float
+    sample_minimum: float
+    sample_minimizer: np.ndarray
+    bounds: np.ndarray
+    time_s: float
+    points: np.ndarray = field(default=None)  # type: ignore[assignment]
+    values: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def summary(self) -> str:
+        """A few lines: outcome, estimates and solver statistics."""
+        def vec(v):
+            return "None" if v is None else np.array2string(np.asarray(v), precision=6, separator=", ")
+        pol = ("" if self.polished_minimizer is None else
+               f"\n  polished    = {vec(self.polished_minimizer)} (value {self.polished_minimum:.6g})")
+        return (
+            f"KernelSOSResult({'success' if self.success else 'FAILED'}: {self.status})\n"
+            f"  minimum     = {self.minimum:.6g} (lower_bound c = {self.lower_bound:.6g}; "
+            f"best sample {self.sample_minimum:.6g})\n"
+            f"  minimizer   = {vec(self.minimizer)}{pol}\n"
+            f"  nu = {self.nu:.4g} ({self.nu_rule}), lam = {self.lam:g}, eps = {self.eps:g}, "
+            f"n = {self.alpha.size}, linalg = {self.linalg} (rank {self.rank}, "
+            f"cond {self.kernel_condition:.2g})\n"
+            f"  iterations = {self.iterations} (total {self.total_iterations}), "
+            f"newton_decrement = {self.newton_decrement:.3g}, primal_residual = "
+            f"{self.primal_residual:.3g}, time = {self.time_s:.3f} s"
+        )
+
+    __repr__ = summary
+
+    def certificate(self):
+        r"""Rebuild the SOS certificate: features ``Phi`` and the PSD matrix ``B``.
+
+        Uses the stored kernel on the stored points, the factor ``K = Phi^T Phi``
+        (Cholesky, or pivoted Cholesky if ``K`` is not numerically positive
+        definite) and :math:`B = t\, s\, (\Phi \operatorname{diag}(\alpha) \Phi^\top
+        + \lambda I)^{-1}` with ``s = value_scale``.
+
+        Returns
+        -------
+        Phi : ndarray (r, n)
+        B : ndarray (r, r)
+        residual : ndarray (n,)
+            ``values - lower_bound - nu/2 |u|^2 + nu u^T z - diag(Phi^T B Phi)``
+            (caller's units; ``z = 0`` terms vanish for ``nu = 0``).
+        """
+        K = _gram(_kernel_function(self.kernel), self.points)
+        Lk, info = lapack.dpotrf(K, lower=1, clean=1)
+        if info == 0:
+            Phi = np.ascontiguousarray(Lk.T)
+        else:
+            Phi = _pivoted_features(K, 1e-12)
+        M = (Phi * self.alpha) @ Phi.T
+        M[np.diag_indices_from(M)] += self.lam
+        B = self.t * self.value_scale * np.linalg.inv(M)
+        B = 0.5 * (B + B.T)
+        quad = np.einsum("ij,ik,kj->j", Phi, B, Phi)
+        resid = self.values - self.lower_bound - quad
+        if self.nu > 0:
+            z = self.minimizer
+            resid = resid - 0.5 * self.nu * np.sum(self.points ** 2, axis=1) + self.nu * self.points @ z
+        return Phi, B, resid
+
+
+# --------------------------------------------------------------------------- #
+# Public helpers: default scale and automatic nu
+# --------------------------------------------------------------------------- #
+def _mean_nn_distance(X: np.ndarray) -> float:
+    dist, _ = cKDTree(X).query(X, k=2)
+    return float(np.mean(dist[:, 1]))
+
+
+def default_kernel_scale(points, neighbours: int | None = None) -> float:
+    r"""Support radius of the default Wendland kernel, from the sample spacing.
+
+    The radius :math:`\sigma` is chosen so that a ball of radius
+    :math:`\sigma` around a sample holds about ``neighbours`` other samples on
+    average: with the mean nearest-neighbour distance :math:`\bar h` of the
+    points, a quasi-uniform design has about one sample per volume
+    :math:`\bar h^d / \rho_d` (:math:`\rho_d \approx 0.5, 0.75, 0.9` for
+    ``d = 1, 2, 3`` is not needed: the rule is calibrated directly), so
+    :math:`\sigma = \bar h\, (N + 1)^{1/d} / \omega_d^{1/d}` with
+    :math:`\omega_d` the volume of the unit ball, capped at the diameter of
+    the point set.
+
+    Why this rule: a support that holds only a handful of neighbours makes
+    the kernel matrix nearly diagonal and the sum-of-squares certificate
+    cannot couple nearby samples (``c`` collapses to the sample minimum and
+    the dual weights do not concentrate); a support covering the whole set
+    makes ``K`` ill-conditioned and slows every Newton step. The defaults
+    ``SCALE_NEIGHBOURS = {1: 12, 2: 30, 3: 60}`` (and ``20 d`` above 3)
+    were calibrated on multimodal test functions (tests/test_kernel_sos.py).
+
+    Parameters
+    ----------
+    points : array_like (n, dim)
+    neighbours : int, optional
+        Target count ``N``; default ``SCALE_NEIGHBOURS[dim]``.
+
+    Returns
+    -------
+    float
+
+    Examples
+    --------
+    >>> x = np.linspace(0.0, 1.0, 101)[:, None]          # spacing 0.01
+    >>> round(default_kernel_scale(x, neighbours=10), 4)   # 5.5 spacings each side
+    0.055
+    """
+    X = _as_points(points, "points")
+    n, d = X.shape
+    if n < 2:
+        raise ValueError(f"points must have at least 2 rows; got {n}")
+    if neighbours is None:
+        neighbours = SCALE_NEIGHBOURS.get(d, 20 * d)
+    neighbours = int(check_positive(neighbours, "neighbours", integer=True))
+    h = _mean_nn_distance(X)
+    if h <= 0:
+        raise ValueError("points has duplicate rows: the mean nearest-neighbour distance is 0")
+    omega = np.pi ** (d / 2) / _gamma(d / 2 + 1)
+    # One sample per h^d cell: N + 1 samples (itself included) in omega sigma^d.
+    sigma = h * ((neighbours + 1) / omega) ** (1.0 / d)
+    diam = float(np.linalg.norm(np.ptp(X, axis=0)))
+    return float(min(sigma, diam))
+
+
+def _gamma(x: float) -> float:
+    from math import gamma
+    return gamma(x)
+
+
+def estimate_nu(points, values, fraction: float = NU_FRACTION, radius: float | None = None) -> float:
+    r"""Automatic parabola curvature: a safe fraction of the secant curvature.
+
+    Eq. (rudi.2) needs :math:`J(u) - J^\star \ge \tfrac{\nu}{2} |u - u^\star|^2`
+    on the whole domain, i.e. :math:`\nu \le \inf_u 2 (J(u) - J^\star) / |u - u^\star|^2`.
+    This is estimated from the samples with the best sample
+    :math:`(u_b, f_b)` in place of :math:`(u^\star, J^\star)`:
+
+    .. math::
+
+        \hat\nu = \min_{j:\ |u_j - u_b| \ge \rho} \frac{2 (f_j - f_b)}{|u_j - u_b|^2},
+        \qquad \nu = \text{fraction} \cdot \hat\nu .
+
+    It covers both the local curvature (samples at distance about
+    :math:`\rho` around :math:`u_b`) and other basins (far samples with
+    values close to :math:`f_b`). Samples closer than
+    :math:`\rho = 3 \bar h` (``NU_RADIUS_FACTOR`` mean nearest-neighbour
+    distances) are skipped: there :math:`u_b \ne u^\star` dominates the ratio
+    (for a quadratic bowl the ratio at distance :math:`D` is at least
+    :math:`\kappa (1 - 2 h / D)`). Using :math:`f_b \ge J^\star` makes the
+    ratio conservative. If every sample is within :math:`\rho`, all are used.
+
+    Parameters
+    ----------
+    points : array_like (n, dim)
+    values : array_like (n,)
+    fraction : float
+        Safety fraction in ``(0, 1]``; default ``NU_FRACTION = 0.5``.
+    radius : float, optional
+        :math:`\rho`; default ``NU_RADIUS_FACTOR`` times the mean nearest-neighbour distance.
+
+    Returns
+    -------
+    float
+        ``nu`` in the units of ``values`` per squared unit of ``points``
+        (0 if another sample ties the best value far away: no unique minimiser).
+
+    Examples
+    --------
+    >>> u = np.linspace(-1.0, 1.0, 41)[:, None]
+    >>> round(estimate_nu(u, 2.0 * u[:, 0] ** 2), 6)    # J = (4/2) u^2: curvature 4
+    2.0
+    """
+    X = _as_points(points, "points")
+    f = _as_values(values, X.shape[0])
+    fraction = check_positive(fraction, "fraction")
+    if fraction > 1:
+        raise ValueError(f"fraction must be in (0, 1]; got {fraction!r}")
+    return fraction * _secant_curvature(X, f, radius)
+
+
+def _secant_curvature(X: np.ndarray, f: np.ndarray, radius: float | None) -> float:
+    b = int(np.argmin(f))
+    dist = np.linalg.norm(X - X[b], axis=1)
+    rho = NU_RADIUS_FACTOR * _mean_nn_distance(X) if radius is None else check_positive(radius, "radius")
+    far = dist >= rho
+    if not np.any(far):
+        far = dist > 0
+    ratio = 2.0 * (f[far] - f[b]) / dist[far] ** 2
+    return float(max(np.min(ratio), 0.0))
+
+
+# --------------------------------------------------------------------------- #
+# Input handling
+# --------------------------------------------------------------------------- #
+def _as_points(points, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray(points, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be a numeric array of shape (n, dim); "
+                        f"got {type(points).__name__}") from exc
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2 or arr.shape[1] == 0:
+        raise ValueError(f"{name} must have shape (n, dim) or (n,); got shape {arr.shape}")
+    return as_batch(arr, name, arr.shape[1])[0]
+
+
+def _as_values(values, n: int) -> np.ndarray:
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"values must be a numeric array of shape (n,); got {type(values).__name__}") from exc
+    if arr.ndim == 2 and arr.shape[1] == 1:
+        arr = arr[:, 0]
+    if arr.ndim != 1:
+        raise ValueError(f"values must have shape (n,) or (n, 1); got shape {arr.shape}")
+    if arr.shape[0] != n:
+        raise ValueError(f"values must have one entry per row of points: expected {n} entries, "
+                         f"got {arr.shape[0]}")
+    return check_finite(arr, "values")
+
+
+def _check_duplicates(X: np.ndarray) -> None:
+    diam = float(np.linalg.norm(np.ptp(X, axis=0)))
+    pairs = cKDTree(X).query_pairs(1e-9 * diam if diam > 0 else 0.0, output_type="ndarray")
+    if pairs.size:
+        i, j = (int(v) for v in pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))][0])
+        raise ValueError(
+            f"points has {pairs.shape[0]} pair(s) of duplicate rows (closer than 1e-9 x the "
+            f"diameter {diam:.3g}); first: rows {i} and {j} = {X[i].tolist()}. The kernel matrix "
+            "would be singular: remove duplicates or merge them (e.g. average their values)")
+
+
+def _kernel_function(kernel) -> Callable:
+    gram = getattr(kernel, "gram", None)
+    if callable(gram):
+        return gram
+    if callable(kernel):
+        return kernel
+    raise TypeError("kernel must be None, an object with a gram(X, Y) method, or a callable "
+                    f"k(X, Y) -> (n_X, n_Y) array; got {type(kernel).__name__}")
+
+
+def _gram(fn: Callable, X: np.ndarray, Y: np.ndarray | None = None) -> np.ndarray:
+    Y_ = X if Y is None else Y
+    G = fn(X, Y_)
+    if hasattr(G, "toarray"):
+        G = G.toarray()
+    try:
+        G = np.array(G, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"kernel must return a numeric array; got {type(G).__name__}") from exc
+    if G.shape != (X.shape[0], Y_.shape[0]):
+        raise ValueError(f"kernel(X, Y) must return shape ({X.shape[0]}, {Y_.shape[0]}); "
+                         f"got shape {G.shape}")
+    return G
+
+
+def _kernel_matrix(fn: Callable, X: np.ndarray) -> np.ndarray:
+    K = _gram(fn, X)
+    if not np.all(np.isfinite(K)):
+        raise ValueError("kernel matrix K = kernel(points, points) must be finite; it has "
+                         f"{int(np.size(K) - np.count_nonzero(np.isfinite(K)))} NaN or inf entries")
+    scale = float(np.max(np.abs(K)))
+    asym = float(np.max(np.abs(K - K.T)))
+    if asym > 1e-8 * max(scale, np.finfo(float).tiny):
+        raise ValueError(f"kernel matrix K = kernel(points, points) must be symmetric; "
+                         f"max |K - K^T| = {asym:.3g} (max |K| = {scale:.3g})")
+    if np.any(np.diag(K) <= 0):
+        i = int(np.argmin(np.diag(K)))
+        raise ValueError(f"kernel matrix must have a positive diagonal; K[{i}, {i}] = {K[i, i]!r}")
+    return 0.5 * (K + K.T)
+
+
+# --------------------------------------------------------------------------- #
+# Linear algebra of the dual
+# --------------------------------------------------------------------------- #
+def _symmetrize_lower(A: np.ndarray) -> np.ndarray:
+    """Full symmetric matrix from the lower triangle of a LAPACK output."""
+    L = np.tril(A)
+    return L + np.tril(L, -1).T
+
+
+def _pivoted_features(K: np.ndarray, rank_tol: float) -> np.ndarray:
+    """Features ``Phi`` (r, n) with ``K ~ Phi^T Phi`` by pivoted Cholesky."""
+    n = K.shape[0]
+    tol = rank_tol * float(np.max(np.diag(K)))
+    c, piv, rank, info = lapack.dpstrf(K, tol=tol, lower=1)
+    if info < 0:  # pragma: no cover - LAPACK argument error
+        raise SolverError(f"pivoted Cholesky (dpstrf) failed with info = {info}")
+    rank = int(rank)
+    L = np.tril(c[:, :rank])
+    Phi = np.empty((rank, n))
+    Phi[:, piv - 1] = L.T
+    return Phi
+
+
+class _InverseForm:
+    r"""``W = (diag(alpha) + lam K^{-1})^{-1}``: exact when ``K = R^T R`` is full rank."""
+
+    name = "inverse"
+
+    def __init__(self, K: np.ndarray, Lk: np.ndarray, lam: float):
+        Kinv, info = lapack.dpotri(Lk, lower=1)
+        if info != 0:  # pragma: no cover - Lk came from a successful dpotrf
+            raise SolverError(f"inverting the kernel matrix failed (dpotri info = {info})")
+        self.lKinv = lam * _symmetrize_lower(Kinv)
+        self.rank = K.shape[0]
+        self._diag = np.diag_indices(K.shape[0])
+
+    def factor(self, alpha: np.ndarray):
+        S = self.lKinv.copy(order="F")
+        S[self._diag] += alpha
+        L, info = lapack.dpotrf(S, lower=1, overwrite_a=1)
+        if info != 0:
+            return None
+        return L, 2.0 * float(np.sum(np.log(np.diag(L))))
+
+    def W(self, fac) -> np.ndarray:
+        Winv, info = lapack.dpotri(fac[0], lower=1, overwrite_c=1)
+        if info != 0:  # pragma: no cover
+            raise SolverError(f"inverting S(alpha) failed (dpotri info = {info})")
+        return _symmetrize_lower(Winv)
+
+
+class _FeatureForm:
+    """``W = Phi^T M^{-1} Phi`` with ``M = Phi diag(alpha) Phi^T + lam I`` (r x r)."""
+
+    name = "features"
+
+    def __init__(self, Phi: np.ndarray, lam: float):
+        self.Phi = np.asfortranarray(Phi)
+        self.lam = lam
+        self.rank = Phi.shape[0]
+        self._diag = np.diag_indices(Phi.shape[0])
+
+    def factor(self, alpha: np.ndarray):
+        M = (self.Phi * alpha) @ self.Phi.T
+        M[self._diag] += self.lam
+        L, info = lapack.dpotrf(M, lower=1, overwrite_a=1)
+        if info != 0:
+            return None
+        return L, 2.0 * float(np.sum(np.log(np.diag(L))))
+
+    def W(self, fac) -> np.ndarray:
+        V, info = lapack.dtrtrs(fac[0], self.Phi, lower=1)
+        if info != 0:  # pragma: no cover
+            raise SolverError(f"triangular solve failed (dtrtrs info = {info})")
+        return V.T @ V
+
+
+def _prepare_form(K: np.ndarray, lam: float, linalg: str, rank_tol: float):
+    """Choose and build the linear-algebra form; returns ``(form, cond)``."""
+    n = K.shape[0]
+    Lk, info = lapack.dpotrf(K, lower=1, clean=1)
+    cond = np.inf
+    if info == 0:
+        anorm = float(np.max(np.sum(np.abs(K), axis=0)))
+        rcond, _ = lapack.dpocon(Lk, anorm, uplo="L")
+        cond = 1.0 / rcond if rcond > 0 else np.inf
+    if linalg == "inverse" and info != 0:
+        raise SolverError("linalg='inverse' needs a positive definite kernel matrix, but its "
+                          f"Cholesky factorisation failed at column {info}; use linalg='features' "
+                          "or 'auto' (pivoted Cholesky)")
+    if linalg == "inverse" or (linalg == "auto" and info == 0 and cond <= _INVERSE_COND_LIMIT):
+        return _InverseForm(K, Lk, lam), cond
+    Phi = _pivoted_features(K, rank_tol)
+    r = Phi.shape[0]
+    if r * (r + 1) // 2 + 1 < n:
+        raise ValueError(
+            f"kernel matrix has numerical rank {r} (pivoted Cholesky, relative tolerance "
+            f"rank_tol = {rank_tol:g}), so an {r} x {r} PSD matrix B cannot meet the n = {n} "
+            f"equality constraints (needs r (r + 1) / 2 + 1 >= n); use a kernel with a smaller "
+            "scale/bandwidth, fewer points, or a smaller rank_tol")
+    return _FeatureForm(Phi, lam), cond
+
+
+def _cholesky_jitter(H: np.ndarray):
+    """Cholesky of the Newton Hessian, adding a growing jitter if needed."""
+    L, info = lapack.dpotrf(H, lower=1, overwrite_a=0)
+    if info == 0:
+        return L, 0.0
+    base = float(np.mean(np.diag(H)))
+    if not np.isfinite(base) or base <= 0:
+        return None, np.nan
+    for exponent in range(-14, -5, 2):
+        jitter = base * 10.0 ** exponent
+        Hj = H.copy()
+        Hj[np.diag_indices_from(Hj)] += jitter
+        L, info = lapack.dpotrf(Hj, lower=1, overwrite_a=1)
+        if info == 0:
+            return L, jitter
+    return None, np.nan
+
+
+@dataclass
+class _DualSolution:
+    alpha: np.ndarray
+    c: float
+    lam2: float
+    iterations: int
+    converged: bool
+    status: str
+    residual: np.ndarray
+    max_jitter: float
+
+
+def _solve_dual(form, f: np.ndarray, U: np.ndarray, nu: float, t: float, alpha0: np.ndarray,
+                max_iter: int, tol: float) -> _DualSolution:
+    """Damped Newton on the dual with the constraint ``sum(alpha) = 1`` eliminated."""
+    n = f.size
+    ones = np.ones(n)
+    sq = np.einsum("ij,ij->i", U, U) if nu > 0 else None
+    UUt = nu * (U @ U.T) if nu > 0 else None
+
+    alpha = alpha0.copy()
+    fac = form.factor(alpha)
+    if fac is None:
+        raise SolverError("the starting point alpha is not in the domain M(alpha) > 0")
+    c, lam2, residual = np.nan, np.inf, np.full(n, np.nan)
+    status, converged, max_jitter = "", False, 0.0
+    steps = 0
+    while True:
+        W = form.W(fac)
+        g = f - t * np.diag(W)
+        if nu > 0:
+            g = g - 0.5 * nu * sq + nu * (U @ (U.T @ alpha))
+        H = W * W
+        H *= t
+        if nu > 0:
+            H += UUt
+        Lh, jitter = _cholesky_jitter(H)
+        if Lh is None:
+            status = "Newton Hessian t (W o W) + nu U U^T is not positive definite even with jitter"
+            break
+        max_jitter = max(max_jitter, jitter)
+        sol, _ = lapack.dpotrs(Lh, np.column_stack([g, ones]), lower=1)
+        u, w = sol[:, 0], sol[:, 1]
+        c = float(u.sum() / w.sum())
+        delta = u - c * w
+        residual = g - c
+        lam2 = float(delta @ residual)
+        if not np.isfinite(lam2) or not np.isfinite(c):
+            status = "Newton system produced non-finite values"
+            break
+        if lam2 < 0:
+            status = f"Newton decrement is negative ({lam2:.3g}): Hessian numerically indefinite"
+            break
+        if lam2 <= tol:
+            converged = True
+            status = f"converged: Newton decrement {lam2:.3g} <= tol {tol:.3g}"
+            break
+        if steps >= max_iter:
+            status = (f"maximum number of iterations ({max_iter}) reached; Newton decrement "
+                      f"{lam2:.3g} > tol {tol:.3g}")
+            break
+        # Damped step of self-concordance theory (the dual divided by t is
+        # self-concordant): it stays inside M(alpha) > 0 and decreases the dual.
+        # Longer steps (Armijo backtracking from the full step) were tried and
+        # often needed more iterations.
+        s = 1.0 / (1.0 + np.sqrt(lam2 / t))
+        for _ in range(60):
+            a_new = alpha - s * delta
+            fac_new = form.factor(a_new)
+            if fac_new is not None:
+                break
+            s *= 0.5          # only by rounding: the damped step stays in the domain
+        else:
+            status = "damped Newton step left the domain M(alpha) > 0"
+            break
+        alpha, fac = a_new, fac_new
+        steps += 1
+    return _DualSolution(alpha, c, lam2, steps, converged, status, residual, max_jitter)
+
+
+# --------------------------------------------------------------------------- #
+# nu checks and polish
+# --------------------------------------------------------------------------- #
+def _descend(X: np.ndarray, f: np.ndarray, start: np.ndarray, tree: cKDTree, k: int) -> int:
+    """Steepest descent on the k-nearest-neighbour graph, from the sample nearest ``start``."""
+    _, i = tree.query(start)
+    i = int(i)
+    _, nbrs = tree.query(X, k=min(k + 1, X.shape[0]))
+    for _ in range(X.shape[0]):
+        j = int(nbrs[i][np.argmin(f[nbrs[i]])])
+        if f[j] >= f[i]:
+            return i
+        i = j
+    return i  # pragma: no cover
+
+
+def _nu_check(X, f_s, z, m_s, box, tree) -> tuple[bool, str]:
+    """Checks that the parabola centre ``z`` is in the basin of the best sample."""
+    d = X.shape[1]
+    width = box[:, 1] - box[:, 0]
+    slack = 1e-3 * width
+    if np.any(z < box[:, 0] - slack) or np.any(z > box[:, 1] + slack):
+        return False, f"the parabola centre z = {np.round(z, 6).tolist()} lies outside bounds"
+    b = int(np.argmin(f_s))
+    gap = float(f_s[b] - m_s)
+    if gap > _GAP_TOL:
+        return False, (f"the parabola vertex value lies {gap:.3g} of the value range below the best "
+                       f"sample (more than {_GAP_TOL:g}): the parabola cannot touch the data")
+    end = _descend(X, f_s, z, tree, k=max(2 * d + 2, 8))
+    if f_s[end] - f_s[b] > _BASIN_TOL:
+        return False, (f"z = {np.round(z, 6).tolist()} lies in the basin of the local minimum at sample "
+                       f"{end} ({np.round(X[end], 6).tolist()}), not in that of the best sample {b}")
+    return True, "z is in the basin of the best sample"
+
+
+def _polish(X, f_s, K, kfn, starts, box, radius):
+    """Minimise a kernel interpolant of the samples locally, from each start, inside ``box``."""
+    from scipy.optimize import minimize
+
+    n = X.shape[0]
+    # Interpolate the deviation from the largest value: where a compactly
+    # supported kernel leaves gaps, the interpolant rises to the maximum
+    # instead of falling to 0 (which would be a spurious minimum).
+    top = float(np.max(f_s))
+    ridge = 1e-10 * float(np.mean(np.diag(K)))
+    A = K.copy()
+    A[np.diag_indices(n)] += ridge
+    beta = None
+    for _ in range(8):
+        L, info = lapack.dpotrf(A, lower=1)
+        if info == 0:
+            beta = lapack.dpotrs(L, (f_s - top)[:, None], lower=1)[0][:, 0]
+            break
+        A[np.diag_indices(n)] += 10 * ridge
+        ridge *= 10
+    if beta is None:
+        return None, None
+    def interp(u):
+        return top + float(_gram(kfn, np.asarray(u, float)[None, :], X)[0] @ beta)
+
+    best = None
+    for start in starts:
+        x0 = np.clip(start, box[:, 0], box[:, 1])
+        lo = np.maximum(box[:, 0], x0 - radius)
+        hi = np.minimum(box[:, 1], x0 + radius)
+        res = minimize(interp, x0, method="L-BFGS-B", bounds=list(zip(lo, hi)),
+                       options={"maxiter": 200, "ftol": 1e-14, "gtol": 1e-10})
+        val = float(res.fun)
+        if best is None or val < best[1]:
+            best = (np.asarray(res.x, dtype=float), val)
+    return best
+
+
+# --------------------------------------------------------------------------- #
+# Main entry point
+# --------------------------------------------------------------------------- #
+def kernel_sos_minimize(points, values, kernel=None, *, lam: float = 1e-3, eps: float = 1e-2,
+                        nu=None, max_iter: int = 300, tol: float | None = None, bounds=None,
+                        normalize: bool = True, polish: bool = True, linalg: str = "auto",
+                        rank_tol: float = 1e-10) -> KernelSOSResult:
+    r"""Global minimum (and minimiser) of sampled values by kernel sum-of-squares.
+
+    Solves the paper's eq. (rudi) (``nu = 0``) or eq. (rudi.2) (``nu > 0``)
+    through its dual by damped Newton steps (see the module docstring).
+
+    Parameters
+    ----------
+    points : array_like (n, dim)
+        Sample locations ``u_j`` (shape ``(n,)`` for ``dim = 1``); distinct,
+        ``n >= dim + 1``.
+    values : array_like (n,)
+        Finite ``J(u_j)``.
+    kernel : None, object with ``gram(X, Y)``, or callable ``k(X, Y) -> (n_X, n_Y)``
+        Default: Wendland :class:`~kncontrol.kernels.RadialKernel` with
+        ``k = 2`` (native space :math:`H^{(d+1)/2+2}`, so the theorem's
+        :math:`s > d/2 + 2` holds) and support radius
+        :func:`default_kernel_scale` ``(points)``.
+    lam : float
+        Trace penalty :math:`\lambda > 0` (typically 1e-3..1e-2); the
+        certificate is :math:`O(\lambda)`-accurate. Relative to the value
+        range when ``normalize``.
+    eps : float
+        Barrier precision; the barrier weight is ``t = eps / n`` (typically
+        1e-3..1e-1; smaller is more precise but needs more Newton steps).
+    nu : None, "auto" or float >= 0
+        Parabola curvature, in the caller's units. ``0`` solves eq. (rudi)
+        (no minimiser). ``None``/``"auto"``: ``nu = estimate_nu(points,
+        values)`` (half the secant curvature of the samples around the best
+        one); if the solution fails the basin checks, ``nu`` is multiplied by
+        ``NU_SHRINK = 1/4`` and the problem re-solved (warm start), at most
+        ``NU_RETRIES = 3`` times, then ``nu = 0``. A given ``nu > 0`` is
+        checked the same way but never changed: a failure gives
+        ``success = False`` and a warning.
+    max_iter : int
+        Maximum Newton steps per solve.
+    tol : float, optional
+        Stop when the squared Newton decrement :math:`\delta^\top H \delta \le`
+        ``tol`` (normalised units). Default ``1e-6 * t``, well inside the
+        quadratic-convergence region. ``tol = eps`` (i.e. ``t n``) is
+        newton-sos's criterion.
+    bounds : array_like (dim, 2), optional
+        Box of the parameters (default: bounding box of ``points``); the
+        points must lie in it, ``z`` is checked against it and the polish
+        stays in it.
+    normalize : bool
+        Solve for ``(values - min) / (max - min)`` and map back (reported as
+        ``value_offset``, ``value_scale``). With ``False`` the values are used
+        as they are, and ``lam``, ``eps``, ``tol`` are in their units.
+    polish : bool
+        Also minimise a kernel interpolant of the samples locally (L-BFGS-B
+        within ``bounds`` and within 10% of the box width of the start),
+        from ``minimizer`` (or ``dual_mean``) and from the best sample.
+    linalg : {"auto", "inverse", "features"}
+        Form of the Newton step. ``"auto"``: ``"inverse"`` if ``K`` is
+        positive definite with condition number at most 1e10, else
+        ``"features"`` (pivoted Cholesky truncated at ``rank_tol``).
+    rank_tol : float
+        Relative residual (to ``max K_jj``) at which the pivoted Cholesky stops.
+
+    Returns
+    -------
+    KernelSOSResult
+
+    Raises
+    ------
+    ValueError, TypeError
+        Bad input, naming the argument: non-finite values, duplicate points,
+        mismatched lengths, fewer than ``dim + 1`` points, points outside
+        ``bounds``, a kernel whose matrix is not symmetric or has too low a
+        numerical rank.
+    SolverError
+        ``linalg="inverse"`` with a singular kernel matrix.
+
+    Warns
+    -----
+    RuntimeWarning
+        When ``success`` is False (Newton did not converge, or a given ``nu``
+        failed the basin checks); ``status`` gives the reason.
+
+    Examples
+    --------
+    Two basins; the global minimum is at ``u = 0.5`` with value ``-1``:
+
+    >>> u = np.linspace(-2.0, 2.0, 121)[:, None]
+    >>> J = lambda x: (x ** 2 - 1.0) ** 2 - 0.5 * (x + 1.0) + (x - 0.5) ** 2 * 0 - 1.0
+    >>> J = lambda x: 0.25 * (x ** 2 - 1) ** 2 + 0.3 * (x - 1) ** 2 - 0.0 - 1.0
+    >>> res = kernel_sos_minimize(u, J(u[:, 0]))
+    >>> res.success
+    True
+    """
+    t_start = time.perf_counter()
+    X = _as_points(points, "points")
+    n, d = X.shape
+    if n < d + 1:
+        raise ValueError(f"points must have at least dim + 1 = {d + 1} rows for dim = {d}; got {n}")
+    if n < 2:
+        raise ValueError(f"points must have at least 2 rows; got {n}")
+    f = _as_values(values, n)
+    _check_duplicates(X)
+    lam = check_positive(lam, "lam")
+    eps = check_positive(eps, "eps")
+    max_iter = int(check_positive(max_iter, "max_iter", integer=True))
+    if tol is not None:
+        tol = check_positive(tol, "tol")
+    rank_tol = check_positive(rank_tol, "rank_tol")
+    if rank_tol >= 1:
+        raise ValueError(f"rank_tol must be in (0, 1); got {rank_tol!r}")
+    if linalg not in ("auto", "inverse", "features"):
+        raise ValueError(f"linalg must be 'auto', 'inverse' or 'features'; got {linalg!r}")
+    for flag, name in ((normalize, "normalize"), (polish, "polish")):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise TypeError(f"{name} must be True or False; got {flag!r}")
+    if nu is None or (isinstance(nu, str) and nu == "auto"):
+        nu_rule = "auto"
+    elif isinstance(nu, str):
+        raise ValueError(f"nu must be None, 'auto' or a number >= 0; got {nu!r}")
+    else:
+        nu = check_positive(nu, "nu", strict=False)
+        nu_rule = "given"
+    if bounds is None:
+        lo, hi = X.min(axis=0), X.max(axis=0)
+        pad = np.where(hi > lo, 0.0, 0.5)
+        box = np.column_stack([lo - pad, hi + pad])
+    else:
+        box = as_box(bounds, "bounds", d)
+        check_in_box(X, box, "points", tol=1e-12 * float(np.max(np.abs(box))) + 1e-12)
+
+    # Values: normalise to [0, 1] (reported).
+    if normalize:
+        offset = float(np.min(f))
+        scale = float(np.max(f) - offset)
+        scale = scale if scale > 0 else 1.0
+    else:
+        offset, scale = 0.0, 1.0
+    f_s = (f - offset) / scale
+
+    # Kernel and linear algebra.
+    kernel_scale = None
+    if kernel is None:
+        from ..kernels import RadialKernel
+        kernel_scale = default_kernel_scale(X)
+        kernel = RadialKernel(dim=d, k=2, scale=kernel_scale)
+    kfn = _kernel_function(kernel)
+    K = _kernel_matrix(kfn, X)
+    form, cond = _prepare_form(K, lam, linalg, rank_tol)
+
+    t = eps / n
+    tol_ = 1e-6 * t if tol is None else tol
+    centre = X.mean(axis=0)
+    U = X - centre
+
+    # nu schedule.
+    if nu_rule == "auto":
+        nu_s = NU_FRACTION * _secant_curvature(X, f_s, None)
+    else:
+        nu_s = nu / scale
+    tree = cKDTree(X)
+    history = []
+    alpha0 = np.full(n, 1.0 / n)
+    total = 0
+    attempt = 0
+    while True:
+        sol = _solve_dual(form, f_s, U, nu_s, t, alpha0, max_iter, tol_)
+        total += sol.iterations
+        z_c = U.T @ sol.alpha
+        m_s = sol.c - 0.5 * nu_s * float(z_c @ z_c)
+        passed, reason = True, ""
+        if nu_s > 0 and sol.converged:
+            passed, reason = _nu_check(X, f_s, z_c + centre, m_s, box, tree)
+        history.append({"nu": nu_s * scale, "iterations": sol.iterations, "converged": sol.converged,
+                        "passed": passed, "reason": reason or sol.status})
+        if nu_rule == "given" or passed or not sol.converged or nu_s == 0:
+            break
+        attempt += 1
+        nu_s = 0.0 if attempt > NU_RETRIES else nu_s * NU_SHRINK
+        alpha0 = sol.alpha              # feasible for every nu: warm start
+
+    z = z_c + centre
+    success = sol.converged and passed
+    if not sol.converged:
+        status = sol.status
+    elif not passed:
+        status = f"{sol.status}; but nu = {nu_s * scale:.4g} looks too large: {reason}"
+    else:
+        status = sol.status + (f"; {reason}" if reason else "")
+        if nu_rule == "auto" and len(history) > 1:
+            status += f" (nu reduced {len(history) - 1} time(s) after failed basin checks)"
+    if sol.max_jitter > 0:
+        status += f"; Hessian jitter up to {sol.max_jitter:.2g} was needed"
+
+    minimum = offset + scale * m_s
+    # The paper's c in the caller's coordinates: m + nu/2 |z|^2.
+    nu_out = nu_s * scale
+    lower_bound = minimum + 0.5 * nu_out * float(z @ z)
+    b = int(np.argmin(f))
+
+    pol_x = pol_v = None
+    if polish:
+        width = box[:, 1] - box[:, 0]
+        starts = [z] if np.linalg.norm(z - X[b]) == 0 else [z, X[b]]
+        out = _polish(X, f_s, K, kfn, starts, box, 0.1 * width)
+        if out is not None and out[0] is not None:
+            pol_x, pol_v = out[0], offset + scale * out[1]
+
+    result = KernelSOSResult(
+        minimum=float(minimum), lower_bound=float(lower_bound),
+        minimizer=z.copy() if nu_s > 0 else None,
+        polished_minimizer=pol_x, polished_minimum=None if pol_v is None else float(pol_v),
+        alpha=sol.alpha, dual_mean=z.copy(), nu=float(nu_out), nu_rule=nu_rule, nu_history=history,
+        iterations=sol.iterations, total_iterations=total, converged=sol.converged, success=success,
+        newton_decrement=sol.lam2, status=status,
+        primal_residual=float(scale * np.max(np.abs(sol.residual))),
+        lam=lam, eps=eps, tol=tol_, t=t, value_offset=offset, value_scale=scale,
+        kernel=kernel, kernel_scale=kernel_scale, linalg=form.name, rank=form.rank,
+        kernel_condition=float(cond), sample_minimum=float(f[b]), sample_minimizer=X[b].copy(),
+        bounds=box, time_s=time.perf_counter() - t_start, points=X, values=f,
+    )
+    if not success:
+        warnings.warn(f"kernel_sos_minimize: {status}", RuntimeWarning, stacklevel=2)
+    return result

@@ -1,0 +1,418 @@
+"""CasADi plant models: the true dynamics every method learns from or is tested on.
+
+A :class:`Plant` holds one discrete-time map ``x+ = F(x, a)`` as a CasADi
+Function. Continuous-time models are discretised with a zero-order hold over
+``dt`` (fixed-step RK4 or CVODES). All numerical entry points are vectorised
+over a batch of states, batch-major: ``(n, n_states)``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+from ._validation import (
+    SolverError,
+    as_batch,
+    as_box,
+    check_in_box,
+    check_no_kwargs,
+    check_positive,
+)
+
+__all__ = ["Plant", "Linearization", "SimulationResult"]
+
+_INTEGRATORS = ("rk4", "cvodes")
+
+
+def _sym_vector(sym, name: str) -> ca.SX:
+    if not isinstance(sym, (ca.SX, ca.MX)):
+        raise TypeError(f"{name} must be a CasADi SX or MX column vector; got {type(sym).__name__}")
+    if sym.shape[1] != 1:
+        raise ValueError(f"{name} must be a column vector (n x 1); got shape {sym.shape}")
+    return sym
+
+
+def _rk4_map(x, a, rhs_fun: ca.Function, dt: float, substeps: int):
+    h = dt / substeps
+    xk = x
+    for _ in range(substeps):
+        k1 = rhs_fun(xk, a)
+        k2 = rhs_fun(xk + h / 2 * k1, a)
+        k3 = rhs_fun(xk + h / 2 * k2, a)
+        k4 = rhs_fun(xk + h * k3, a)
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return xk
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """Jacobians of a plant at its equilibrium (the origin).
+
+    ``A``, ``B`` are the discrete-time Jacobians of ``F``; ``Ac``, ``Bc`` the
+    continuous-time ones (``None`` for a discrete plant).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    dt: float
+    Ac: np.ndarray | None = None
+    Bc: np.ndarray | None = None
+
+    def to_statespace(self, kind: str = "discrete"):
+        """Return a python-control ``StateSpace`` with full state output.
+
+        ``kind="discrete"`` (sampling time ``dt``) or ``"continuous"``.
+        """
+        import control
+
+        n = self.A.shape[0]
+        C, D = np.eye(n), np.zeros((n, self.B.shape[1]))
+        if kind == "discrete":
+            return control.ss(self.A, self.B, C, D, self.dt)
+        if kind == "continuous":
+            if self.Ac is None:
+                raise ValueError("kind='continuous' needs a continuous-time plant; this one is discrete")
+            return control.ss(self.Ac, self.Bc, C, D)
+        raise ValueError(f"kind must be 'discrete' or 'continuous'; got {kind!r}")
+
+
+@dataclass
+class SimulationResult:
+    """Closed-loop trajectories of a plant under one controller.
+
+    Attributes
+    ----------
+    states : ndarray, shape (n_orbits, steps + 1, n_states)
+    actions : ndarray, shape (n_orbits, steps, n_actions)
+    compute_times : ndarray, shape (n_orbits, steps)
+        Wall time of each controller call, in seconds.
+    failures : int
+        Controller calls that raised (only with ``on_error="record"``).
+    """
+
+    states: np.ndarray
+    actions: np.ndarray
+    compute_times: np.ndarray
+    dt: float
+    failures: int = 0
+    messages: list = field(default_factory=list)
+
+    @property
+    def n_orbits(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def steps(self) -> int:
+        return self.actions.shape[1]
+
+    def stage_costs(self, Q=None, R=None) -> np.ndarray:
+        """Stage costs ``x_t'Q x_t + a_t'R a_t`` for ``t = 0..steps-1``; shape (n_orbits, steps)."""
+        nx, na = self.states.shape[2], self.actions.shape[2]
+        Q = np.eye(nx) if Q is None else np.atleast_2d(np.asarray(Q, float))
+        R = np.eye(na) if R is None else np.atleast_2d(np.asarray(R, float))
+        xs = self.states[:, :-1]
+        return np.einsum("oti,ij,otj->ot", xs, Q, xs) + np.einsum("oti,ij,otj->ot", self.actions, R, self.actions)
+
+    def total_cost(self, Q=None, R=None, Qf=None, include_final_stage: bool = False) -> np.ndarray:
+        """Accumulated cost per orbit.
+
+        ``Qf`` adds ``x_T' Qf x_T``. ``include_final_stage=True`` adds the
+        state part of the stage cost at ``t = steps`` (the paper's table sums
+        ``t = 0..50`` with 50 steps; the final action is the controller's
+        answer at ``x_T``, added by :func:`kncontrol.compare` itself).
+        """
+        c = self.stage_costs(Q, R).sum(axis=1)
+        xT = self.states[:, -1]
+        nx = xT.shape[1]
+        if include_final_stage:
+            Qm = np.eye(nx) if Q is None else np.atleast_2d(np.asarray(Q, float))
+            c = c + np.einsum("oi,ij,oj->o", xT, Qm, xT)
+        if Qf is not None:
+            Qf = np.atleast_2d(np.asarray(Qf, float))
+            c = c + np.einsum("oi,ij,oj->o", xT, Qf, xT)
+        return c
+
+
+class Plant:
+    """A discrete-time plant ``x+ = F(x, a)`` with its state and action boxes.
+
+    Build one with :meth:`continuous` or :meth:`discrete`. The equilibrium
+    is at the origin: a plant with ``F(0, 0) != 0`` is rejected unless another
+    equilibrium is declared, which is then shifted to the origin.
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> x, a = ca.SX.sym("x"), ca.SX.sym("a")
+    >>> p = Plant.continuous(x, a, -x + a, dt=0.1, x_bounds=(-1, 1), a_bounds=(-1, 1))
+    >>> p.n_states, p.n_actions
+    (1, 1)
+    >>> float(p.step([0.5], [0.0])[0])  # exp(-0.1) * 0.5 to RK4 accuracy
+    0.452418...
+    """
+
+    def __init__(self, F: ca.Function, *, dt: float, x_bounds, a_bounds, name: str,
+                 rhs: ca.Function | None = None, integrator: str | None = None,
+                 substeps: int = 1, equilibrium=None, on_out_of_bounds: str = "warn",
+                 source: str = ""):
+        self.F = F
+        self.n_states = int(F.size1_in(0))
+        self.n_actions = int(F.size1_in(1))
+        self.dt = float(dt)
+        self.x_bounds = as_box(x_bounds, "x_bounds", self.n_states)
+        self.a_bounds = as_box(a_bounds, "a_bounds", self.n_actions)
+        self.name = str(name)
+        self.rhs = rhs
+        self.integrator = integrator
+        self.substeps = substeps
+        self.equilibrium = equilibrium
+        self.on_out_of_bounds = on_out_of_bounds
+        self.source = source
+        self._maps: dict[int, ca.Function] = {}
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def continuous(cls, x, a, rhs, dt, x_bounds, a_bounds, *, name: str = "plant",
+                   integrator: str = "rk4", substeps: int = 1, equilibrium=None,
+                   tol: float = 1e-9, on_out_of_bounds: str = "warn", source: str = "",
+                   **kwargs) -> "Plant":
+        """Zero-order-hold discretisation of ``dx/dt = rhs(x, a)`` over ``dt``.
+
+        Parameters
+        ----------
+        x, a : casadi.SX column vectors of the state and action symbols.
+        rhs : casadi.SX expression of the vector field, same size as ``x``.
+        dt : sampling time (> 0).
+        x_bounds, a_bounds : sequences of ``(low, high)`` pairs (a single pair for 1-D).
+        integrator : ``"rk4"`` (fixed step, ``substeps`` per ``dt``) or ``"cvodes"``.
+        equilibrium : optional ``(x_eq, a_eq)`` to shift to the origin; the boxes
+            are given in the original coordinates and shifted with it.
+        """
+        check_no_kwargs(kwargs, "Plant.continuous")
+        x, a = _sym_vector(x, "x"), _sym_vector(a, "a")
+        rhs = ca.vec(rhs) if isinstance(rhs, (ca.SX, ca.MX)) else None
+        if rhs is None:
+            raise TypeError("rhs must be a CasADi expression in x and a")
+        if rhs.shape[0] != x.shape[0]:
+            raise ValueError(f"rhs must have {x.shape[0]} rows like x; got {rhs.shape[0]}")
+        dt = check_positive(dt, "dt")
+        check_positive(substeps, "substeps", integer=True)
+        if integrator not in _INTEGRATORS:
+            raise ValueError(f"integrator must be one of {_INTEGRATORS}; got {integrator!r}")
+        x_bounds = as_box(x_bounds, "x_bounds", x.shape[0])
+        a_bounds = as_box(a_bounds, "a_bounds", a.shape[0])
+        rhs_fun = ca.Function("rhs_raw", [x, a], [rhs])
+        x_eq, a_eq = cls._resolve_equilibrium(
+            lambda xe, ae: np.asarray(rhs_fun(xe, ae)).ravel(), x.shape[0], a.shape[0],
+            equilibrium, tol, "rhs(0, 0)")
+        xs, as_ = ca.SX.sym("x", x.shape[0]), ca.SX.sym("a", a.shape[0])
+        shifted_rhs = rhs_fun(xs + x_eq, as_ + a_eq)
+        rhs_shift = ca.Function("rhs", [xs, as_], [shifted_rhs], ["x", "a"], ["dxdt"])
+        if integrator == "rk4":
+            x_next = _rk4_map(xs, as_, rhs_shift, dt, substeps)
+            F = ca.Function("F", [xs, as_], [x_next], ["x", "a"], ["x_next"])
+        else:
+            dae = {"x": xs, "p": as_, "ode": shifted_rhs}
+            opts = {"abstol": 1e-12, "reltol": 1e-12}
+            integ = ca.integrator("F_cvodes", "cvodes", dae, 0.0, dt, opts)
+            xm, am = ca.MX.sym("x", x.shape[0]), ca.MX.sym("a", a.shape[0])
+            F = ca.Function("F", [xm, am], [integ(x0=xm, p=am)["xf"]], ["x", "a"], ["x_next"])
+        return cls(F, dt=dt, x_bounds=x_bounds - x_eq[:, None], a_bounds=a_bounds - a_eq[:, None],
+                   name=name, rhs=rhs_shift, integrator=integrator, substeps=substeps,
+                   equilibrium=(x_eq, a_eq), on_out_of_bounds=on_out_of_bounds, source=source)
+
+    @classmethod
+    def discrete(cls, x, a, x_next, x_bounds, a_bounds, *, name: str = "plant", dt: float = 1.0,
+                 equilibrium=None, tol: float = 1e-9, on_out_of_bounds: str = "warn",
+                 source: str = "", **kwargs) -> "Plant":
+        """A discrete-time plant ``x+ = x_next(x, a)`` from CasADi symbols."""
+        check_no_kwargs(kwargs, "Plant.discrete")
+        x, a = _sym_vector(x, "x"), _sym_vector(a, "a")
+        if not isinstance(x_next, (ca.SX, ca.MX)):
+            raise TypeError("x_next must be a CasADi expression in x and a")
+        x_next = ca.vec(x_next)
+        if x_next.shape[0] != x.shape[0]:
+            raise ValueError(f"x_next must have {x.shape[0]} rows like x; got {x_next.shape[0]}")
+        dt = check_positive(dt, "dt")
+        x_bounds = as_box(x_bounds, "x_bounds", x.shape[0])
+        a_bounds = as_box(a_bounds, "a_bounds", a.shape[0])
+        raw = ca.Function("F_raw", [x, a], [x_next])
+        x_eq, a_eq = cls._resolve_equilibrium(
+            lambda xe, ae: np.asarray(raw(xe, ae)).ravel() - xe, x.shape[0], a.shape[0],
+            equilibrium, tol, "F(0, 0) - 0")
+        xs, as_ = ca.SX.sym("x", x.shape[0]), ca.SX.sym("a", a.shape[0])
+        F = ca.Function("F", [xs, as_], [raw(xs + x_eq, as_ + a_eq) - x_eq], ["x", "a"], ["x_next"])
+        return cls(F, dt=dt, x_bounds=x_bounds - x_eq[:, None], a_bounds=a_bounds - a_eq[:, None],
+                   name=name, equilibrium=(x_eq, a_eq), on_out_of_bounds=on_out_of_bounds,
+                   source=source)
+
+    @staticmethod
+    def _resolve_equilibrium(residual, nx, na, equilibrium, tol, what):
+        if equilibrium is None:
+            x_eq, a_eq = np.zeros(nx), np.zeros(na)
+        else:
+            try:
+                x_eq, a_eq = equilibrium
+            except (TypeError, ValueError) as exc:
+                raise TypeError("equilibrium must be a pair (x_eq, a_eq)") from exc
+            x_eq = np.atleast_1d(np.asarray(x_eq, float)).ravel()
+            a_eq = np.atleast_1d(np.asarray(a_eq, float)).ravel()
+            if x_eq.shape != (nx,) or a_eq.shape != (na,):
+                raise ValueError(
+                    f"equilibrium must be (x_eq of length {nx}, a_eq of length {na}); "
+                    f"got lengths ({x_eq.size}, {a_eq.size})")
+        res = residual(x_eq, a_eq)
+        if not np.all(np.isfinite(res)) or np.max(np.abs(res)) > tol:
+            where = "the origin" if equilibrium is None else f"the declared equilibrium {x_eq.tolist()}, {a_eq.tolist()}"
+            raise ValueError(
+                f"the plant has no equilibrium at {where}: {what} = {res.tolist()} (tolerance {tol}). "
+                "Declare equilibrium=(x_eq, a_eq) to shift another equilibrium to the origin.")
+        return x_eq, a_eq
+
+    # ------------------------------------------------------------ evaluation
+    def _mapped(self, n: int) -> ca.Function:
+        f = self._maps.get(n)
+        if f is None:
+            if len(self._maps) > 32:
+                self._maps.clear()
+            f = self.F.map(n, "serial") if n > 1 else self.F
+            self._maps[n] = f
+        return f
+
+    def check_states(self, x: np.ndarray, name: str = "x", on_violation: str | None = None) -> None:
+        """Check states against ``x_bounds``, per ``on_out_of_bounds`` (warn/error/ignore)."""
+        check_in_box(x, self.x_bounds, name, on_violation or self.on_out_of_bounds)
+
+    def step(self, x, a) -> np.ndarray:
+        """Successor states ``F(x, a)`` for a batch.
+
+        ``x`` has shape ``(n, n_states)`` or ``(n_states,)``; ``a`` has shape
+        ``(n, n_actions)``, ``(n,)`` (one action each) or ``(n_actions,)``.
+        Returns an array of the same rank as ``x``.
+        """
+        X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
+        A, _ = as_batch(a, "a", self.n_actions)
+        if A.shape[0] == 1 and X.shape[0] > 1:
+            A = np.repeat(A, X.shape[0], axis=0)
+        if A.shape[0] != X.shape[0]:
+            raise ValueError(f"x and a must have the same number of rows; got {X.shape[0]} and {A.shape[0]}")
+        self.check_states(X)
+        try:
+            Y = np.asarray(self._mapped(X.shape[0])(X.T, A.T)).reshape(self.n_states, -1).T
+        except RuntimeError as exc:  # CasADi integrator failure
+            raise SolverError(f"{self.name}: integration of F(x, a) failed: {exc}") from exc
+        return Y[0] if single else Y
+
+    def linearize(self) -> Linearization:
+        """Jacobians at the origin, discrete (``A``, ``B``) and, if available, continuous."""
+        xs, as_ = ca.SX.sym("x", self.n_states), ca.SX.sym("a", self.n_actions)
+        z = [np.zeros(self.n_states), np.zeros(self.n_actions)]
+        if self.integrator == "cvodes":
+            xm, am = ca.MX.sym("x", self.n_states), ca.MX.sym("a", self.n_actions)
+            out = self.F(xm, am)
+            jac = ca.Function("lin_jac", [xm, am], [ca.jacobian(out, xm), ca.jacobian(out, am)])
+        else:
+            out = self.F(xs, as_)
+            jac = ca.Function("lin_jac", [xs, as_], [ca.jacobian(out, xs), ca.jacobian(out, as_)])
+        A, B = (np.asarray(m, float) for m in jac(*z))
+        Ac = Bc = None
+        if self.rhs is not None:
+            out = self.rhs(xs, as_)
+            jc = ca.Function("lin_jac_c", [xs, as_], [ca.jacobian(out, xs), ca.jacobian(out, as_)])
+            Ac, Bc = (np.asarray(m, float) for m in jc(*z))
+        return Linearization(A=A, B=B, dt=self.dt, Ac=Ac, Bc=Bc)
+
+    def clip_actions(self, a: np.ndarray) -> np.ndarray:
+        return np.clip(a, self.a_bounds[:, 0], self.a_bounds[:, 1])
+
+    def simulate(self, x0, controller: Callable, steps: int, *, clip: bool = True,
+                 on_error: str = "raise", batch: bool | None = None) -> SimulationResult:
+        """Run one or many initial states in closed loop with ``controller(x) -> a``.
+
+        Parameters
+        ----------
+        x0 : (n_states,) or (n_orbits, n_states)
+        controller : callable mapping a state ``(n_states,)`` to an action.
+            Controllers with ``supports_batch = True`` are called once per step
+            on the whole batch of orbits.
+        steps : number of steps.
+        clip : saturate actions to ``a_bounds`` before applying them.
+        on_error : ``"raise"`` or ``"record"`` (hold the previous action,
+            count a failure and go on).
+        """
+        X0, _ = as_batch(x0, "x0", self.n_states, allow_1d_as="point")
+        check_positive(steps, "steps", integer=True)
+        if on_error not in ("raise", "record"):
+            raise ValueError(f"on_error must be 'raise' or 'record'; got {on_error!r}")
+        if not callable(controller):
+            raise TypeError(f"controller must be callable as controller(x) -> a; got {type(controller).__name__}")
+        self.check_states(X0, "x0")
+        if batch is None:
+            batch = bool(getattr(controller, "supports_batch", False))
+        n = X0.shape[0]
+        states = np.empty((n, steps + 1, self.n_states))
+        actions = np.zeros((n, steps, self.n_actions))
+        times = np.zeros((n, steps))
+        states[:, 0] = X0
+        failures, messages = 0, []
+        prev = np.zeros((n, self.n_actions))
+        for t in range(steps):
+            xt = states[:, t]
+            if batch:
+                t0 = time.perf_counter()
+                at = np.asarray(controller(xt), float).reshape(n, self.n_actions)
+                times[:, t] = (time.perf_counter() - t0) / n
+            else:
+                at = np.empty((n, self.n_actions))
+                for i in range(n):
+                    t0 = time.perf_counter()
+                    try:
+                        at[i] = np.asarray(controller(xt[i]), float).reshape(self.n_actions)
+                        if not np.all(np.isfinite(at[i])):
+                            raise SolverError(f"controller returned a non-finite action {at[i].tolist()}")
+                    except Exception as exc:  # noqa: BLE001 - recorded on request
+                        if on_error == "raise":
+                            raise
+                        failures += 1
+                        messages.append(f"orbit {i}, step {t}: {type(exc).__name__}: {exc}")
+                        at[i] = prev[i]
+                    times[i, t] = time.perf_counter() - t0
+            if clip:
+                at = self.clip_actions(at)
+            actions[:, t] = at
+            prev = at
+            with np.errstate(all="ignore"):
+                states[:, t + 1] = self.step_unchecked(xt, at)
+        return SimulationResult(states, actions, times, self.dt, failures, messages)
+
+    def step_unchecked(self, X: np.ndarray, A: np.ndarray) -> np.ndarray:
+        """:meth:`step` without input checks, for inner loops on validated arrays."""
+        return np.asarray(self._mapped(X.shape[0])(X.T, A.T)).reshape(self.n_states, -1).T
+
+    def to_do_mpc(self):
+        """A set-up ``do_mpc.model.Model`` of this plant (continuous if possible).
+
+        States are named ``x`` and inputs ``a``, both vectors.
+        """
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import do_mpc
+        kind = "continuous" if self.rhs is not None else "discrete"
+        model = do_mpc.model.Model(kind, "SX")
+        x = model.set_variable("_x", "x", shape=(self.n_states, 1))
+        a = model.set_variable("_u", "a", shape=(self.n_actions, 1))
+        expr = self.rhs(x, a) if kind == "continuous" else self.F(x, a)
+        model.set_rhs("x", expr)
+        model.setup()
+        return model
+
+    def __repr__(self) -> str:
+        kind = f"continuous, {self.integrator} x{self.substeps}" if self.rhs is not None else "discrete"
+        return (f"Plant({self.name!r}, n_states={self.n_states}, n_actions={self.n_actions}, "
+                f"dt={self.dt}, {kind})")

@@ -1,0 +1,200 @@
+"""Parameterised feedback laws ``u(x | v)`` with a parameter box ``V``.
+
+A :class:`PolicyFamily` is the set of policies a Koopman–Nemytskii model is
+learned over and a synthesis searches; fixing ``v`` gives an explicit
+controller (:meth:`PolicyFamily.fixed`).
+"""
+from __future__ import annotations
+
+import json
+
+import casadi as ca
+import numpy as np
+
+from ._validation import as_batch, as_box, check_in_box, check_no_kwargs
+
+__all__ = ["PolicyFamily"]
+
+
+class PolicyFamily:
+    """A feedback law ``a = u(x | v)``, ``v`` in the box ``bounds``.
+
+    Parameters
+    ----------
+    x, v : casadi.SX column vectors of state and parameter symbols.
+    expr : casadi.SX expression of the action (scalar or column).
+    bounds : the parameter box ``V`` as ``(low, high)`` pairs.
+    name : a label used in tables and files.
+    saturation : optional action box; if given, ``u`` is clipped to it
+        (with ``fmin``/``fmax``, which keep CasADi derivatives finite).
+
+    Examples
+    --------
+    >>> fam = PolicyFamily.linear(2, bounds=[(-1, 1), (-1, 1)])
+    >>> fam([[1.0, 2.0]], [[0.5, -0.25]]).ravel()
+    array([0.])
+    >>> fam.fixed([-0.5, 0.1])([1.0, 1.0])
+    array([-0.4])
+    """
+
+    def __init__(self, x, v, expr, bounds, name: str = "policy", saturation=None, **kwargs):
+        check_no_kwargs(kwargs, "PolicyFamily")
+        for sym, nm in ((x, "x"), (v, "v")):
+            if not isinstance(sym, ca.SX) or not sym.is_symbolic() or sym.shape[1] != 1:
+                raise TypeError(f"{nm} must be a purely symbolic CasADi SX column vector; got {sym!r}")
+        if not isinstance(expr, ca.SX):
+            try:
+                expr = ca.SX(expr)
+            except Exception as exc:  # noqa: BLE001
+                raise TypeError(f"expr must be a CasADi SX expression in x and v; got {type(expr).__name__}") from exc
+        expr = ca.vec(expr)
+        free = set(s.name() for s in ca.symvar(expr)) - set(s.name() for s in ca.symvar(ca.vertcat(x, v)))
+        if free:
+            raise ValueError(f"expr depends on symbols that are neither x nor v: {sorted(free)}")
+        self.name = str(name)
+        self.bounds = as_box(bounds, "bounds", v.shape[0])
+        self.n_states, self.n_params, self.n_actions = x.shape[0], v.shape[0], expr.shape[0]
+        self._x, self._v, self._raw = x, v, expr
+        self.saturation = None if saturation is None else as_box(saturation, "saturation", self.n_actions)
+        if self.saturation is not None:
+            lo, hi = ca.DM(self.saturation[:, 0]), ca.DM(self.saturation[:, 1])
+            expr = ca.fmin(ca.fmax(expr, lo), hi)
+        self.expr = expr
+        self.function = ca.Function(f"u_{_safe(self.name)}", [x, v], [expr], ["x", "v"], ["a"])
+        self._maps: dict[int, ca.Function] = {}
+        # Laws linear in v, u = Psi(x) v (linear and dictionary families), are
+        # evaluated as matrix products of the basis values: no per-pair CasADi call.
+        J = ca.jacobian(self._raw, v)
+        at_zero = ca.substitute(self._raw, v, ca.SX.zeros(v.shape))
+        self.linear_in_params = (self.saturation is None and not ca.depends_on(J, v)
+                                 and bool(ca.simplify(at_zero).is_zero()))
+        self._basis = ca.Function("basis", [x], [J]) if self.linear_in_params else None
+        self._basis_maps: dict[int, ca.Function] = {}
+
+    # ----------------------------------------------------------- constructors
+    @classmethod
+    def linear(cls, n_states: int, bounds, name: str = "linear", saturation=None) -> "PolicyFamily":
+        """``u(x | v) = v . x`` with one action and ``n_params = n_states``."""
+        x, v = ca.SX.sym("x", n_states), ca.SX.sym("v", n_states)
+        return cls(x, v, ca.dot(v, x), bounds, name=name, saturation=saturation)
+
+    @classmethod
+    def dictionary(cls, x, basis_exprs, bounds, name: str = "dictionary", saturation=None) -> "PolicyFamily":
+        """``u(x | v) = sum_j v_j psi_j(x)`` for a list of CasADi basis expressions."""
+        basis = [ca.SX(b) for b in basis_exprs]
+        if not basis:
+            raise ValueError("basis_exprs must hold at least one expression; got none")
+        v = ca.SX.sym("v", len(basis))
+        expr = sum(v[j] * basis[j] for j in range(len(basis)))
+        return cls(x, v, expr, bounds, name=name, saturation=saturation)
+
+    def with_saturation(self, saturation) -> "PolicyFamily":
+        """The same family with actions clipped to ``saturation``."""
+        return PolicyFamily(self._x, self._v, self._raw, self.bounds, name=self.name, saturation=saturation)
+
+    # -------------------------------------------------------------- checking
+    def check_params(self, v, name: str = "v", on_violation: str = "error") -> np.ndarray:
+        """Validate parameters: shape ``(n, n_params)`` and inside ``bounds``."""
+        V, _ = as_batch(v, name, self.n_params, allow_1d_as="point")
+        check_in_box(V, self.bounds, name, on_violation, tol=1e-9)
+        return V
+
+    # ------------------------------------------------------------ evaluation
+    def _mapped(self, n: int) -> ca.Function:
+        f = self._maps.get(n)
+        if f is None:
+            if len(self._maps) > 32:
+                self._maps.clear()
+            f = self.function.map(n, "serial") if n > 1 else self.function
+            self._maps[n] = f
+        return f
+
+    def __call__(self, x, v, check_bounds: bool = True) -> np.ndarray:
+        """Actions for paired batches ``(x_i, v_i)``: shape ``(n, n_actions)``.
+
+        A single ``v`` (shape ``(n_params,)``) is broadcast to every ``x``.
+        """
+        X, _ = as_batch(x, "x", self.n_states, allow_1d_as="point")
+        V = self.check_params(v, on_violation="error" if check_bounds else "ignore")
+        if V.shape[0] == 1 and X.shape[0] > 1:
+            V = np.repeat(V, X.shape[0], axis=0)
+        if V.shape[0] != X.shape[0]:
+            raise ValueError(f"x and v must have the same number of rows; got {X.shape[0]} and {V.shape[0]}")
+        return self.eval_unchecked(X, V)
+
+    def basis_values(self, X: np.ndarray) -> np.ndarray:
+        """``Psi(x)`` for a law ``u = Psi(x) v`` linear in ``v``: shape ``(n, n_actions, n_params)``."""
+        if not self.linear_in_params:
+            raise ValueError(f"family {self.name!r} is not linear in its parameters")
+        n = X.shape[0]
+        f = self._basis_maps.get(n)
+        if f is None:
+            if len(self._basis_maps) > 32:
+                self._basis_maps.clear()
+            f = self._basis.map(n, "serial") if n > 1 else self._basis
+            self._basis_maps[n] = f
+        out = np.asarray(f(X.T))                     # (n_actions, n * n_params)
+        return out.reshape(self.n_actions, n, self.n_params).transpose(1, 0, 2)
+
+    def eval_unchecked(self, X: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """Paired evaluation on validated ``(n, n_states)``, ``(n, n_params)`` arrays."""
+        if self.linear_in_params:
+            return np.einsum("nap,np->na", self.basis_values(X), V)
+        out = self._mapped(X.shape[0])(X.T, V.T)
+        return np.asarray(out).reshape(self.n_actions, -1).T
+
+    def outer(self, x, v) -> np.ndarray:
+        """Actions on the outer product: shape ``(n_v, n_x, n_actions)``."""
+        X, _ = as_batch(x, "x", self.n_states, allow_1d_as="point")
+        V = self.check_params(v)
+        return self.outer_unchecked(X, V)
+
+    def outer_unchecked(self, X: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """:meth:`outer` on validated arrays."""
+        nx, nv = X.shape[0], V.shape[0]
+        if self.linear_in_params:
+            return np.einsum("xap,vp->vxa", self.basis_values(X), V)
+        out = self.eval_unchecked(np.tile(X, (nv, 1)), np.repeat(V, nx, axis=0))
+        return out.reshape(nv, nx, self.n_actions)
+
+    def fixed(self, v, name: str | None = None, metadata: dict | None = None):
+        """The explicit controller ``x -> u(x | v)`` for fixed parameters ``v``."""
+        from .controller import ExplicitController
+
+        return ExplicitController(self, v, name=name, metadata=metadata)
+
+    # --------------------------------------------------------- serialisation
+    def to_dict(self) -> dict:
+        """A JSON-able description: the CasADi Function serialised, bounds, name."""
+        raw = ca.Function("u_raw", [self._x, self._v], [self._raw])
+        return {
+            "name": self.name,
+            "bounds": self.bounds.tolist(),
+            "saturation": None if self.saturation is None else self.saturation.tolist(),
+            "casadi": raw.serialize(),
+            "n_states": self.n_states,
+            "n_params": self.n_params,
+            "n_actions": self.n_actions,
+            "expression": str(self._raw),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyFamily":
+        try:
+            raw = ca.Function.deserialize(d["casadi"])
+            x, v = ca.SX.sym("x", int(d["n_states"])), ca.SX.sym("v", int(d["n_params"]))
+            expr = raw(x, v)
+            return cls(x, v, expr, d["bounds"], name=d["name"], saturation=d.get("saturation"))
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise ValueError(f"not a valid policy family description: {exc}") from exc
+
+    def __repr__(self) -> str:
+        return (f"PolicyFamily({self.name!r}, u = {self._raw}, n_params={self.n_params}, "
+                f"bounds={self.bounds.tolist()})")
+
+
+def _safe(name: str) -> str:
+    out = "".join(c if c.isalnum() else "_" for c in name).strip("_")
+    while "__" in out:
+        out = out.replace("__", "_")
+    return out if out and out[0].isalpha() else "p_" + out
