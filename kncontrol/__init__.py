@@ -16,7 +16,7 @@ _LAZY = {
     "ExplicitController": "controller",
     "Snapshots": "snapshots", "sample_snapshots": "snapshots", "sample_open_loop": "snapshots",
     "QuadraticCost": "cost",
-    "KoopmanNemytskii": "operators", "InputStateKoopman": "operators",
+    "KoopmanNemytskii": "operators", "InputStateKoopman": "input_state",
     "kernel_sos_minimize": "optimize", "KernelSOSResult": "optimize",
     "synthesize": "synthesis", "SynthesisResult": "synthesis",
     "NotFittedError": "_validation", "SolverError": "_validation",

@@ -183,6 +183,9 @@ class KernelEDMD:
             n_dropped_origin=n_drop, gram_sparsity=self._sparsity, selection=selection,
             seconds=time.perf_counter() - t0)
         self.data_hash_ = snapshots.data_hash()
+        box = snapshots.meta.get("box")
+        self.state_box_ = (np.asarray(box, float)[: X.shape[1]] if box is not None
+                           else np.stack([X.min(0), X.max(0)], axis=1))
         return self
 
     _fit_kwargs: tuple = ()

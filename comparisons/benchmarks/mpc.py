@@ -77,6 +77,11 @@ def run(controllers: dict, plant, X0, steps):
 def benchmark(n_orbits=4, steps=50, horizon=25, seed=0, jit=False, extra=True):
     plant = cstr.plant()
     cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=horizon)
+    from kncontrol.baselines.nmpc import _import_do_mpc
+
+    t0 = time.perf_counter()
+    _import_do_mpc()  # several seconds, once per process: not part of the setup time
+    t_import = time.perf_counter() - t0
     t0 = time.perf_counter()
     dompc = NonlinearMPC(plant, cost, backend="do-mpc")
     t_dompc = time.perf_counter() - t0
@@ -102,11 +107,13 @@ def benchmark(n_orbits=4, steps=50, horizon=25, seed=0, jit=False, extra=True):
         "casadi_time_per_step_s": med["casadi"],
         "speedup": med["do-mpc"] / med["casadi"],
         "cost_rel_diff": abs(g["casadi"] / g["do-mpc"] - 1),
+        "speedup_cpu": cpu["do-mpc"] / cpu["casadi"],
         "cost_rel_diff_max_orbit": float(per_orbit.max()),
         "do_mpc_cost_geomean": g["do-mpc"],
         "casadi_cost_geomean": g["casadi"],
         "do_mpc_cpu_per_step_s": cpu["do-mpc"],
         "casadi_cpu_per_step_s": cpu["casadi"],
+        "do_mpc_import_s": t_import,
         "do_mpc_setup_s": t_dompc,
         "casadi_setup_s": t_native,
         "do_mpc_failures": res["do-mpc"]["failures"],
@@ -132,17 +139,28 @@ def study(n_orbits=12, steps=50, seed=1):
     X0 = initial_states(n_orbits, seed)
     S = lqr_gain(plant, 1.0, 1.0, kind="discrete")[1]
     rows = []
+    ref = {}
 
     def add(label, ctrl):
-        costs = [closed_loop(plant, ctrl, x0, steps)[2] for x0 in X0]
-        fails = getattr(ctrl, "failures", 0)
-        t = float(np.median([r["time_s"] for r in ctrl.stats])) if hasattr(ctrl, "stats") else float("nan")
-        rows.append((label, geomean(costs), t, fails))
-        print(f"| {label} | {geomean(costs):.5f} | {t * 1e3:.2f} |", flush=True)
+        times, fails = [], 0
+        costs = []
+        for x0 in X0:
+            costs.append(closed_loop(plant, ctrl, x0, steps)[2])
+            if hasattr(ctrl, "stats"):
+                times += [r["time_s"] for r in ctrl.stats]
+                fails += ctrl.failures
+        G = geomean(costs)
+        if label.startswith("LQR, continuous"):
+            ref["lqr"] = G
+        ratio = G / ref.get("lqr", float("nan"))
+        t = float(np.median(times)) * 1e3 if times else float("nan")
+        rows.append((label, G, ratio, t, fails))
+        print(f"| {label} | {G:.6f} | {ratio:.4f} | {t:.2f} | {fails} |", flush=True)
 
     print(f"{n_orbits} orbits, seed {seed}, x0 uniform in [-0.25, 0.25]^2, {steps} steps; "
           "cost = geometric mean of sum_(t=0..50) |x_t|^2 + a_t^2\n")
-    print("| controller | cost | median time per step (ms) |\n|---|---|---|")
+    print("| controller | cost | cost / LQR | median time per step (ms) | failed solves |\n"
+          "|---|---|---|---|---|")
 
     class Zero:
         name = "zero"
@@ -150,8 +168,8 @@ def study(n_orbits=12, steps=50, seed=1):
         def __call__(self, x):
             return np.zeros(1)
 
-    add("no control (a = 0)", Zero())
     add("LQR, continuous-time gain (paper)", lqr(plant))
+    add("no control (a = 0)", Zero())
     add("LQR, discrete-time gain", lqr(plant, kind="discrete"))
 
     def cost(N, Qf):
@@ -181,7 +199,71 @@ def study(n_orbits=12, steps=50, seed=1):
     for k in (1, 2, 3):
         add(f"NMPC casadi-ipopt, N=25, Qf=3I, max_iter={k}, iterate applied",
             _AcceptInexact(plant, cost(25, 3.0), max_iter=k))
+    # what it takes to lose to LQR by the paper's factor: setup errors, not local minima
+    add("NMPC casadi, N=25, Qf=3I, action applied one step late",
+        _Wrapped(NonlinearMPC(plant, cost(25, 3.0)), delay=True))
+    add("NMPC casadi, N=25, Qf=3I, action multiplied by 5", _Wrapped(NonlinearMPC(plant, cost(25, 3.0)), gain=5.0))
+    add("NMPC casadi, N=25, Qf=3I, action with flipped sign",
+        _Wrapped(NonlinearMPC(plant, cost(25, 3.0)), gain=-1.0))
+    multistart(plant, cost(25, 3.0), X0, seed)
     return rows
+
+
+class _Wrapped:
+    """A deliberately mis-applied controller: ``gain * a``, optionally one step late."""
+
+    def __init__(self, inner, gain=1.0, delay=False):
+        self.inner, self.gain, self.delay = inner, gain, delay
+        self.prev = None
+
+    @property
+    def stats(self):
+        return self.inner.stats
+
+    @property
+    def failures(self):
+        return self.inner.failures
+
+    def reset(self):
+        self.inner.reset()
+        self.prev = None
+
+    def __call__(self, x):
+        a = self.gain * self.inner(x)
+        if self.delay:
+            a, self.prev = (np.zeros_like(a) if self.prev is None else self.prev), a
+        return a
+
+
+def multistart(plant, cost, X0, seed, n_starts=10):
+    """Local minima? Solve the N=25 problem at each x0 from random initial guesses (IPOPT)."""
+    mpc = NonlinearMPC(plant, cost, backend="casadi", solver="ipopt")
+    rng = np.random.default_rng(seed + 100)
+    N = cost.horizon
+    dJ, da, fails, n = 0.0, 0.0, 0, 0
+    for x0 in X0:
+        ref = mpc.plan(x0)
+        for i in range(n_starts):
+            U = rng.uniform(-1, 1, (N, 1))
+            if i % 2 == 0:  # a feasible start: the rollout of random actions
+                Xg = np.empty((N + 1, 2))
+                Xg[0] = x0
+                for k in range(N):
+                    Xg[k + 1] = mpc.model_step(Xg[k], U[k])
+            else:  # an infeasible start: random shooting nodes in [-1, 1]^2
+                Xg = rng.uniform(-1, 1, (N + 1, 2))
+                Xg[0] = x0
+            out = mpc.plan(x0, (Xg, U))
+            n += 1
+            if not out.success:
+                fails += 1
+                continue
+            dJ = max(dJ, abs(out.objective / ref.objective - 1))
+            da = max(da, float(np.abs(out.actions[0] - ref.actions[0]).max()))
+    print(f"\nmulti-start (IPOPT, N={N}, Qf=3I): {n} solves from random guesses at the {len(X0)} initial "
+          f"states, {fails} failed; max relative difference of the optimal value {dJ:.2e}, "
+          f"max difference of the first action {da:.2e}")
+    return dJ, da, fails
 
 
 class _AcceptInexact(NonlinearMPC):

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .._validation import as_batch, check_no_kwargs, check_positive
+from .._validation import as_batch, check_no_kwargs
 from ..cost import QuadraticCost, _psd
 
 __all__ = ["MPCController", "SolveOutcome", "SparseOCPQP", "BufferedFunction", "check_weight",
@@ -189,7 +189,10 @@ class MPCController:
     NaN) still raises ``ValueError``.
     Subclasses implement ``_solve(x) -> SolveOutcome`` and may override
     ``_reset_solver()``; the base keeps the last successful plan and offers
-    :meth:`shifted_guess` for warm starts.
+    :meth:`shifted_guess` / :meth:`cold_guess` for warm and cold starts.
+    Guesses are rolled out with :meth:`model_step` (the plant's ``F``); a
+    controller that predicts with another model (e.g. a learned one)
+    overrides it.
     """
 
     supports_batch = False
@@ -398,14 +401,14 @@ class SparseOCPQP:
     Examples
     --------
     >>> import numpy as np
-    >>> qp = SparseOCPQP(1, 1, 1, Q=[[1.0]], R=[[1.0]], Qf=[[0.0]], a_bounds=np.array([[-1.0, 1.0]]),
+    >>> qp = SparseOCPQP(1, 1, 1, Q=[[1.0]], R=[[1.0]], Qf=[[1.0]], a_bounds=np.array([[-1.0, 1.0]]),
     ...                  x_bounds=None, A=[[1.0]], B=[[1.0]])
-    >>> sol = qp.solve(np.array([1.0]))  # min x0^2 + a^2, x1 free: a = 0
-    >>> sol["status"], round(float(sol["actions"][0, 0]), 6)
-    ('solved', 0.0)
+    >>> sol = qp.solve(np.array([1.0]))  # min 1 + a^2 + (1 + a)^2: a = -1/2
+    >>> sol["status"], round(float(sol["actions"][0, 0]), 9), round(sol["objective"], 9)
+    ('solved', -0.5, 1.5)
     """
 
-    DEFAULTS = {"eps_abs": 1e-8, "eps_rel": 1e-8, "polish": True, "max_iter": 20000,
+    DEFAULTS = {"eps_abs": 1e-8, "eps_rel": 1e-8, "polishing": True, "max_iter": 20000,
                 "verbose": False, "warm_starting": True}
 
     def __init__(self, n_states, n_actions, horizon, *, Q, R, Qf, a_bounds, x_bounds=None,
@@ -569,8 +572,3 @@ def shift_rows(arr: np.ndarray, s: int) -> np.ndarray:
 def validate_options(options: dict, where: str, allowed) -> None:
     """Unknown options are a ``TypeError`` naming them and the allowed ones."""
     check_no_kwargs(options, where, allowed)
-
-
-def positive_int(value, name: str) -> int:
-    check_positive(value, name, integer=True)
-    return int(value)

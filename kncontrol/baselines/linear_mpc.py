@@ -61,7 +61,7 @@ class LinearMPC(MPCController):
         self.state_constraints = bool(state_constraints)
         lin = plant.linearize()
         self.A, self.B = lin.A, lin.B
-        settings = {"eps_abs": float(eps_abs), "eps_rel": float(eps_rel), "polish": bool(polish),
+        settings = {"eps_abs": float(eps_abs), "eps_rel": float(eps_rel), "polishing": bool(polish),
                     "max_iter": int(max_iter)}
         settings.update(osqp_options or {})
         c = self.cost
@@ -70,6 +70,10 @@ class LinearMPC(MPCController):
                               x_bounds=plant.x_bounds if self.state_constraints else None,
                               A=self.A, B=self.B, settings=settings)
         self._last = None  # (z, y) of the last successful solve
+
+    def model_step(self, x, a):
+        """The prediction model ``A x + B a`` (used for warm-start padding)."""
+        return self.A @ x + self.B @ a
 
     def _reset_solver(self) -> None:
         self._last = None

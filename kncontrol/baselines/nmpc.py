@@ -39,6 +39,7 @@ import warnings
 import casadi as ca
 import numpy as np
 
+from .._validation import as_batch
 from ._mpc_common import (BufferedFunction, MPCController, SolveOutcome, SparseOCPQP, shift_rows,
                           validate_options)
 
@@ -161,6 +162,7 @@ class NonlinearMPC(MPCController):
         self.initial_guess = initial_guess
         self.warm_start = bool(warm_start)
         self.tol, self.max_iter = tol, max_iter
+        self._override = None
         if key == ("casadi", "sqp"):
             self._impl = _SQP(self, **options)
         elif key == ("casadi", "ipopt"):
@@ -176,17 +178,63 @@ class NonlinearMPC(MPCController):
 
     def guess(self, x):
         """Initial guess for a solve from ``x``: shifted plan or cold guess; ``(states, actions, warm)``."""
+        if self._override is not None:
+            return self._override[0], self._override[1], False
         g = self.shifted_guess(x) if self.warm_start else None
         if g is not None:
             return g[0], g[1], True
         xs, us = self.cold_guess(x, self.initial_guess)
         return xs, us, False
 
+    def plan(self, x, guess=None) -> SolveOutcome:
+        """Solve the optimal control problem once from ``x``, outside the closed loop.
+
+        Nothing is recorded in :attr:`stats` and the warm start of the
+        closed loop is left as it was.
+
+        Parameters
+        ----------
+        x : (n_states,)
+        guess : (states (N + 1, n_states), actions (N, n_actions)), optional
+            Initial guess; by default the cold-start guess (``initial_guess``).
+
+        Returns
+        -------
+        SolveOutcome
+            ``actions``, ``states`` (the optimal plan), ``success``,
+            ``status``, ``iterations``, ``objective``.
+        """
+        X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
+        if not single:
+            raise ValueError(f"plan takes one state of shape ({self.n_states},); got shape {np.shape(x)}")
+        x = X[0]
+        N = self.horizon
+        if guess is None:
+            guess = self.cold_guess(x, self.initial_guess)
+        try:
+            gx, gu = guess
+        except (TypeError, ValueError) as exc:
+            raise TypeError("guess must be a pair (states, actions)") from exc
+        gx, gu = np.asarray(gx, float), np.asarray(gu, float).reshape(N, self.n_actions)
+        if gx.shape != (N + 1, self.n_states):
+            raise ValueError(f"guess states must have shape ({N + 1}, {self.n_states}); got {gx.shape}")
+        saved = (self._plan_states, self._plan_actions, self._plan_age, self._impl.save())
+        self._override = (gx, gu)
+        try:
+            return self._impl.solve(x)
+        finally:
+            self._override = None
+            self._plan_states, self._plan_actions, self._plan_age, st = saved
+            self._impl.restore(st)
+
 
 # --------------------------------------------------------------------- SQP
-def _jit_opts(jit):
+def _jit_opts(jit, plant=None):
     if not jit:
         return {}
+    if plant is not None and not plant.F.is_a("SXFunction"):
+        raise ValueError(f"jit=True needs a plant whose map F is an SX Function (RK4); {plant.name!r} "
+                         f"uses {plant.integrator!r}")
     return {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
 
 
@@ -205,12 +253,12 @@ class _SQP:
         fx = p.F(x, a)
         jac = ca.jacobian(fx, ca.vertcat(x, a))
         opts = {"cse": True} if sym is ca.SX else {}
-        opts.update(_jit_opts(jit))
+        opts.update(_jit_opts(jit, p))
         # per stage: F and its Jacobian [A_k | B_k], mapped over the horizon, evaluated in place
         stage = ca.Function("sqp_stage", [x, a], [fx, ca.densify(jac)], ["x", "a"], ["x_next", "jac"], opts)
         self.stage = BufferedFunction(stage.map(N, "serial"))
         self.fmap = BufferedFunction(ca.Function("sqp_F", [x, a], [fx], opts).map(N, "serial"))
-        settings = {"eps_abs": 1e-8, "eps_rel": 1e-8, "polish": True, "max_iter": 20000,
+        settings = {"eps_abs": 1e-8, "eps_rel": 1e-8, "polishing": True, "max_iter": 20000,
                     "check_termination": 5}
         if qp_options is not None:
             if not isinstance(qp_options, dict):
@@ -229,6 +277,12 @@ class _SQP:
     def reset(self):
         self._y = None
         self._mu = 0.0
+
+    def save(self):
+        return self._y, self._mu
+
+    def restore(self, st):
+        self._y, self._mu = st
 
     def _cost(self, X, U):
         c = self.mpc.cost
@@ -269,7 +323,7 @@ class _SQP:
             dX, dU = sol["states"] - X, sol["actions"] - U
             step = max(float(np.abs(dX).max()), float(np.abs(dU).max()))
             t = 1.0
-            if self.line_search and (step > self.local_step or not warm):
+            if self.line_search and step > mpc.tol and (step > self.local_step or not warm):
                 t = self._line_search(X, U, dX, dU, sol["y"], Fk - X[1:])
             X, U = X + t * dX, U + t * dU
             y = sol["y"] if t == 1.0 else y + t * (sol["y"] - y)
@@ -316,7 +370,7 @@ class _SQP:
             Xt, Ut = X + t * dX, U + t * dU
             with np.errstate(all="ignore"):
                 mt = self._cost(Xt, Ut) + mu * float(np.abs(self._defect(Xt, Ut)).sum())
-            if np.isfinite(mt) and mt <= m0 + 1e-4 * t * min(D, 0.0):
+            if np.isfinite(mt) and mt <= m0 + 1e-4 * t * min(D, 0.0) + 1e-14 * max(1.0, abs(m0)):
                 return t
             t *= 0.5
         return t
@@ -350,7 +404,7 @@ class _Ipopt:
             ubx[nx:nxv] = np.tile(p.x_bounds[:, 1], N)
         self.lbx, self.ubx = lbx, ubx
         base = _silent_ipopt(mpc.tol, mpc.max_iter, ipopt_options)
-        base.update(_jit_opts(jit))
+        base.update(_jit_opts(jit, p))
         warm = dict(base)
         for k, v in {"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
                      "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-6}.items():
@@ -364,6 +418,12 @@ class _Ipopt:
 
     def reset(self):
         self._duals = None
+
+    def save(self):
+        return self._duals
+
+    def restore(self, st):
+        self._duals = st
 
     def solve(self, x):
         mpc = self.mpc
@@ -489,13 +549,23 @@ class _DoMPC:
         self._ixc = [np.array(f["_x", k, 0], int).reshape(-1, self.mpc.n_states)   # (n_pts, nx)
                      for k in range(N + 1)]
 
+    def save(self):
+        return self._started, self._good, ca.DM(self.ctrl.opt_x_num.master)
+
+    def restore(self, st):
+        self._started, self._good, master = st
+        self.ctrl.opt_x_num.master = master
+
     def _cold_start(self, x):
         mpc, ctrl = self.mpc, self.ctrl
-        X, U = mpc.cold_guess(x, mpc.initial_guess)
+        if mpc._override is not None:
+            X, U = mpc._override
+        else:
+            X, U = mpc.cold_guess(x, mpc.initial_guess)
         ctrl.x0 = x
         ctrl.u0 = U[0]
         ctrl.set_initial_guess()
-        if mpc.initial_guess == "lqr":  # every collocation point of interval k at x_k
+        if mpc.initial_guess == "lqr" or mpc._override is not None:  # collocation points of interval k at x_k
             w = np.asarray(ctrl.opt_x_num.master, float).ravel()
             for k in range(mpc.horizon + 1):
                 w[self._ixc[k]] = X[k]
@@ -506,7 +576,7 @@ class _DoMPC:
 
     def solve(self, x):
         mpc, ctrl = self.mpc, self.ctrl
-        if not self._started or not mpc.warm_start:
+        if not self._started or not mpc.warm_start or mpc._override is not None:
             self._cold_start(x)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
