@@ -160,6 +160,21 @@ def test_linear_mpc_state_constraints_hold():
     assert np.abs(mpc._plan_states[1:]).max() <= 0.6 + 1e-7
 
 
+def test_nmpc_state_constraints_sqp_and_ipopt_agree(cstr_plant):
+    """x0 outside the box: the plan must bring x_1 back in; both CasADi solvers agree."""
+    cost = paper_cost(5)
+    x0 = np.array([0.3, 0.1])
+    plans = []
+    for solver in ("sqp", "ipopt"):
+        mpc = NonlinearMPC(cstr_plant, cost, solver=solver, state_constraints=True)
+        mpc(x0)
+        assert mpc.failures == 0
+        assert np.all(np.abs(mpc._plan_states[1:]) <= 0.25 + 1e-7)
+        plans.append(mpc._plan_actions)
+    assert np.isclose(plans[0][0, 0], -0.180983, atol=1e-6)  # unconstrained: -0.121
+    np.testing.assert_allclose(plans[0], plans[1], atol=1e-6)  # IPOPT's interior-point tol 1e-8
+
+
 # ------------------------------------------------ the two NMPC backends, CSTR
 def radau2_step(x, a, h=cstr.DT):
     """Radau IIA, 2 stages (= do-mpc's collocation of degree 2, one element) on the CSTR."""

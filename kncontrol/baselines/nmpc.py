@@ -81,8 +81,9 @@ class NonlinearMPC(MPCController):
     solver : {"sqp", "ipopt"}, default "sqp"
         CasADi backend only.
     state_constraints : bool, default False
-        Impose ``plant.x_bounds`` on the predicted states (hard). The paper's
-        NMPC has no state constraints; ``x_bounds`` is a sampling region.
+        Impose ``plant.x_bounds`` on the predicted states ``x_1..x_N`` (hard;
+        do-mpc also bounds the collocation points inside each interval). The
+        paper's NMPC has no state constraints; ``x_bounds`` is a sampling region.
     initial_guess : {"lqr", "zero"}, default "lqr"
         Cold-start guess (see the module docstring).
     warm_start : bool, default True
@@ -324,7 +325,7 @@ class _SQP:
             step = max(float(np.abs(dX).max()), float(np.abs(dU).max()))
             t = 1.0
             if self.line_search and step > mpc.tol and (step > self.local_step or not warm):
-                t = self._line_search(X, U, dX, dU, sol["y"], Fk - X[1:])
+                t = self._line_search(X, U, dX, dU, sol["y"])
             X, U = X + t * dX, U + t * dU
             y = sol["y"] if t == 1.0 else y + t * (sol["y"] - y)
             if t == 1.0:
@@ -350,14 +351,30 @@ class _SQP:
                             objective=self._cost(X, U), solver_time_s=t_qp,
                             extra={"qp_iterations": qp_iters})
 
-    def _line_search(self, X, U, dX, dU, y_new, defect):
-        """Backtracking on the l1 merit ``f + mu |defects|_1`` (Nocedal & Wright, Alg. 18.3)."""
+    def _violation(self, X, U):
+        """l1 norm of the dynamics defects and of the box violations (the QP's linearised constraints)."""
+        p = self.mpc.plant
+        v = float(np.abs(self._defect(X, U)).sum())
+        v += float(np.maximum(p.a_bounds[:, 0] - U, 0).sum() + np.maximum(U - p.a_bounds[:, 1], 0).sum())
+        if self.mpc.state_constraints:
+            Xs = X[1:]
+            v += float(np.maximum(p.x_bounds[:, 0] - Xs, 0).sum() + np.maximum(Xs - p.x_bounds[:, 1], 0).sum())
+        return v
+
+    def _line_search(self, X, U, dX, dU, y_new):
+        """Backtracking on the l1 merit ``f + mu |violation|_1`` (Nocedal & Wright, Alg. 18.3).
+
+        The violation counts the dynamics defects and the box violations, all
+        of which the QP step removes to first order, so the step is a descent
+        direction of the merit once ``mu`` exceeds the multipliers.
+        """
         nx = self.mpc.n_states
-        lam = np.abs(y_new[nx: nx + self.mpc.horizon * nx]).max(initial=0.0)
+        lam = np.abs(y_new[nx:]).max(initial=0.0)
         self._mu = max(self._mu, 2.0 * lam + 1e-8)
         mu = self._mu
         f0 = self._cost(X, U)
-        h0 = float(np.abs(defect).sum())
+        with np.errstate(all="ignore"):
+            h0 = self._violation(X, U)
         c = self.mpc.cost
         # directional derivative of the merit along the SQP step: grad f . d - mu |c|_1
         gX = 2 * np.einsum("kij,kj->ki", self._wQ, X[:-1])
@@ -369,7 +386,7 @@ class _SQP:
         while t >= 1e-8:
             Xt, Ut = X + t * dX, U + t * dU
             with np.errstate(all="ignore"):
-                mt = self._cost(Xt, Ut) + mu * float(np.abs(self._defect(Xt, Ut)).sum())
+                mt = self._cost(Xt, Ut) + mu * self._violation(Xt, Ut)
             if np.isfinite(mt) and mt <= m0 + 1e-4 * t * min(D, 0.0) + 1e-14 * max(1.0, abs(m0)):
                 return t
             t *= 0.5

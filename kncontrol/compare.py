@@ -1,0 +1,508 @@
+"""The side-by-side comparison of control strategies on the CSTR (paper Table 1).
+
+``kncontrol compare cstr`` learns every data-driven model from scratch
+(``m = 1000`` snapshots each), synthesises the explicit laws, builds the
+baselines on the same CasADi plant, simulates every strategy from the same
+initial states, and writes ``table.md``, ``table.csv``, ``results.json``, the
+orbit figure and a run log. Every strategy is a controller ``controller(x) -> a``;
+a failed MPC step is recorded and the run goes on.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ._progress import progress_bar
+from .studies._common import environment, prepare_out, pyplot, write_json
+
+__all__ = ["STRATEGIES", "run_comparison", "ComparisonResult", "PAPER_TABLE"]
+
+# Paper Table 1 (cost: geometric mean over 12 orbits of sum_{t=0}^{50} |x_t|^2 + a_t^2; time per step)
+PAPER_TABLE = {
+    "nmpc_do_mpc": (0.236, 296e-3), "lqr": (0.065, 13.8e-6),
+    "koopman_mpc_radial": (0.309, 155.0), "koopman_mpc_linear_radial": (0.028, 195.0),
+    "ol_synthesis_2": (0.065, 13.7e-6), "ol_synthesis_3": (0.065, 10.5e-6),
+    "kn_synthesis_2": (0.066, 14.4e-6), "kn_synthesis_3": (0.072, 20.6e-6),
+}
+PAPER_LQR_COST = 0.065
+PAPER_PARAMS = {"kn_synthesis_2": [-0.549, 0.175], "kn_synthesis_3": [-0.502, 0.0654, -0.506],
+                "ol_synthesis_2": [-0.500, 0.200], "ol_synthesis_3": [-0.485, -0.018, -0.539],
+                "lqr": [-0.546, 0.050]}
+
+
+@dataclass(frozen=True)
+class Strategy:
+    key: str
+    name: str
+    needs: tuple = ()          # learned artefacts it uses
+    stateful: bool = False     # MPC: reset per orbit, one state at a time
+
+
+STRATEGIES = [
+    Strategy("nmpc_do_mpc", "NMPC, true model (do-mpc)", stateful=True),
+    Strategy("lqr", "LQR (continuous-time gain)"),
+    Strategy("koopman_mpc_radial", "Open-loop Koopman MPC (radial)", ("ol_radial",), stateful=True),
+    Strategy("koopman_mpc_linear_radial", "Open-loop Koopman MPC (lin.-rad.)", ("ol_linear_radial",), stateful=True),
+    Strategy("ol_synthesis_2", "Open-loop Koopman synthesis (2-par.)", ("ol_synthesis_2",)),
+    Strategy("ol_synthesis_3", "Open-loop Koopman synthesis (3-par.)", ("ol_synthesis_3",)),
+    Strategy("kn_synthesis_2", "Koopman-Nemytskii synthesis (2-par.)", ("kn_synthesis_2",)),
+    Strategy("kn_synthesis_3", "Koopman-Nemytskii synthesis (3-par.)", ("kn_synthesis_3",)),
+    Strategy("nmpc_casadi", "NMPC, true model (native CasADi)", stateful=True),
+    Strategy("linear_mpc_osqp", "Linear MPC (OSQP)", stateful=True),
+    Strategy("lqr_discrete", "LQR (discrete-time gain)"),
+]
+KEYS = [s.key for s in STRATEGIES]
+
+
+@dataclass
+class Settings:
+    orbits: int = 12
+    steps: int = 50
+    seed: int = 0
+    m: int = 1000
+    n_candidates: int = 512
+    n_x0_synthesis: int = 50
+    horizon: int = 25
+    workers: int = 1
+    only: tuple | None = None
+    dask: str | None = None
+
+
+@dataclass
+class ComparisonResult:
+    settings: Settings
+    rows: list
+    artefacts: dict
+    orbits: dict
+    seconds: dict = field(default_factory=dict)
+
+    def row(self, key: str) -> dict:
+        for r in self.rows:
+            if r["key"] == key:
+                return r
+        raise KeyError(f"no strategy {key!r} in this comparison; have {[r['key'] for r in self.rows]}")
+
+
+# ------------------------------------------------------------------ context
+def mpc_cost(horizon: int):
+    from .cost import QuadraticCost
+
+    return QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=horizon)
+
+
+def initial_states(orbits: int, seed: int) -> np.ndarray:
+    """The orbits' initial states: uniform in ``X = [-1/4, 1/4]^2``, seeded."""
+    return np.random.default_rng(seed).uniform(-0.25, 0.25, (orbits, 2))
+
+
+def learn_artefacts(settings: Settings, needed: set, log: Callable[[str], None]) -> dict:
+    """Learn the data-driven models and synthesise the explicit laws the strategies need."""
+    from models import cstr
+
+    from .input_state import InputStateKoopman
+    from .kernels import LinearRadialKernel, RadialKernel
+    from .operators import KoopmanNemytskii
+    from .snapshots import sample_open_loop, sample_snapshots
+    from .studies.cstr_synthesis import cstr_cost
+    from .synthesis import synthesize
+
+    plant = cstr.plant()
+    art: dict = {"timings": {}}
+    X0_syn = np.random.default_rng(settings.seed + 10_000).uniform(-0.25, 0.25, (settings.n_x0_synthesis, 2))
+    cost = cstr_cost()
+    for n in (2, 3):
+        key = f"kn_synthesis_{n}"
+        if key not in needed:
+            continue
+        t0 = time.perf_counter()
+        fam = cstr.policy_family(n)
+        data = sample_snapshots(plant, fam, settings.m, method="uniform", seed=settings.seed + n)
+        model = KoopmanNemytskii().fit(data, family=fam)
+        res = synthesize(model, fam, cost, X0_syn, n_candidates=settings.n_candidates, seed=settings.seed)
+        art[key] = {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
+                    "sos_params": res.sos_params}
+        art["timings"][key] = time.perf_counter() - t0
+        log(f"{key}: v* = {np.round(res.params, 4).tolist()} ({art['timings'][key]:.1f} s)")
+    ol_needed = {k for k in needed if k.startswith("ol_")}
+    if ol_needed:
+        t0 = time.perf_counter()
+        data = sample_open_loop(plant, settings.m, method="uniform", seed=settings.seed + 7)
+        for kind, kernel in (("linear_radial", LinearRadialKernel(k=2)), ("radial", RadialKernel(k=2))):
+            if f"ol_{kind}" in needed or (kind == "linear_radial" and ol_needed & {"ol_synthesis_2", "ol_synthesis_3"}):
+                art[f"ol_{kind}"] = InputStateKoopman(state_kernel=kernel).fit(data)
+        art["timings"]["open_loop_models"] = time.perf_counter() - t0
+        for n in (2, 3):
+            key = f"ol_synthesis_{n}"
+            if key not in needed:
+                continue
+            t1 = time.perf_counter()
+            fam = cstr.policy_family(n)
+            res = synthesize(art["ol_linear_radial"], fam, cost, X0_syn, n_candidates=settings.n_candidates,
+                             seed=settings.seed)
+            art[key] = {"params": res.params, "predicted_cost": res.predicted_cost,
+                        "data_hash": art["ol_linear_radial"].data_hash_, "sos_params": res.sos_params}
+            art["timings"][key] = time.perf_counter() - t1
+            log(f"{key}: v* = {np.round(res.params, 4).tolist()} ({art['timings'][key]:.1f} s)")
+    return art
+
+
+def build_controller(key: str, art: dict, settings: Settings):
+    """The controller of one strategy (in the calling process)."""
+    from models import cstr
+
+    from .baselines import LinearMPC, NonlinearMPC, lqr
+
+    plant = cstr.plant()
+    if key == "lqr":
+        return lqr(plant, np.eye(2), np.eye(1), kind="continuous")
+    if key == "lqr_discrete":
+        return lqr(plant, np.eye(2), np.eye(1), kind="discrete")
+    if key in ("kn_synthesis_2", "kn_synthesis_3", "ol_synthesis_2", "ol_synthesis_3"):
+        n = int(key[-1])
+        return cstr.policy_family(n).fixed(art[key]["params"], name=key,
+                                           metadata={"data_hash": art[key]["data_hash"]})
+    cost = mpc_cost(settings.horizon)
+    if key == "nmpc_do_mpc":
+        return NonlinearMPC(plant, cost, settings.horizon, backend="do-mpc")
+    if key == "nmpc_casadi":
+        return NonlinearMPC(plant, cost, settings.horizon, backend="casadi")
+    if key == "linear_mpc_osqp":
+        return LinearMPC(plant, cost, settings.horizon)
+    if key in ("koopman_mpc_radial", "koopman_mpc_linear_radial"):
+        from .baselines.koopman_mpc import KoopmanMPC
+
+        model = art["ol_radial" if key.endswith("_radial") and "linear" not in key else "ol_linear_radial"]
+        return KoopmanMPC(model, cost, settings.horizon, formulation="lifted")
+    raise ValueError(f"unknown strategy key {key!r}; expected one of {KEYS}")
+
+
+def run_orbits(key: str, art: dict, settings: Settings, X0: np.ndarray, controller=None) -> dict:
+    """Simulate one strategy on the true plant from each initial state.
+
+    Runs ``steps + 1`` controller calls per orbit so that the cost
+    ``sum_{t=0}^{steps} |x_t|^2 + a_t^2`` has its final action.
+    """
+    from models import cstr
+
+    plant = cstr.plant()
+    try:
+        ctrl = controller if controller is not None else build_controller(key, art, settings)
+    except Exception as exc:  # noqa: BLE001 - a strategy that cannot be built is a table row
+        return {"key": key, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
+    states, actions, times, failures, messages = [], [], [], 0, []
+    for x0 in X0:
+        if hasattr(ctrl, "reset"):
+            ctrl.reset()
+        sim = plant.simulate(x0, ctrl, settings.steps + 1, on_error="record", batch=False)
+        states.append(sim.states[0, : settings.steps + 1])
+        actions.append(sim.actions[0])
+        times.append(sim.compute_times[0])
+        failures += sim.failures
+        messages += sim.messages
+        stats_fail = getattr(ctrl, "failures", 0)
+        if isinstance(stats_fail, (int, np.integer)):
+            failures += int(stats_fail)
+    return {"key": key, "states": np.array(states), "actions": np.array(actions), "times": np.array(times),
+            "failures": failures, "messages": messages[:20],
+            "params": getattr(ctrl, "params", None)}
+
+
+def _worker(args):
+    key, art, settings, X0 = args
+    return run_orbits(key, art, settings, X0)
+
+
+def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 1000, workers: int = 1,
+                   only=None, out=None, figures: bool = True, n_candidates: int = 512, dask: str | None = None,
+                   verbose: bool = True, extra_strategies: dict | None = None) -> ComparisonResult:
+    """Run the comparison; see the module docstring. ``extra_strategies`` maps
+    ``key -> (name, controller)`` for user-supplied rows (e.g. a test's failing one)."""
+    t_start = time.perf_counter()
+    only_keys = tuple(KEYS) if only is None else tuple(only)
+    bad = sorted(set(only_keys) - set(KEYS))
+    if bad:
+        raise ValueError(f"unknown strategy key(s) {bad}; expected a subset of {KEYS}")
+    settings = Settings(orbits=orbits, steps=steps, seed=seed, m=m, n_candidates=n_candidates,
+                        workers=workers, only=only_keys, dask=dask)
+    lines: list[str] = []
+
+    def log(msg: str):
+        lines.append(f"[{time.perf_counter() - t_start:7.1f} s] {msg}")
+        if verbose:
+            print(f"[compare] {msg}", flush=True)
+
+    log(f"settings: orbits={orbits} steps={steps} seed={seed} m={m} workers={workers} strategies={list(only_keys)}")
+    needed = set()
+    for s in STRATEGIES:
+        if s.key in only_keys:
+            needed.add(s.key)
+            needed.update(s.needs)
+    t0 = time.perf_counter()
+    art = learn_artefacts(settings, needed, log)
+    t_learn = time.perf_counter() - t0
+    X0 = initial_states(orbits, seed)
+    tasks = [k for k in KEYS if k in only_keys]
+    results: dict = {}
+    t1 = time.perf_counter()
+    if dask:
+        from distributed import Client
+
+        with Client(dask) as client:
+            futs = {k: client.submit(_worker, (k, art, settings, X0), pure=False) for k in tasks}
+            for k in progress_bar(tasks, desc="strategies"):
+                results[k] = futs[k].result()
+                log(_status(results[k]))
+    elif workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # slow MPC rows first so that the pool stays busy
+        order = sorted(tasks, key=lambda k: 0 if "mpc" in k else 1)
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futs = {k: pool.submit(_worker, (k, art, settings, X0)) for k in order}
+            for k in progress_bar(order, desc="strategies"):
+                results[k] = futs[k].result()
+                log(_status(results[k]))
+    else:
+        for k in progress_bar(tasks, desc="strategies"):
+            results[k] = run_orbits(k, art, settings, X0)
+            log(_status(results[k]))
+    for key, (name, ctrl) in (extra_strategies or {}).items():
+        results[key] = run_orbits(key, art, settings, X0, controller=ctrl)
+        results[key]["name"] = name
+        log(_status(results[key]))
+    t_sim = time.perf_counter() - t1
+    rows = _rows(results, art, settings)
+    res = ComparisonResult(settings, rows, art, results,
+                           {"learning": t_learn, "simulation": t_sim, "total": time.perf_counter() - t_start})
+    log(f"done: learning {t_learn:.1f} s, simulation {t_sim:.1f} s, total {res.seconds['total']:.1f} s")
+    if out is not None:
+        write_outputs(res, out, figures, lines)
+    return res
+
+
+def _status(r: dict) -> str:
+    if "error" in r:
+        return f"{r['key']}: FAILED to build: {r['error']}"
+    c = _orbit_costs(r)
+    return (f"{r['key']}: cost {_geomean(c):.4f}, {np.mean(r['times']) * 1e3:.3g} ms/step, "
+            f"{r['failures']} failures")
+
+
+def _orbit_costs(r: dict) -> np.ndarray:
+    x, a = r["states"], r["actions"]
+    return np.einsum("oti,oti->o", x, x) + np.einsum("oti,oti->o", a, a)
+
+
+def _geomean(c) -> float:
+    c = np.asarray(c, float)
+    if np.any(c <= 0) or not np.all(np.isfinite(c)):
+        return float("nan")
+    return float(np.exp(np.mean(np.log(c))))
+
+
+def _rows(results: dict, art: dict, settings: Settings) -> list:
+    names = {s.key: s.name for s in STRATEGIES}
+    lqr_cost = None
+    if "lqr" in results and "error" not in results["lqr"]:
+        lqr_cost = _geomean(_orbit_costs(results["lqr"]))
+    rows = []
+    for key, r in results.items():
+        paper = PAPER_TABLE.get(key)
+        row = {"key": key, "name": r.get("name", names.get(key, key))}
+        if "error" in r:
+            row.update({"cost": None, "cost_vs_lqr": None, "time_per_step_s": None, "max_time_per_step_s": None,
+                        "failures": None, "params": None, "error": r["error"]})
+        else:
+            cost = _geomean(_orbit_costs(r))
+            params = r.get("params")
+            row.update({
+                "cost": cost, "cost_vs_lqr": (cost / lqr_cost) if lqr_cost else None,
+                "time_per_step_s": float(np.mean(r["times"])), "max_time_per_step_s": float(np.max(r["times"])),
+                "failures": int(r["failures"]),
+                "params": None if params is None else [float(p) for p in np.ravel(params)],
+                "orbit_costs": _orbit_costs(r).tolist(), "error": None,
+            })
+            if r["messages"]:
+                row["failure_messages"] = r["messages"]
+        row["paper"] = None if paper is None else {
+            "cost": paper[0], "time_per_step_s": paper[1], "cost_vs_paper_lqr": paper[0] / PAPER_LQR_COST,
+            "params": PAPER_PARAMS.get(key)}
+        rows.append(row)
+    return rows
+
+
+# ------------------------------------------------------------------ output
+def _fmt_time(t) -> str:
+    if t is None or not np.isfinite(t):
+        return "—"
+    if t >= 1:
+        return f"{t:.3g} s"
+    if t >= 1e-3:
+        return f"{t * 1e3:.3g} ms"
+    return f"{t * 1e6:.3g} µs"
+
+
+def _fmt(x, spec=".4f") -> str:
+    return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
+
+
+def table_markdown(res: ComparisonResult) -> str:
+    head = ("| Strategy | key | cost | cost / LQR | time/step (mean) | time/step (max) | failures | parameters "
+            "| paper cost | paper time | paper cost / paper LQR |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
+    body = []
+    for r in res.rows:
+        p = r["paper"] or {}
+        params = "—" if r.get("params") is None else "(" + ", ".join(f"{v:.4f}" for v in r["params"]) + ")"
+        cost = _fmt(r["cost"]) if r.get("error") is None else f"FAILED: {r['error'][:60]}"
+        body.append(f"| {r['name']} | `{r['key']}` | {cost} | {_fmt(r['cost_vs_lqr'], '.3f')} | "
+                    f"{_fmt_time(r['time_per_step_s'])} | {_fmt_time(r['max_time_per_step_s'])} | "
+                    f"{'—' if r['failures'] is None else r['failures']} | {params} | {_fmt(p.get('cost'), '.3f')} | "
+                    f"{_fmt_time(p.get('time_per_step_s'))} | {_fmt(p.get('cost_vs_paper_lqr'), '.2f')} |")
+    s = res.settings
+    notes = (
+        f"\nCost: geometric mean over {s.orbits} orbits of sum_(t=0..{s.steps}) |x_t|^2 + a_t^2 on the true CSTR "
+        f"(RK4, 4 substeps per 0.2), seed {s.seed}; learned models use m = {s.m} snapshots. Times are wall-clock "
+        "per controller call on this machine (2 cores); the paper's are from a 14-core laptop.\n\n"
+        "Which LQR: `lqr` is the paper's continuous-time gain (python-control `lqr` on (Ac, Bc), Q = I, R = 1) "
+        "applied with zero-order hold; `lqr_discrete` is the discrete-time gain of the sampled linearisation "
+        "(`dlqr` on (A, B)), which is the optimal linear law for the sampled cost.\n\n"
+        "Differences from the paper: see docs/studies/compare.md. In short: a converged NMPC on the true model "
+        "(horizon 25, terminal cost 3|x|^2) does not lose to LQR here; the paper's 3.6x NMPC cost is not "
+        "reproduced. Our Koopman MPC solves the lifted model's optimal-control problem over the actions only, "
+        "which is why it runs in milliseconds rather than the paper's minutes.\n")
+    return head + "\n".join(body) + "\n" + notes
+
+
+def write_outputs(res: ComparisonResult, out, figures: bool, log_lines: list) -> Path:
+    out = prepare_out(out)
+    (out / "table.md").write_text(table_markdown(res))
+    cols = ["key", "name", "cost", "cost_vs_lqr", "time_per_step_s", "max_time_per_step_s", "failures", "params",
+            "paper_cost", "paper_time_per_step_s", "paper_cost_vs_paper_lqr", "error"]
+    tmp = out / "table.csv.tmp"
+    with tmp.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for r in res.rows:
+            p = r["paper"] or {}
+            w.writerow([r["key"], r["name"], r["cost"], r["cost_vs_lqr"], r["time_per_step_s"],
+                        r["max_time_per_step_s"], r["failures"],
+                        "" if r.get("params") is None else " ".join(f"{v:.6g}" for v in r["params"]),
+                        p.get("cost"), p.get("time_per_step_s"), p.get("cost_vs_paper_lqr"), r.get("error") or ""])
+    tmp.replace(out / "table.csv")
+    s = res.settings
+    results = {"orbits": s.orbits, "steps": s.steps, "seed": s.seed, "m": s.m,
+               "strategies": [{k: r.get(k) for k in ("key", "name", "cost", "cost_vs_lqr", "time_per_step_s",
+                                                     "max_time_per_step_s", "failures", "params", "paper", "error")}
+                              for r in res.rows],
+               "initial_states": initial_states(s.orbits, s.seed).tolist()}
+    write_json(out / "results.json", results)
+    write_json(out / "run_log.json", {"settings": s.__dict__, "environment": environment(),
+                                      "seconds": res.seconds, "learning_seconds": res.artefacts.get("timings"),
+                                      "log": log_lines})
+    (out / "run.log").write_text("\n".join(log_lines) + "\n")
+    if figures:
+        orbit_figure(res, out / "orbits.png")
+    return out
+
+
+def orbit_figure(res: ComparisonResult, path):
+    plt = pyplot()
+    keys = [k for k in res.orbits if "error" not in res.orbits[k]]
+    n = len(keys)
+    cols = 4
+    rows = max(1, math.ceil(n / cols))
+    fig, axs = plt.subplots(rows, cols, figsize=(4 * cols, 3.6 * rows), squeeze=False, sharex=True, sharey=True)
+    names = {r["key"]: r["name"] for r in res.rows}
+    for a, k in zip(axs.ravel(), keys):
+        X = res.orbits[k]["states"]
+        for o in range(X.shape[0]):
+            a.plot(X[o, :, 0], X[o, :, 1], lw=0.9)
+            a.plot(X[o, 0, 0], X[o, 0, 1], "k.", ms=3)
+        a.plot(0, 0, "r+", ms=8)
+        a.set_title(names.get(k, k), fontsize=9)
+        a.set_xlim(-0.27, 0.27)
+        a.set_ylim(-0.27, 0.27)
+    for a in axs.ravel()[n:]:
+        a.axis("off")
+    for a in axs[-1]:
+        a.set_xlabel("x1")
+    for a in axs[:, 0]:
+        a.set_ylabel("x2")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# -------------------------------------------------------------------- CLI
+def _parse_sweep(text: str) -> list[int]:
+    try:
+        name, rng = text.split("=", 1)
+        a, b = rng.split(":", 1)
+        lo, hi = int(a), int(b)
+    except ValueError:
+        raise ValueError(f"--sweep must look like seeds=A:B (e.g. seeds=0:20); got {text!r}") from None
+    if name.strip() != "seeds" or hi <= lo:
+        raise ValueError(f"--sweep must look like seeds=A:B with A < B; got {text!r}")
+    return list(range(lo, hi))
+
+
+def sweep(seeds: list[int], out, **kwargs) -> dict:
+    """Run the comparison for each seed and aggregate the cost ratios to LQR."""
+    from scipy import stats
+
+    out = prepare_out(out)
+    per_seed = {}
+    for s in progress_bar(seeds, desc="seeds"):
+        r = run_comparison(seed=s, out=out / f"seed-{s}", **kwargs)
+        per_seed[s] = {row["key"]: row for row in r.rows}
+    keys = list(next(iter(per_seed.values())).keys())
+    agg = []
+    for k in keys:
+        ratios = np.array([per_seed[s][k]["cost_vs_lqr"] for s in seeds
+                           if per_seed[s][k].get("cost_vs_lqr") is not None], float)
+        costs = np.array([per_seed[s][k]["cost"] for s in seeds if per_seed[s][k].get("cost") is not None], float)
+        if ratios.size >= 2:
+            half = stats.t.ppf(0.975, ratios.size - 1) * ratios.std(ddof=1) / np.sqrt(ratios.size)
+        else:
+            half = float("nan")
+        agg.append({"key": k, "n": int(ratios.size), "cost_mean": float(costs.mean()) if costs.size else None,
+                    "cost_vs_lqr_mean": float(ratios.mean()) if ratios.size else None,
+                    "cost_vs_lqr_std": float(ratios.std(ddof=1)) if ratios.size >= 2 else None,
+                    "cost_vs_lqr_ci95": [float(ratios.mean() - half), float(ratios.mean() + half)]
+                    if ratios.size >= 2 else None})
+    write_json(out / "sweep.json", {"seeds": seeds, "strategies": agg})
+    lines = ["| key | n | mean cost | mean cost / LQR | std | 95% CI |", "|---|---|---|---|---|---|"]
+    for a in agg:
+        ci = a["cost_vs_lqr_ci95"]
+        lines.append(f"| `{a['key']}` | {a['n']} | {_fmt(a['cost_mean'])} | {_fmt(a['cost_vs_lqr_mean'], '.3f')} | "
+                     f"{_fmt(a['cost_vs_lqr_std'], '.3f')} | "
+                     f"{'—' if ci is None else f'[{ci[0]:.3f}, {ci[1]:.3f}]'} |")
+    (out / "sweep.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return {"seeds": seeds, "strategies": agg}
+
+
+def run_from_cli(args) -> int:
+    only = None
+    if args.only:
+        only = [k.strip() for k in args.only.split(",") if k.strip()]
+    kwargs = dict(orbits=args.orbits, steps=args.steps, m=args.m, workers=args.workers, only=only,
+                  figures=not args.no_figures, dask=args.dask)
+    if args.sweep:
+        seeds = _parse_sweep(args.sweep)
+        sweep(seeds, args.out, **kwargs)
+        return 0
+    res = run_comparison(seed=args.seed, out=args.out, **kwargs)
+    print(table_markdown(res))
+    print(f"[compare] wrote {Path(args.out) / 'table.md'}, table.csv, results.json, orbits.png, run.log "
+          f"({res.seconds['total']:.1f} s)")
+    return 0
