@@ -62,6 +62,7 @@ class ExplicitController:
         meta.update(metadata or {})
         self.metadata = meta
         self._fun: ca.Function | None = None
+        self._buffered = None
 
     @property
     def n_states(self) -> int:
@@ -73,6 +74,14 @@ class ExplicitController:
 
     def __call__(self, x) -> np.ndarray:
         """Action for one state ``(n_states,)`` -> ``(n_actions,)``, or a batch ``(n, n_states)`` -> ``(n, n_actions)``."""
+        if isinstance(x, np.ndarray) and x.shape == (self.n_states,) and x.dtype == np.float64 \
+                and np.isfinite(x).all():
+            # one state: a zero-copy buffered CasADi call (~µs instead of tens of µs)
+            if self._buffered is None:
+                from ._casadi import BufferedFunction
+
+                self._buffered = BufferedFunction(self.to_casadi())
+            return self._buffered(x)[0].ravel().copy()
         X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
         V = np.broadcast_to(self.params, (X.shape[0], self.params.size))
         A = self.family.eval_unchecked(X, V)

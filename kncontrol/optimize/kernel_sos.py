@@ -618,11 +618,14 @@ class _DualSolution:
 
 
 def _solve_dual(form, f: np.ndarray, U: np.ndarray, nu: float, t: float, alpha0: np.ndarray,
-                max_iter: int, tol: float, floor: float | None = None) -> _DualSolution:
+                max_iter: int, tol: float, floor: float | None = None,
+                stall_tol: float | None = None) -> _DualSolution:
     """Damped Newton on the dual with the constraint ``sum(alpha) = 1`` eliminated.
 
-    ``floor``: stop (not converged) once the vertex estimate ``c - nu/2 |z|^2``
-    falls below it, after at least 5 steps.
+    Converged when the squared decrement is ``<= tol``, or ``<= stall_tol``
+    and no longer falling (by 4x per step: rounding level). ``floor``: stop
+    (not converged) once the vertex estimate ``c - nu/2 |z|^2`` falls below
+    it, after at least 5 steps.
     """
     n = f.size
     ones = np.ones(n)
@@ -634,6 +637,7 @@ def _solve_dual(form, f: np.ndarray, U: np.ndarray, nu: float, t: float, alpha0:
     if fac is None:
         raise SolverError("the starting point alpha is not in the domain M(alpha) > 0")
     c, lam2, residual = np.nan, np.inf, np.full(n, np.nan)
+    lam2_prev = np.inf
     status, converged, max_jitter = "", False, 0.0
     steps = 0
     while True:
@@ -666,6 +670,12 @@ def _solve_dual(form, f: np.ndarray, U: np.ndarray, nu: float, t: float, alpha0:
             converged = True
             status = f"converged: Newton decrement {lam2:.3g} <= tol {tol:.3g}"
             break
+        if stall_tol is not None and lam2 <= stall_tol and lam2 > 0.25 * lam2_prev:
+            converged = True
+            status = (f"converged to rounding: Newton decrement {lam2:.3g} <= {stall_tol:.3g} "
+                      "stopped decreasing")
+            break
+        lam2_prev = lam2
         if steps >= max_iter:
             status = (f"maximum number of iterations ({max_iter}) reached; Newton decrement "
                       f"{lam2:.3g} > tol {tol:.3g}")
@@ -833,9 +843,11 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         Maximum Newton steps per solve.
     tol : float, optional
         Stop when the squared Newton decrement :math:`\delta^\top H \delta \le`
-        ``tol`` (normalised units). Default ``1e-6 * t``, well inside the
-        quadratic-convergence region. ``tol = eps`` (i.e. ``t n``) is
-        newton-sos's criterion.
+        ``tol`` (normalised units). Default ``1e-14 * t``, well inside the
+        quadratic-convergence region (the primal residual is then at rounding
+        level); with the default the solve also stops, converged, once the
+        decrement is below ``1e-6 * t`` and rounding keeps it from falling.
+        ``tol = eps`` (i.e. ``t n``) is newton-sos's criterion.
     bounds : array_like (dim, 2), optional
         Box of the parameters (default: bounding box of ``points``); the
         points must lie in it, ``z`` is checked against it and the polish
@@ -998,14 +1010,16 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
     form, cond = _prepare_form(K, lam, linalg, rank_tol)
 
     t = eps / n
-    tol_ = 1e-6 * t if tol is None else tol
+    # Default: far inside the quadratic-convergence region (the residual is
+    # then at rounding level), with a stop when rounding stalls the decrement.
+    tol_, stall = (1e-14 * t, 1e-6 * t) if tol is None else (tol, None)
     centre = X.mean(axis=0)
     U = X - centre
 
     # Eq. (rudi) first: its bound c0 is the reference of the nu checks, and its
     # alpha a warm start for eq. (rudi.2) (a few Newton steps instead of many).
     tree = cKDTree(X)
-    sol0 = _solve_dual(form, f_s, U, 0.0, t, np.full(n, 1.0 / n), max_iter, tol_)
+    sol0 = _solve_dual(form, f_s, U, 0.0, t, np.full(n, 1.0 / n), max_iter, tol_, stall_tol=stall)
     history = [{"nu": 0.0, "iterations": sol0.iterations, "converged": sol0.converged,
                 "passed": True, "reason": sol0.status}]
     total = sol0.iterations
@@ -1018,7 +1032,7 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
         attempt = 0
         while True:
             sol = _solve_dual(form, f_s, U, nu_s, t, sol0.alpha, max_iter, tol_,
-                              floor=sol0.c - _ABORT_GAP)
+                              floor=sol0.c - _ABORT_GAP, stall_tol=stall)
             total += sol.iterations
             z_c = U.T @ sol.alpha
             m_s = sol.c - 0.5 * nu_s * float(z_c @ z_c)
