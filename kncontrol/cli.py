@@ -62,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--steps", type=_positive_int, default=50, help="closed-loop steps per orbit (default 50)")
     cp.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
     cp.add_argument("--m", type=_positive_int, default=1000, help="snapshots for the learned models (default 1000)")
+    cp.add_argument("--candidates", type=_positive_int, default=512,
+                    help="candidate policies per synthesis (default 512)")
     cp.add_argument("--workers", type=_positive_int, default=1, help="local worker processes (default 1)")
     cp.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a dask.distributed scheduler")
     cp.add_argument("--sweep", default=None, metavar="seeds=A:B", help="aggregate tables over seeds A..B-1")
@@ -90,11 +92,11 @@ def main(argv: list[str] | None = None) -> int:
         mod.run(out=out, seed=args.seed, m=args.m, figures=not args.no_figures)
         return 0
     if args.command == "compare":
-        from .compare import run_from_cli
+        from .compare import UsageError, run_from_cli
 
         try:
             return run_from_cli(args)
-        except ValueError as exc:
+        except UsageError as exc:
             parser.error(str(exc))
     return 0
 

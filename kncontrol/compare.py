@@ -229,7 +229,7 @@ def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 10
     only_keys = tuple(KEYS) if only is None else tuple(only)
     bad = sorted(set(only_keys) - set(KEYS))
     if bad:
-        raise ValueError(f"unknown strategy key(s) {bad}; expected a subset of {KEYS}")
+        raise ValueError(f"only: unknown strategy key(s) {bad}; expected a subset of {KEYS}")
     settings = Settings(orbits=orbits, steps=steps, seed=seed, m=m, n_candidates=n_candidates,
                         workers=workers, only=only_keys, dask=dask)
     lines: list[str] = []
@@ -491,12 +491,24 @@ def sweep(seeds: list[int], out, **kwargs) -> dict:
     return {"seeds": seeds, "strategies": agg}
 
 
+class UsageError(ValueError):
+    """A command-line argument that cannot be run; the CLI turns it into a usage message."""
+
+
 def run_from_cli(args) -> int:
     only = None
     if args.only:
         only = [k.strip() for k in args.only.split(",") if k.strip()]
+        bad = sorted(set(only) - set(KEYS))
+        if bad or not only:
+            raise UsageError(f"--only: unknown strategy key(s) {bad}; expected a comma-separated subset of {KEYS}")
+    if args.sweep:
+        try:
+            _parse_sweep(args.sweep)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     kwargs = dict(orbits=args.orbits, steps=args.steps, m=args.m, workers=args.workers, only=only,
-                  figures=not args.no_figures, dask=args.dask)
+                  figures=not args.no_figures, dask=args.dask, n_candidates=args.candidates)
     if args.sweep:
         seeds = _parse_sweep(args.sweep)
         sweep(seeds, args.out, **kwargs)

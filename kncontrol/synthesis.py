@@ -160,12 +160,19 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
         z = V[int(np.argmin(J))]
     z = np.clip(np.asarray(z, float), family.bounds[:, 0], family.bounds[:, 1])
     Jz = float(predicted(z[None, :])[0])
+    start, J_start = z, Jz
+    polished = getattr(opt_result, "polished_minimizer", None)
+    if polished is not None:   # the optimiser's local polish on its interpolant: a second start
+        p = np.clip(np.asarray(polished, float), family.bounds[:, 0], family.bounds[:, 1])
+        Jp = float(predicted(p[None, :])[0])
+        if Jp < J_start:
+            start, J_start = p, Jp
     t_opt = time.perf_counter() - t2
 
     t3 = time.perf_counter()
-    v_star, J_star = z, Jz
+    v_star, J_star = start, J_start
     if polish == "model":
-        v_star, J_star = _polish(predicted, z, Jz, family.bounds, V, J)
+        v_star, J_star = _polish(predicted, start, J_start, family.bounds, V, J)
     t_pol = time.perf_counter() - t3
 
     meta = {"source": f"kncontrol.synthesize ({type(model).__name__}, {optimizer})",

@@ -18,6 +18,10 @@ Timed (median of ``--repeats`` runs; the machine is shared and noisy):
 Also timed: ours with the default tight tolerance (``tol = 1e-6 t``,
 ``default_tol_time_s``/``default_tol_iterations``).
 
+newton-sos runs with its own (rayon) thread pool; our solver with its
+default ``blas_threads=1`` unless ``--blas-threads`` says otherwise
+(``0``: the process's BLAS setting, 2 threads on the development machine).
+
 Run ``python comparisons/benchmarks/kernel_sos.py [--json] [--repeats R]
 [--sizes 100,250] [--blas-threads T]``. With ``--json`` it prints
 ``{"results": [{"n", "time_s", "iterations", "newton_sos_time_s",
@@ -73,6 +77,8 @@ def run(sizes=(100, 250, 500, 1000), repeats: int = 3, lam: float = 1e-2, eps: f
     from kncontrol.optimize import kernel_sos_minimize
 
     kernel = _laplacian(bandwidth)
+    # blas_threads: None -> the solver's default (1); 0 -> no limit (process setting).
+    threads = {} if blas_threads is None else {"blas_threads": blas_threads or None}
     rows = []
     for n in sizes:
         X, f = _problem(n)
@@ -82,8 +88,7 @@ def run(sizes=(100, 250, 500, 1000), repeats: int = 3, lam: float = 1e-2, eps: f
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 return kernel_sos_minimize(X, f, kernel, lam=lam, eps=eps, nu=0.0, tol=tol,
-                                           normalize=False, polish=False,
-                                           blas_threads=blas_threads)
+                                           normalize=False, polish=False, **threads)
 
         def theirs():
             problem = newton_sos.Problem(lam, t, X, f[:, None])
@@ -109,6 +114,8 @@ def run(sizes=(100, 250, 500, 1000), repeats: int = 3, lam: float = 1e-2, eps: f
             "default_tol_time_s": tight_time,
             "default_tol_iterations": tight.iterations,
             "default_tol_c": tight.lower_bound,
+            "repeats": repeats,
+            "blas_threads": "default (1)" if blas_threads is None else (blas_threads or "process"),
         })
     return rows
 
@@ -119,16 +126,12 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="repeats per timing (median)")
     parser.add_argument("--sizes", default="100,250,500,1000", help="comma-separated n values")
     parser.add_argument("--blas-threads", type=int, default=None,
-                        help="limit BLAS threads of our solver (threadpoolctl)")
+                        help="BLAS threads of our solver (default: its default, 1; 0: no limit)")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",") if s]
     rows = run(sizes, repeats=args.repeats, blas_threads=args.blas_threads)
     if args.json:
-        print(json.dumps({"results": rows,
-                          "settings": {"lam": 1e-2, "eps": 1e-1, "kernel": "laplacian",
-                                       "bandwidth": 0.5, "nu": 0.0, "repeats": args.repeats,
-                                       "blas_threads": args.blas_threads,
-                                       "cpu_count": os.cpu_count()}}, indent=1))
+        print(json.dumps({"results": rows}, indent=1))
         return 0
     print(f"{'n':>6} {'ours [s]':>10} {'iters':>6} {'newton-sos [s]':>15} {'iters':>6} "
           f"{'ratio':>7} {'c diff':>10} {'tight tol [s]':>14} {'iters':>6}")

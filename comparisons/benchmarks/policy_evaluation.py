@@ -14,7 +14,10 @@ and prints per-policy time ratios (medians of repeats) and relative differences.
 Two models are measured: ``paper`` (the paper's 0.5-sparsity scale rule, a
 well-conditioned Gram: the exact agreement criterion 1e-9 is meaningful), and
 ``default`` (leave-one-out scales, condition number ~1e10: two exact
-recursions then agree only to ~cond * eps).
+recursions then agree only to ~cond * eps). The rank is the smallest of
+40, 80, 160, 320 whose mean cost is within 0.5% on 64 probe policies. The
+JSON headline takes ``speedup``/``max_rel_diff`` from ``paper`` and
+``rank_*`` from ``default``; both models' full numbers are under ``models``.
 
 Usage: ``python comparisons/benchmarks/policy_evaluation.py [--json] [--repeats 3] [--ref-policies 50]``
 """
@@ -106,11 +109,14 @@ def main(argv=None):
         for r in (args.rank, 2 * args.rank, 4 * args.rank, 8 * args.rank):
             mr = KoopmanNemytskii(rank=r, scales="fixed", state_kernel=m.state_kernel_,
                                   policy_kernel=m.policy_kernel_, regularization=m.regularization_).fit(data, family=family)
-            if np.max(np.abs(mr.evaluate(cost, probe, X0).mean(1) / J_probe - 1)) <= 0.01:
+            if np.max(np.abs(mr.evaluate(cost, probe, X0).mean(1) / J_probe - 1)) <= 0.005:
                 break
         results[name] = measure(name, m, mr, cost, V, X0, family, args.repeats, args.ref_policies)
-    head = results["paper"]
-    out = {k: head[k] for k in ("speedup", "max_rel_diff", "rank_speedup", "rank_max_rel_error")}
+    # headline: exact-path keys from the well-conditioned paper-rule model (where a 1e-9
+    # agreement is meaningful), rank keys from the default model (what users get)
+    out = {"speedup": results["paper"]["speedup"], "max_rel_diff": results["paper"]["max_rel_diff"],
+           "rank_speedup": results["default"]["rank_speedup"],
+           "rank_max_rel_error": results["default"]["rank_max_rel_error"]}
     out["models"] = results
     if args.json:
         print(json.dumps(out))

@@ -9,7 +9,8 @@ the problem of the paper's eq. (rudi) is
     \quad \text{s.t.} \quad f_j - c = \Phi_j^\top B \Phi_j, \quad j = 1..n,
 
 with kernel features :math:`K = \Phi^\top \Phi`; ``c`` estimates
-:math:`\min J` (to :math:`O(\lambda)` for smooth :math:`J`, paper Theorem 5).
+:math:`\min J` (to :math:`O(\lambda)` for :math:`J \in H^s`, :math:`s > d/2 + 2`:
+the paper's theorem on the accuracy of kernel-based optimisation).
 Eq. (rudi.2) adds a parabola of curvature :math:`\nu` and centre :math:`z`:
 :math:`f_j - c - \tfrac{\nu}{2}|u_j|^2 + \nu u_j^\top z = \Phi_j^\top B \Phi_j`,
 i.e. :math:`J(u_j) \ge m + \tfrac{\nu}{2}|u_j - z|^2` with :math:`m = c - \tfrac{\nu}{2}|z|^2`,
@@ -33,9 +34,10 @@ constrained). Two exact forms of :math:`W` are implemented:
 
 * ``"inverse"`` (for a well-conditioned, full-rank ``K``): with
   :math:`\Phi` the square Cholesky factor,
-  :math:`W = (\operatorname{diag}(\alpha) + \lambda K^{-1})^{-1}`; one
-  Cholesky factorisation and one triangular inverse per step, about
-  :math:`n^3` flops instead of :math:`3 n^3`;
+  :math:`W = (\operatorname{diag}(\alpha) + \lambda K^{-1})^{-1}`
+  (push-through identity); one Cholesky factorisation and one inverse per
+  step, about :math:`n^3` flops for :math:`W` instead of about
+  :math:`5 n^3` with square features;
 * ``"features"``: :math:`\Phi` from a pivoted Cholesky factorisation of ``K``
   truncated at a relative residual ``rank_tol`` (rank :math:`r \le n`), one
   :math:`r \times r` Cholesky of :math:`M` and triangular solves per step.
@@ -44,6 +46,25 @@ constrained). Two exact forms of :math:`W` are implemented:
 The step is the damped Newton step :math:`1 / (1 + \sqrt{\delta^\top H
 \delta / t})` of self-concordance theory, as in newton-sos; with
 ``tol = eps`` both take the same iterates.
+
+Order of solves: eq. (rudi) (``nu = 0``) first, from :math:`\alpha = 1/n`;
+its bound :math:`c_0` is the reference of the checks below and its
+:math:`\alpha` the warm start of eq. (rudi.2) (5-20 extra steps, instead of
+2-3 times as many from scratch).
+
+Choice of ``nu`` (``nu=None``): eq. (rudi.2) needs
+:math:`J(u) - J^\star \ge \tfrac{\nu}{2}|u - u^\star|^2` on the whole box;
+:func:`estimate_nu` measures the right-hand side's largest admissible
+:math:`\nu` on the samples (secant curvature around the best sample) and
+takes half of it. After the solve, three checks decide whether ``z`` is in
+the basin of the best sample: ``z`` inside ``bounds``; the vertex value
+:math:`m` at most 1% of the value range below :math:`c_0`; and descent on
+the nearest-neighbour graph of the samples from ``z`` ending at the best
+sample. If a check fails, ``nu`` is divided by 4 (up to 3 times, then 0).
+On the test functions of tests/test_kernel_sos.py the secant estimate was
+within 0.5-1.1x of the true bound, ``z`` was accurate up to about the
+bound and degraded quickly beyond it (twice the bound: errors of 10-20% of
+the box width), which the checks flag.
 
 Units: by default (``normalize=True``) the values are mapped to
 :math:`(f - \min f) / (\max f - \min f)` before solving, so that ``lam``,
@@ -142,7 +163,9 @@ class KernelSOSResult:
     total_iterations : int
         Newton steps over all solves (``nu = 0``, then each ``nu > 0`` tried).
     converged : bool
-        The final Newton solve reached ``newton_decrement <= tol``.
+        The final Newton solve reached ``newton_decrement <= tol`` (or, with
+        the default ``tol``, a decrement below ``1e-6 t`` that rounding
+        stopped from falling).
     success : bool
         ``converged`` and, for ``nu > 0``, the basin checks passed.
     newton_decrement : float
@@ -173,6 +196,8 @@ class KernelSOSResult:
     bounds : ndarray (dim, 2)
     time_s : float
         Wall time of the whole call.
+    points, values : ndarray
+        The validated samples (used by :meth:`certificate`).
     """
 
     minimum: float
@@ -258,7 +283,7 @@ class KernelSOSResult:
         M[np.diag_indices_from(M)] += self.lam
         B = self.t * self.value_scale * np.linalg.inv(M)
         B = 0.5 * (B + B.T)
-        quad = np.einsum("ij,ik,kj->j", Phi, B, Phi)
+        quad = np.einsum("ij,ij->j", Phi, B @ Phi)
         resid = self.values - self.lower_bound - quad
         if self.nu > 0:
             z = self.minimizer
@@ -754,10 +779,11 @@ def _polish(X, f_s, K, kfn, starts, box, radius):
     from scipy.optimize import minimize
 
     n = X.shape[0]
-    # Interpolate the deviation from the largest value: where a compactly
-    # supported kernel leaves gaps, the interpolant rises to the maximum
-    # instead of falling to 0 (which would be a spurious minimum).
-    top = float(np.min(f_s))
+    # Interpolate the deviation from the best sample value: near the minimum
+    # the interpolated values are then small (accurate), and where a compactly
+    # supported kernel leaves gaps the interpolant returns to the best value,
+    # not below it (no spurious minima in gaps).
+    base = float(np.min(f_s))
     ridge = 1e-10 * float(np.mean(np.diag(K)))
     A = K.copy()
     A[np.diag_indices(n)] += ridge
@@ -765,14 +791,15 @@ def _polish(X, f_s, K, kfn, starts, box, radius):
     for _ in range(8):
         L, info = lapack.dpotrf(A, lower=1)
         if info == 0:
-            beta = lapack.dpotrs(L, (f_s - top)[:, None], lower=1)[0][:, 0]
+            beta = lapack.dpotrs(L, (f_s - base)[:, None], lower=1)[0][:, 0]
             break
         A[np.diag_indices(n)] += 10 * ridge
         ridge *= 10
     if beta is None:
-        return None, None
+        return None
+
     def interp(u):
-        return top + float(_gram(kfn, np.asarray(u, float)[None, :], X)[0] @ beta)
+        return base + float(_gram(kfn, np.asarray(u, float)[None, :], X)[0] @ beta)
 
     best = None
     for start in starts:
@@ -794,7 +821,7 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
                         lam: float = 1e-3, eps: float = 1e-2,
                         nu=None, max_iter: int = 300, tol: float | None = None, bounds=None,
                         normalize: bool = True, polish: bool = True, linalg: str = "auto",
-                        rank_tol: float = 1e-10, blas_threads: int | None = None) -> KernelSOSResult:
+                        rank_tol: float = 1e-10, blas_threads: int | None = 1) -> KernelSOSResult:
     r"""Global minimum (and minimiser) of sampled values by kernel sum-of-squares.
 
     Solves the paper's eq. (rudi) (``nu = 0``) or eq. (rudi.2) (``nu > 0``)
@@ -866,11 +893,15 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         ``"features"`` (pivoted Cholesky truncated at ``rank_tol``).
     rank_tol : float
         Relative residual (to ``max K_jj``) at which the pivoted Cholesky stops.
-    blas_threads : int, optional
-        If given, limit the BLAS thread pool to this many threads during the
-        call (``threadpoolctl``; restored afterwards). On a machine shared
-        with other jobs, ``blas_threads=1`` was several times faster than the
-        default pool of 2 threads, which waits on busy cores.
+    blas_threads : int or None
+        Limit the BLAS thread pool to this many threads during the call
+        (``threadpoolctl``, restored on return; no limit if it is not
+        installed). ``None`` keeps the process's setting. The default 1 is a
+        measured choice: every Newton step is a handful of mid-size BLAS and
+        LAPACK calls, and on the 2-core development machine shared with other
+        jobs the 2-thread pool made the solve 3 to 30 times slower (n = 512:
+        3.3 s with 1 thread, 8 to 140 s with 2), while an idle machine gains
+        at most about 1.6x from the second core.
 
     Returns
     -------
@@ -907,13 +938,14 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
     >>> np.round(res.polished_minimizer, 4).tolist(), round(res.polished_minimum, 4)
     ([-1.0356], -0.3054)
     """
+    threadpool_limits = None
     if blas_threads is not None:
         blas_threads = int(check_positive(blas_threads, "blas_threads", integer=True))
         try:
             from threadpoolctl import threadpool_limits
-        except ImportError as exc:  # pragma: no cover - threadpoolctl ships with scikit-learn
-            raise ImportError("blas_threads needs the threadpoolctl package "
-                              "(pip install threadpoolctl)") from exc
+        except ImportError:  # pragma: no cover - threadpoolctl ships with scikit-learn
+            threadpool_limits = None
+    if threadpool_limits is not None:
         with threadpool_limits(limits=blas_threads, user_api="blas"):
             return _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
                              bounds, normalize, polish, linalg, rank_tol)
@@ -1087,7 +1119,7 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
         width = box[:, 1] - box[:, 0]
         starts = [z] if np.linalg.norm(z - X[b]) == 0 else [z, X[b]]
         out = _polish(X, f_s, K, kfn, starts, box, 0.1 * width)
-        if out is not None and out[0] is not None:
+        if out is not None:
             pol_x, pol_v = out[0], offset + scale * out[1]
 
     result = KernelSOSResult(

@@ -1,0 +1,704 @@
+r"""MPC on the learned input–state Koopman model (paper strategies 3–4, "open-loop Koopman MPC").
+
+The optimal control problem at each step, from the measured ``x``, has the
+horizon's actions as its only decision variables (single shooting, condensed)::
+
+    min_{a_0..a_{N-1} in A}  sum_{t<N} d^t (x_t'Q x_t + a_t'R a_t) + x_N'Qf x_N,   x_0 = x
+
+with the predicted states ``x_t`` of one of two formulations:
+
+``formulation="lifted"`` (the paper's model)
+    the operator recursion on RKHS coefficients,
+    ``b_0 = k_X(x)``, ``c_t = k_A(a_t) ∘ b_t``, ``x_{t+1} = C c_t``,
+    ``b_{t+1} = P c_t`` (:meth:`InputStateKoopman.rollout`). The paper
+    carried the ``m x N`` coefficients as optimisation variables (25 000 for
+    ``m = 1000``); here they are eliminated: they are a function of the
+    actions, evaluated by ``N`` matrix–vector products.
+``formulation="relift"``
+    the one-step surrogate applied recursively, ``x_{t+1} = F_hat(x_t, a_t)``
+    (:meth:`InputStateKoopman.rollout_relift`).
+
+Solvers
+-------
+``solver="sqp"`` (default): a sequential quadratic programming method on the
+condensed problem. Each iteration evaluates the cost by a forward sweep and
+its exact gradient by an adjoint sweep of the recursion (the recursion is
+bilinear in ``(k_A(a_t), b_t)``, so both are ``N`` matrix–vector products
+with ``P``, and ``d k_A/da`` comes from the Wendland profile), then solves the
+box-constrained QP in the ``N n_actions`` actions exactly (primal active set)
+and takes an Armijo step. The Hessian model (``hessian=``):
+
+- ``"exact"``: the exact Hessian of the condensed problem, from forward
+  sensitivities of the recursion and second-order adjoint terms (``N``
+  matrix–matrix products with up to ``N n_actions`` columns);
+- ``"gauss-newton"``: the same sensitivities without the second-order terms;
+- ``"bfgs"`` (lifted default): the exact Hessian on a cold start, then the
+  previous step's Hessian shifted by one stage and updated by damped BFGS
+  with the exact gradients; it is recomputed exactly when an iteration has
+  to backtrack or a solve reaches its iteration limit. Steps then cost two
+  sweeps per iteration.
+
+Relift problems are cheap (``O(N m)`` per sweep) and use the exact
+Gauss–Newton Hessian by default.
+
+Because the gradient is exact, every fixed point of the iteration is a KKT
+point of the same NLP, whichever Hessian model is used.
+
+``solver="ipopt"``: the straightforward reference: single shooting in CasADi
+(MX, with ``P``, ``C`` and the centres as DM constants inside one lifted step
+Function called ``N`` times), exact Hessian by CasADi's AD, IPOPT, tight
+tolerance, warm-started with the shifted plan.
+
+Matrix–vector products with a dense ``m x m`` matrix are memory bound; on a
+loaded machine multi-threaded BLAS is many times slower for them than one
+thread, so the SQP limits BLAS to ``blas_threads`` threads (default 1, via
+``threadpoolctl`` when installed) during each solve.
+"""
+from __future__ import annotations
+
+import contextlib
+import time
+import warnings
+
+import numpy as np
+import scipy.linalg as sla
+
+from .._validation import NotFittedError, SolverError
+from ._mpc_common import MPCController, SolveOutcome, validate_options
+
+__all__ = ["KoopmanMPC", "box_qp"]
+
+_FORMULATIONS = ("lifted", "relift")
+_SOLVERS = ("sqp", "ipopt")
+_HESSIANS = ("bfgs", "exact", "gauss-newton")
+_GUESSES = ("lqr", "zero")
+_ALLOWED = {"sqp": ("line_search", "refresh_every", "refresh_hessian"), "ipopt": ("ipopt_options", "hessian_approximation")}
+
+
+# ------------------------------------------------------------------ BLAS threads
+_THREADPOOL = None
+
+
+def _blas_threads(n):
+    """Context limiting BLAS threads to ``n`` (``None``: unchanged, or if threadpoolctl is missing)."""
+    global _THREADPOOL
+    if n is None:
+        return contextlib.nullcontext()
+    if _THREADPOOL is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:  # pragma: no cover - optional
+            _THREADPOOL = False
+        else:
+            _THREADPOOL = ThreadpoolController()
+    if _THREADPOOL is False:  # pragma: no cover - optional
+        return contextlib.nullcontext()
+    return _THREADPOOL.limit(limits=int(n), user_api="blas")
+
+
+# ------------------------------------------------------------------ box QP
+def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, x0=None,
+           max_iter: int | None = None) -> tuple[np.ndarray, int]:
+    """Exact solution of ``min g'x + x'Hx / 2`` s.t. ``lo <= x <= hi`` (``H`` positive definite).
+
+    A primal active-set method: returns ``(x, iterations)``. Finite
+    termination; for the small dense QPs of a condensed MPC (tens of
+    variables) it is exact to rounding and faster than a general QP solver.
+
+    Examples
+    --------
+    >>> H = np.array([[2.0, 0.5], [0.5, 1.0]]); g = np.array([-4.0, 1.0])
+    >>> x, _ = box_qp(H, g, np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    >>> x.round(6).tolist()    # x_0 at its upper bound, x_1 = -(1 + 0.5) / 1
+    [1.0, -1.0]
+    """
+    n = g.size
+    x = np.zeros(n) if x0 is None else np.clip(np.asarray(x0, float), lo, hi)
+    x = np.clip(x, lo, hi)
+    grad = g + H @ x
+    W = np.zeros(n, dtype=int)                      # 0 free, -1 at lo, +1 at hi
+    W[(x <= lo) & (grad > 0)] = -1
+    W[(x >= hi) & (grad < 0)] = 1
+    scale = 1.0 + float(np.abs(g).max(initial=0.0)) + float(np.abs(H).max(initial=0.0))
+    limit = max_iter if max_iter is not None else 10 * n + 20
+    for it in range(1, limit + 1):
+        F = W == 0
+        target = x.copy()
+        if F.any():
+            Fi = np.flatnonzero(F)
+            rhs = -(g[Fi] + H[np.ix_(Fi, np.flatnonzero(~F))] @ x[~F])
+            target[Fi] = sla.solve(H[np.ix_(Fi, Fi)], rhs, assume_a="pos", check_finite=False)
+        p = target - x
+        if np.abs(p).max(initial=0.0) <= 1e-15 * (1.0 + np.abs(x).max(initial=0.0)):
+            grad = g + H @ x
+            viol = np.where(W == -1, -grad, np.where(W == 1, grad, 0.0))
+            i = int(np.argmax(viol))
+            if viol[i] <= 1e-13 * scale:
+                return x, it
+            W[i] = 0
+            continue
+        alpha, block, side = 1.0, -1, 0
+        for i in np.flatnonzero(F & (p < 0)):
+            a = (lo[i] - x[i]) / p[i]
+            if a < alpha:
+                alpha, block, side = a, i, -1
+        for i in np.flatnonzero(F & (p > 0)):
+            a = (hi[i] - x[i]) / p[i]
+            if a < alpha:
+                alpha, block, side = a, i, 1
+        x = x + max(alpha, 0.0) * p
+        if block >= 0:
+            W[block] = side
+            x[block] = lo[block] if side < 0 else hi[block]
+        x = np.clip(x, lo, hi)
+    raise SolverError(f"box_qp did not terminate in {limit} iterations")
+
+
+def _positive_definite(H: np.ndarray, floor: float) -> np.ndarray:
+    """``H`` if it is positive definite, else ``H + (floor - lambda_min) I``."""
+    H = 0.5 * (H + H.T)
+    try:
+        np.linalg.cholesky(H)
+        return H
+    except np.linalg.LinAlgError:
+        ev = float(np.linalg.eigvalsh(H)[0])
+        return H + (floor - ev) * np.eye(H.shape[0])
+
+
+def _damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Powell-damped BFGS update of a positive definite ``B`` (Nocedal & Wright, Proc. 18.2)."""
+    Bs = B @ s
+    sBs = float(s @ Bs)
+    if sBs <= 1e-300:
+        return B
+    sy = float(s @ y)
+    if sy < 0.2 * sBs:
+        th = 0.8 * sBs / (sBs - sy)
+        y = th * y + (1.0 - th) * Bs
+        sy = float(s @ y)
+    return B - np.outer(Bs, Bs) / sBs + np.outer(y, y) / sy
+
+
+def _shift_hessian(H: np.ndarray, s: int, na: int) -> np.ndarray:
+    """The Hessian of the shifted problem: drop the first ``s`` stages, repeat the last diagonal block."""
+    n = H.shape[0]
+    k = s * na
+    if k <= 0:
+        return H.copy()
+    out = np.zeros_like(H)
+    if k < n:
+        out[: n - k, : n - k] = H[k:, k:]
+    last = H[n - na:, n - na:]
+    for j in range(max(n - k, 0), n, na):
+        out[j:j + na, j:j + na] = last
+    return out
+
+
+# ------------------------------------------------------------ the two problems
+class _Traj:
+    """One evaluation of the condensed problem at ``(x0, U)``."""
+
+    __slots__ = ("x0", "U", "J", "X", "K", "dK", "B", "mu", "jac")
+
+    def __init__(self, **kw):
+        self.mu = self.jac = None
+        for k, v in kw.items():
+            setattr(self, k, v)
+
+
+class _Condensed:
+    """Shared weights of the condensed OCP: ``Wx[t]`` for ``x_t`` (``t = 1..N``), ``Wa[t]`` for ``a_t``."""
+
+    def __init__(self, model, cost, N):
+        self.model = model
+        self.N, self.nx, self.na = N, model.n_states_, model.n_inputs_
+        w = cost.discount ** np.arange(N)
+        self.Q0 = w[0] * cost.Q
+        self.Wx = [None] + [w[t] * cost.Q for t in range(1, N)] + [cost.Qf]
+        self.Wa = [w[t] * cost.R for t in range(N)]
+        self.n_var = N * self.na
+
+    def _objective(self, x0, X, U):
+        J = float(x0 @ self.Q0 @ x0)
+        for t in range(self.N):
+            J += float(X[t + 1] @ self.Wx[t + 1] @ X[t + 1] + U[t] @ self.Wa[t] @ U[t])
+        return J
+
+    def _condensed_gn(self, Gx):
+        """``2 sum_t G_t' W_t G_t + 2 blkdiag(Wa)`` from ``Gx[t] = d x_{t+1} / d u`` ``(N, nx, n_var)``."""
+        na = self.na
+        H = np.zeros((self.n_var, self.n_var))
+        for t in range(self.N):
+            H[t * na:(t + 1) * na, t * na:(t + 1) * na] += 2.0 * self.Wa[t]
+            G = Gx[t]
+            H += 2.0 * G.T @ self.Wx[t + 1] @ G
+        return H
+
+
+class _LiftedOCP(_Condensed):
+    """The lifted (operator-recursion) prediction model."""
+
+    hessians = ("exact", "gauss-newton")
+
+    def __init__(self, model, cost, N):
+        super().__init__(model, cost, N)
+        self.P, self.C = model.P_, model.C_
+        self.m = self.P.shape[0]
+
+    def evaluate(self, x0, U):
+        mdl, N = self.model, self.N
+        K, dK = _action_derivatives(mdl, U)
+        B = np.empty((self.m, N))
+        X = np.empty((N + 1, self.nx))
+        X[0] = x0
+        b = mdl.state_kernel_.gram(mdl.X_, x0[None])[:, 0]
+        c = np.empty(self.m)
+        for t in range(N):
+            B[:, t] = b
+            np.multiply(K[:, t], b, out=c)
+            X[t + 1] = self.C @ c
+            if t < N - 1:
+                b = self.P @ c
+        return _Traj(x0=x0, U=U, J=self._objective(x0, X, U), X=X, K=K, dK=dK, B=B)
+
+    def gradient(self, tr):
+        """Adjoint sweep: ``mu_t = dJ/dc_t``, ``g_t = 2 Wa a_t + dK_t' (mu_t ∘ b_t)``."""
+        N, na = self.N, self.na
+        g = np.empty((N, na))
+        mu = np.empty((self.m, N))
+        lam = None
+        for t in range(N - 1, -1, -1):
+            m_t = self.C.T @ (2.0 * self.Wx[t + 1] @ tr.X[t + 1])
+            if lam is not None:
+                m_t += self.P.T @ lam
+            mu[:, t] = m_t
+            g[t] = 2.0 * self.Wa[t] @ tr.U[t] + tr.dK[:, t, :].T @ (m_t * tr.B[:, t])
+            lam = tr.K[:, t] * m_t
+        tr.mu = mu
+        return g.ravel()
+
+    def hessian(self, tr, kind):
+        """Exact (or Gauss–Newton) Hessian from forward sensitivities ``S_t = db_t/du``.
+
+        ``dc_t/du = [k_t ∘ S_t | dK_t ∘ b_t]``, ``S_{t+1} = P dc_t/du``; the
+        second-order terms are ``sum_t mu_t' (d2K_t ∘ b_t)`` on the diagonal
+        block of ``a_t`` and the cross terms ``(mu_t ∘ dK_t)' S_t``.
+        """
+        N, na, m = self.N, self.na, self.m
+        Gx = np.zeros((N, self.nx, self.n_var))
+        S = np.zeros((m, self.n_var))
+        second = kind == "exact"
+        Hs = np.zeros((self.n_var, self.n_var)) if second else None
+        if second:
+            if tr.mu is None:
+                self.gradient(tr)
+            _, _, d2K = _action_derivatives(self.model, tr.U, order=2)
+        for t in range(N):
+            k = t * na
+            D = np.empty((m, k + na))
+            D[:, :k] = tr.K[:, t, None] * S[:, :k]
+            D[:, k:] = tr.dK[:, t, :] * tr.B[:, t, None]
+            Gx[t, :, :k + na] = self.C @ D
+            if second:
+                mb = tr.mu[:, t] * tr.B[:, t]
+                Hs[k:k + na, k:k + na] += np.einsum("j,jab->ab", mb, d2K[:, t])
+                if k:
+                    cross = (tr.mu[:, t, None] * tr.dK[:, t, :]).T @ S[:, :k]     # (na, k)
+                    Hs[k:k + na, :k] += cross
+                    Hs[:k, k:k + na] += cross.T
+            if t < N - 1:
+                S[:, :k + na] = self.P @ D
+        tr.jac = Gx
+        H = self._condensed_gn(Gx)
+        return H + Hs if second else H
+
+
+class _ReliftOCP(_Condensed):
+    """The re-lifting prediction model ``x_{t+1} = F_hat(x_t, a_t)``."""
+
+    hessians = ("gauss-newton",)
+
+    def evaluate(self, x0, U):
+        from ..input_state import kernel_derivatives
+
+        mdl, N, nx, na = self.model, self.N, self.nx, self.na
+        KA, dKA = _action_derivatives(mdl, U)
+        X = np.empty((N + 1, nx))
+        X[0] = x0
+        A_t = np.empty((N, nx, nx))
+        B_t = np.empty((N, nx, na))
+        C = mdl.C_
+        for t in range(N):
+            kx, dkx = kernel_derivatives(mdl.state_kernel_, mdl.X_, X[t][None])
+            kx, dkx = kx[:, 0], dkx[:, 0, :]
+            X[t + 1] = C @ (kx * KA[:, t])
+            A_t[t] = C @ (KA[:, t, None] * dkx)
+            B_t[t] = C @ (kx[:, None] * dKA[:, t, :])
+        tr = _Traj(x0=x0, U=U, J=self._objective(x0, X, U), X=X, K=A_t, dK=B_t, B=None)
+        return tr
+
+    def gradient(self, tr):
+        N, na = self.N, self.na
+        g = np.empty((N, na))
+        lam = 2.0 * self.Wx[N] @ tr.X[N]                    # dJ/dx_N
+        for t in range(N - 1, -1, -1):
+            g[t] = 2.0 * self.Wa[t] @ tr.U[t] + tr.dK[t].T @ lam
+            if t > 0:
+                lam = 2.0 * self.Wx[t] @ tr.X[t] + tr.K[t].T @ lam
+        return g.ravel()
+
+    def hessian(self, tr, kind):
+        N, nx, na = self.N, self.nx, self.na
+        Gx = np.zeros((N, nx, self.n_var))
+        for t in range(N):
+            if t:
+                Gx[t] = tr.K[t] @ Gx[t - 1]
+            Gx[t, :, t * na:(t + 1) * na] += tr.dK[t]
+        tr.jac = Gx
+        return self._condensed_gn(Gx)
+
+
+def _action_derivatives(model, U, order=1):
+    from ..input_state import kernel_derivatives
+
+    return kernel_derivatives(model.input_kernel_, model.W_, U, order=order)
+
+
+# ------------------------------------------------------------------ SQP
+class _SQP:
+    """SQP on the condensed problem with an exact gradient and a chosen Hessian model."""
+
+    def __init__(self, problem, lo, hi, hessian, max_iter, tol, line_search=True, refresh_kind="gauss-newton"):
+        self.problem = problem
+        self.refresh_kind = refresh_kind
+        self.lo, self.hi = lo, hi
+        self.hessian = hessian
+        self.max_iter = max_iter
+        self.tol = tol
+        self.line_search = bool(line_search)
+
+    def _exact_kind(self):
+        return self.refresh_kind if self.refresh_kind in self.problem.hessians else "gauss-newton"
+
+    def solve(self, x0, U0, H0=None):
+        pb = self.problem
+        na = pb.na
+        u = np.clip(U0.ravel(), self.lo, self.hi)
+        tr = pb.evaluate(x0, u.reshape(-1, na))
+        g = pb.gradient(tr)
+        n_f, n_h = 1, 0
+        H = None
+        if self.hessian == "bfgs" and H0 is not None:
+            H = H0
+        status, ok, it = "iteration limit", True, 0
+        floor = 1e-8 * (1.0 + max(float(np.abs(w).max()) for w in pb.Wa))
+        noise = 1e-13 * (1.0 + abs(tr.J))
+        for it in range(1, self.max_iter + 1):
+            if H is None or self.hessian != "bfgs":
+                kind = self._exact_kind() if self.hessian == "bfgs" else self.hessian
+                H = pb.hessian(tr, kind)
+                n_h += 1
+            H = _positive_definite(H, floor)
+            d, _ = box_qp(H, g, self.lo - u, self.hi - u)
+            step = float(np.abs(d).max(initial=0.0))
+            slope = float(g @ d)
+            if step <= self.tol or -slope <= noise:
+                status = "converged"
+                break
+            t = 1.0
+            while True:
+                tr_new = pb.evaluate(x0, (u + t * d).reshape(-1, na))
+                n_f += 1
+                if not self.line_search or tr_new.J <= tr.J + 1e-4 * t * slope + noise:
+                    break
+                t *= 0.5
+                if t < 1e-8:
+                    break
+            if t < 1e-8:
+                status, ok = "line search failed", it > 1
+                break
+            g_new = pb.gradient(tr_new)
+            if self.hessian == "bfgs":
+                if t < 1.0:
+                    H = None                     # backtracked: the model was poor; refresh
+                else:
+                    H = _damped_bfgs(H, t * d, g_new - g)
+            u, tr, g = u + t * d, tr_new, g_new
+            if t == 1.0 and t * step <= self.tol:
+                status = "converged"
+                break
+        if not (np.isfinite(tr.J) and np.all(np.isfinite(u))):
+            ok, status = False, "non-finite iterate"
+        return u.reshape(-1, na), tr, H, {"status": status, "success": ok, "iterations": it,
+                                           "function_evaluations": n_f, "hessian_evaluations": n_h}
+
+
+# ------------------------------------------------------------------ IPOPT
+class _Ipopt:
+    """Single shooting in CasADi with IPOPT (the converged reference)."""
+
+    def __init__(self, mpc, ipopt_options=None, hessian_approximation="exact"):
+        import casadi as ca
+
+        mdl, c, N = mpc.model, mpc.cost, mpc.horizon
+        nx, na = mdl.n_states_, mdl.n_inputs_
+        if ipopt_options is not None and not isinstance(ipopt_options, dict):
+            raise TypeError(f"ipopt_options must be a dict; got {type(ipopt_options).__name__}")
+        if hessian_approximation not in ("exact", "limited-memory"):
+            raise ValueError("hessian_approximation must be 'exact' or 'limited-memory'; "
+                             f"got {hessian_approximation!r}")
+        U = ca.MX.sym("U", na, N)
+        x0 = ca.MX.sym("x0", nx)
+        w = c.discount ** np.arange(N)
+        J = ca.bilin(ca.DM(w[0] * c.Q), x0)
+        xs = [x0]
+        if mpc.formulation == "lifted":
+            lift, step = mdl.to_casadi_lifted()
+            b = lift(x0)
+            for t in range(N):
+                b, x = step(b, U[:, t])
+                xs.append(x)
+        else:
+            F = mdl.to_casadi()
+            x = x0
+            for t in range(N):
+                x = F(x, U[:, t])
+                xs.append(x)
+        for t in range(N):
+            Wx = c.Qf if t == N - 1 else w[t + 1] * c.Q
+            J += ca.bilin(ca.DM(Wx), xs[t + 1]) + ca.bilin(ca.DM(w[t] * c.R), U[:, t])
+        self.states = ca.Function("koopman_mpc_states", [ca.vec(U), x0], [ca.horzcat(*xs)])
+        opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.tol": float(mpc.tol),
+                "ipopt.hessian_approximation": hessian_approximation}
+        if mpc.max_iter is not None:
+            opts["ipopt.max_iter"] = int(mpc.max_iter)
+        for k, v in (ipopt_options or {}).items():
+            opts[k if k.startswith("ipopt.") or k in ("print_time",) else f"ipopt.{k}"] = v
+        try:
+            self.solver = ca.nlpsol("koopman_mpc", "ipopt", {"x": ca.vec(U), "p": x0, "f": J}, opts)
+        except RuntimeError as exc:
+            raise ValueError(f"invalid IPOPT options {sorted(ipopt_options or {})}: {exc}") from exc
+        lo, hi = mpc.a_bounds[:, 0], mpc.a_bounds[:, 1]
+        self.lbx, self.ubx = np.tile(lo, N), np.tile(hi, N)
+        self.mpc = mpc
+
+    def solve(self, x, U0):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = self.solver(x0=np.clip(U0.ravel(), self.lbx, self.ubx), p=x, lbx=self.lbx, ubx=self.ubx)
+        st = self.solver.stats()
+        u = np.asarray(r["x"]).ravel()
+        X = np.asarray(self.states(u, x)).T
+        return u.reshape(-1, self.mpc.n_actions), X, float(r["f"]), st
+
+
+# ------------------------------------------------------------------ controller
+class KoopmanMPC(MPCController):
+    """MPC on a learned :class:`~kncontrol.InputStateKoopman` model; ``mpc(x) -> a``.
+
+    Parameters
+    ----------
+    model : InputStateKoopman (fitted)
+    cost : QuadraticCost
+        Stage ``Q``, ``R`` (positive definite), terminal ``Qf``, discount.
+    horizon : int, optional
+        Overrides ``cost.horizon``.
+    formulation : {"lifted", "relift"}, default "lifted"
+        The prediction model (see the module docstring).
+    solver : {"sqp", "ipopt"}, default "sqp"
+    hessian : {"bfgs", "exact", "gauss-newton"}, optional
+        SQP Hessian model; default ``"bfgs"`` for ``"lifted"`` and
+        ``"gauss-newton"`` for ``"relift"`` (the only one it offers).
+    max_iter : int, optional
+        SQP iterations per step (default 3 for lifted, 50 for relift) or
+        IPOPT iterations (IPOPT's default).
+    tol : float, optional
+        SQP: stop when the QP step ``max |d|`` is below ``tol`` (default
+        ``1e-6``); IPOPT: its ``tol`` (default ``1e-10``).
+    warm_start : bool, default True
+        Start from the previous plan shifted by one step (padded with the
+        learned model's LQR loop).
+    initial_guess : {"lqr", "zero"}, default "lqr"
+        Cold-start actions: the LQR loop of the learned model's linearisation
+        at the origin, or zeros.
+    plant : Plant, optional
+        Only its action box and ``dt`` are used (the prediction model is the
+        learned one). Default: the action box of the model's training data
+        (``model.a_bounds_``).
+    a_bounds : (n_actions, 2), optional
+        The action box; overrides ``plant``.
+    blas_threads : int or None, default 1
+        BLAS threads during a solve (``None`` leaves them alone).
+    fallback : {"shift", "lqr", "zero"}, default "shift"
+        See :class:`MPCController`; the LQR fallback uses the learned model's
+        linearisation, not the plant's.
+    name : str, optional
+    **options
+        SQP: ``line_search`` (default True), ``refresh_every`` (recompute the
+        exact Hessian every so many steps; default never, apart from the
+        automatic refreshes). IPOPT: ``ipopt_options``,
+        ``hessian_approximation`` (``"exact"`` or ``"limited-memory"``).
+
+    Attributes
+    ----------
+    stats, failures, summary(), reset() : see :class:`MPCController`; each
+        record also holds ``function_evaluations`` and ``hessian_evaluations``.
+
+    Examples
+    --------
+    >>> from kncontrol import InputStateKoopman, QuadraticCost, sample_open_loop
+    >>> from models import cstr
+    >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+    ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+    >>> mpc = KoopmanMPC(model, QuadraticCost.create(2, 1, Q=1, R=1, Qf=3), horizon=10)
+    >>> a = mpc([0.2, -0.2])
+    >>> a.shape, mpc.failures, mpc.stats[0]["status"]
+    ((1,), 0, 'converged')
+    """
+
+    def __init__(self, model, cost, horizon=None, formulation: str = "lifted", *, solver: str = "sqp",
+                 hessian: str | None = None, max_iter: int | None = None, tol: float | None = None,
+                 warm_start: bool = True, initial_guess: str = "lqr", plant=None, a_bounds=None,
+                 blas_threads: int | None = 1, fallback: str = "shift", name: str | None = None,
+                 **options):
+        from ..input_state import InputStateKoopman
+        from ..plant import Plant
+        from .._validation import as_box
+
+        if not isinstance(model, InputStateKoopman):
+            raise TypeError(f"model must be an InputStateKoopman; got {type(model).__name__}")
+        if not hasattr(model, "Theta_"):
+            raise NotFittedError("the InputStateKoopman model is not fitted yet; call fit(snapshots) first")
+        if formulation not in _FORMULATIONS:
+            raise ValueError(f"formulation must be one of {_FORMULATIONS}; got {formulation!r}")
+        if solver not in _SOLVERS:
+            raise ValueError(f"solver must be one of {_SOLVERS}; got {solver!r}")
+        validate_options(options, f"KoopmanMPC(solver={solver!r})", _ALLOWED[solver])
+        if plant is not None and not isinstance(plant, Plant):
+            raise TypeError(f"plant must be a kncontrol.Plant or None; got {type(plant).__name__}")
+        if plant is not None and (plant.n_states, plant.n_actions) != (model.n_states_, model.n_inputs_):
+            raise ValueError(f"plant {plant.name!r} has {plant.n_states} states and {plant.n_actions} actions; "
+                             f"the model has {model.n_states_} and {model.n_inputs_}")
+        na = model.n_inputs_
+        if a_bounds is not None:
+            box = as_box(a_bounds, "a_bounds", na)
+        else:
+            box = plant.a_bounds if plant is not None else model.a_bounds_
+        x_box = plant.x_bounds if plant is not None else model.x_bounds_
+        surrogate = Plant(model.to_casadi("koopman_surrogate"), dt=plant.dt if plant is not None else 1.0,
+                          x_bounds=x_box, a_bounds=box, name="koopman-surrogate",
+                          on_out_of_bounds="ignore", source="InputStateKoopman one-step surrogate")
+        default_name = f"koopman-mpc-{formulation}" + ("-ipopt" if solver == "ipopt" else "")
+        super().__init__(surrogate, cost, horizon, fallback=fallback, name=name or default_name)
+        self.model, self.formulation, self.solver = model, formulation, solver
+        self.a_bounds = np.asarray(box, float)
+        if initial_guess not in _GUESSES:
+            raise ValueError(f"initial_guess must be one of {_GUESSES}; got {initial_guess!r}")
+        self.initial_guess, self.warm_start = initial_guess, bool(warm_start)
+        if tol is None:
+            tol = 1e-6 if solver == "sqp" else 1e-10
+        tol = float(tol)
+        if not (np.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be a positive number; got {tol!r}")
+        if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer))
+                                     or max_iter < 1):
+            raise ValueError(f"max_iter must be an integer >= 1 or None; got {max_iter!r}")
+        if blas_threads is not None and (isinstance(blas_threads, bool) or
+                                         not isinstance(blas_threads, (int, np.integer)) or blas_threads < 1):
+            raise ValueError(f"blas_threads must be a positive integer or None; got {blas_threads!r}")
+        self.tol, self.blas_threads = tol, blas_threads
+        N = self.horizon
+        if solver == "sqp":
+            problem = (_LiftedOCP if formulation == "lifted" else _ReliftOCP)(model, self.cost, N)
+            if hessian is None:
+                hessian = "bfgs" if formulation == "lifted" else "gauss-newton"
+            if hessian not in _HESSIANS:
+                raise ValueError(f"hessian must be one of {_HESSIANS}; got {hessian!r}")
+            if hessian == "exact" and formulation == "relift":
+                raise ValueError("hessian='exact' is implemented for formulation='lifted'; "
+                                 "use 'gauss-newton' or 'bfgs' for 'relift'")
+            self.max_iter = max_iter if max_iter is not None else (3 if formulation == "lifted" else 50)
+            self.hessian = hessian
+            refresh = options.get("refresh_every")
+            if refresh is not None and (isinstance(refresh, bool) or not isinstance(refresh, (int, np.integer))
+                                        or refresh < 1):
+                raise ValueError(f"refresh_every must be a positive integer or None; got {refresh!r}")
+            refresh_kind = options.get("refresh_hessian", "gauss-newton")
+            if refresh_kind not in ("exact", "gauss-newton"):
+                raise ValueError(f"refresh_hessian must be 'exact' or 'gauss-newton'; got {refresh_kind!r}")
+            self._impl = _SQP(problem, np.tile(self.a_bounds[:, 0], N), np.tile(self.a_bounds[:, 1], N),
+                              hessian, self.max_iter, tol, line_search=options.get("line_search", True),
+                              refresh_kind=refresh_kind)
+            self.refresh_every = refresh
+        else:
+            if hessian is not None:
+                raise ValueError("hessian= is an SQP option; for IPOPT use hessian_approximation=")
+            self.max_iter, self.hessian = max_iter, None
+            self._impl = _Ipopt(self, **options)
+        self._H = None
+        self._since_refresh = 0
+
+    # ---------------------------------------------------- learned-model LQR
+    @property
+    def lqr_gain(self) -> np.ndarray:
+        """Discrete LQR gain of the learned surrogate's linearisation at the origin."""
+        if self._K is None:
+            from ..input_state import kernel_derivatives
+
+            mdl = self.model
+            z, za = np.zeros((1, self.n_states)), np.zeros((1, self.n_actions))
+            kx, dkx = kernel_derivatives(mdl.state_kernel_, mdl.X_, z)
+            ka, dka = kernel_derivatives(mdl.input_kernel_, mdl.W_, za)
+            A = mdl.C_ @ (ka[:, 0, None] * dkx[:, 0, :])
+            B = mdl.C_ @ (kx[:, 0, None] * dka[:, 0, :])
+            Q, R = self.cost.Q, self.cost.R
+            S = sla.solve_discrete_are(A, B, Q, R)
+            self._K = np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
+        return self._K
+
+    def model_step(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """One step of the learned one-step surrogate ``F_hat(x, a)``."""
+        with np.errstate(all="ignore"):
+            return self.model._features(x[None], np.asarray(a, float).reshape(1, -1))[0] @ self.model.C_.T
+
+    # ------------------------------------------------------------- solving
+    def _guess(self, x):
+        g = self.shifted_guess(x) if self.warm_start else None
+        if g is not None:
+            return g[1], g[2]
+        return self.cold_guess(x, self.initial_guess)[1], 0
+
+    def _solve(self, x: np.ndarray) -> SolveOutcome:
+        U0, shift = self._guess(x)
+        t0 = time.perf_counter()
+        if self.solver == "ipopt":
+            U, X, J, st = self._impl.solve(x, U0)
+            return SolveOutcome(actions=U, states=X, success=bool(st.get("success", False)),
+                                status=str(st.get("return_status", "")), iterations=int(st.get("iter_count", 0)),
+                                objective=J, solver_time_s=time.perf_counter() - t0)
+        H0 = None
+        if self.hessian == "bfgs" and shift > 0 and self._H is not None:
+            if self.refresh_every is None or self._since_refresh < self.refresh_every:
+                H0 = _shift_hessian(self._H, shift, self.n_actions)
+        with _blas_threads(self.blas_threads):
+            U, tr, H, info = self._impl.solve(x, U0, H0)
+        if H0 is None:
+            self._since_refresh = 0
+        self._since_refresh += 1
+        if info["success"] and H is not None:
+            self._H = H
+        return SolveOutcome(actions=U, states=tr.X, success=info["success"], status=info["status"],
+                            iterations=info["iterations"], objective=tr.J,
+                            solver_time_s=time.perf_counter() - t0,
+                            extra={"function_evaluations": info["function_evaluations"],
+                                   "hessian_evaluations": info["hessian_evaluations"]})
+
+    def _reset_solver(self) -> None:
+        self._H = None
+        self._since_refresh = 0
+
+    def predict(self, x, actions) -> np.ndarray:
+        """States ``(N + 1, n_states)`` predicted by this controller's formulation for a plan."""
+        if self.formulation == "lifted":
+            return self.model.rollout(x, actions)[0]
+        return self.model.rollout_relift(x, actions)[0]
