@@ -64,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--m", type=_positive_int, default=1000, help="snapshots for the learned models (default 1000)")
     cp.add_argument("--candidates", type=_positive_int, default=512,
                     help="candidate policies per synthesis (default 512)")
-    cp.add_argument("--workers", type=_positive_int, default=1, help="local worker processes (default 1)")
+    cp.add_argument("--workers", type=_positive_int, default=None,
+                    help="local worker processes (default: min(2, CPU count))")
     cp.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a dask.distributed scheduler")
     cp.add_argument("--sweep", default=None, metavar="seeds=A:B", help="aggregate tables over seeds A..B-1")
     cp.add_argument("--only", default=None, help="comma-separated strategy keys to run (default all)")

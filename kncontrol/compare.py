@@ -71,6 +71,7 @@ class Settings:
     n_candidates: int = 512
     n_x0_synthesis: int = 50
     horizon: int = 25
+    n_candidates_open_loop: int = 128
     workers: int = 1
     only: tuple | None = None
     dask: str | None = None
@@ -103,8 +104,14 @@ def initial_states(orbits: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-0.25, 0.25, (orbits, 2))
 
 
-def learn_artefacts(settings: Settings, needed: set, log: Callable[[str], None]) -> dict:
-    """Learn the data-driven models and synthesise the explicit laws the strategies need."""
+def _learn_task(task: str, settings: Settings) -> dict:
+    """One unit of learning (runs in a worker process when ``workers > 1``).
+
+    ``kn_synthesis_N``: KN model on the N-parameter family + synthesis;
+    ``ol_radial`` / ``ol_linear_radial``: the input–state models;
+    ``ol_synthesis_N``: open-loop synthesis on the linear–radial input–state model
+    (refitted in the task: the same seeded data gives the same model).
+    """
     from models import cstr
 
     from .input_state import InputStateKoopman
@@ -114,43 +121,71 @@ def learn_artefacts(settings: Settings, needed: set, log: Callable[[str], None])
     from .studies.cstr_synthesis import cstr_cost
     from .synthesis import synthesize
 
+    _limit_blas(settings)
+    t0 = time.perf_counter()
     plant = cstr.plant()
-    art: dict = {"timings": {}}
     X0_syn = np.random.default_rng(settings.seed + 10_000).uniform(-0.25, 0.25, (settings.n_x0_synthesis, 2))
     cost = cstr_cost()
-    for n in (2, 3):
-        key = f"kn_synthesis_{n}"
-        if key not in needed:
-            continue
-        t0 = time.perf_counter()
+    if task.startswith("kn_synthesis_"):
+        n = int(task[-1])
         fam = cstr.policy_family(n)
         data = sample_snapshots(plant, fam, settings.m, method="uniform", seed=settings.seed + n)
         model = KoopmanNemytskii().fit(data, family=fam)
         res = synthesize(model, fam, cost, X0_syn, n_candidates=settings.n_candidates, seed=settings.seed)
-        art[key] = {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
-                    "sos_params": res.sos_params}
-        art["timings"][key] = time.perf_counter() - t0
-        log(f"{key}: v* = {np.round(res.params, 4).tolist()} ({art['timings'][key]:.1f} s)")
-    ol_needed = {k for k in needed if k.startswith("ol_")}
-    if ol_needed:
-        t0 = time.perf_counter()
+        out = {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
+               "sos_params": res.sos_params}
+    else:
         data = sample_open_loop(plant, settings.m, method="uniform", seed=settings.seed + 7)
-        for kind, kernel in (("linear_radial", LinearRadialKernel(k=2)), ("radial", RadialKernel(k=2))):
-            if f"ol_{kind}" in needed or (kind == "linear_radial" and ol_needed & {"ol_synthesis_2", "ol_synthesis_3"}):
-                art[f"ol_{kind}"] = InputStateKoopman(state_kernel=kernel).fit(data)
-        art["timings"]["open_loop_models"] = time.perf_counter() - t0
-        for n in (2, 3):
-            key = f"ol_synthesis_{n}"
-            if key not in needed:
-                continue
-            t1 = time.perf_counter()
+        kernel = RadialKernel(k=2) if task == "ol_radial" else LinearRadialKernel(k=2)
+        model = InputStateKoopman(state_kernel=kernel).fit(data)
+        if task in ("ol_radial", "ol_linear_radial"):
+            out = model
+        else:
+            n = int(task[-1])
             fam = cstr.policy_family(n)
-            res = synthesize(art["ol_linear_radial"], fam, cost, X0_syn, n_candidates=settings.n_candidates,
+            res = synthesize(model, fam, cost, X0_syn, n_candidates=settings.n_candidates_open_loop,
                              seed=settings.seed)
-            art[key] = {"params": res.params, "predicted_cost": res.predicted_cost,
-                        "data_hash": art["ol_linear_radial"].data_hash_, "sos_params": res.sos_params}
-            art["timings"][key] = time.perf_counter() - t1
-            log(f"{key}: v* = {np.round(res.params, 4).tolist()} ({art['timings'][key]:.1f} s)")
+            out = {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
+                   "sos_params": res.sos_params}
+    return {"task": task, "value": out, "seconds": time.perf_counter() - t0}
+
+
+def _limit_blas(settings: Settings) -> None:
+    """One BLAS thread per worker process: two processes x two threads on two cores
+    oversubscribe the machine and slow dense algebra several-fold."""
+    if settings.workers > 1:
+        try:
+            from threadpoolctl import threadpool_limits
+
+            threadpool_limits(1)
+        except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+            pass
+
+
+def learn_artefacts(settings: Settings, needed: set, log: Callable[[str], None]) -> dict:
+    """Learn the data-driven models and synthesise the explicit laws the strategies need."""
+    order = ["ol_synthesis_3", "ol_synthesis_2", "ol_linear_radial", "ol_radial", "kn_synthesis_3", "kn_synthesis_2"]
+    tasks = [t for t in order if t in needed]
+    art: dict = {"timings": {}}
+
+    def record(r):
+        art[r["task"]] = r["value"]
+        art["timings"][r["task"]] = r["seconds"]
+        v = r["value"]
+        extra = f"v* = {np.round(v['params'], 4).tolist()} " if isinstance(v, dict) else ""
+        log(f"learned {r['task']}: {extra}({r['seconds']:.1f} s)")
+
+    if settings.workers > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=settings.workers, mp_context=mp.get_context("spawn")) as pool:
+            futs = [pool.submit(_learn_task, t, settings) for t in tasks]
+            for f in progress_bar(futs, desc="learning"):
+                record(f.result())
+    else:
+        for t in progress_bar(tasks, desc="learning"):
+            record(_learn_task(t, settings))
     return art
 
 
@@ -217,21 +252,29 @@ def run_orbits(key: str, art: dict, settings: Settings, X0: np.ndarray, controll
 
 def _worker(args):
     key, art, settings, X0 = args
+    _limit_blas(settings)
     return run_orbits(key, art, settings, X0)
 
 
-def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 1000, workers: int = 1,
+def default_workers() -> int:
+    import os
+
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 1000, workers: int | None = None,
                    only=None, out=None, figures: bool = True, n_candidates: int = 512, dask: str | None = None,
                    verbose: bool = True, extra_strategies: dict | None = None) -> ComparisonResult:
     """Run the comparison; see the module docstring. ``extra_strategies`` maps
     ``key -> (name, controller)`` for user-supplied rows (e.g. a test's failing one)."""
     t_start = time.perf_counter()
+    workers = default_workers() if workers is None else workers
     only_keys = tuple(KEYS) if only is None else tuple(only)
     bad = sorted(set(only_keys) - set(KEYS))
     if bad:
         raise ValueError(f"only: unknown strategy key(s) {bad}; expected a subset of {KEYS}")
     settings = Settings(orbits=orbits, steps=steps, seed=seed, m=m, n_candidates=n_candidates,
-                        workers=workers, only=only_keys, dask=dask)
+                        n_candidates_open_loop=max(16, n_candidates // 4), workers=workers, only=only_keys, dask=dask)
     lines: list[str] = []
 
     def log(msg: str):
@@ -315,7 +358,9 @@ def _rows(results: dict, art: dict, settings: Settings) -> list:
     if "lqr" in results and "error" not in results["lqr"]:
         lqr_cost = _geomean(_orbit_costs(results["lqr"]))
     rows = []
-    for key, r in results.items():
+    ordered = [k for k in KEYS if k in results] + [k for k in results if k not in KEYS]
+    for key in ordered:
+        r = results[key]
         paper = PAPER_TABLE.get(key)
         row = {"key": key, "name": r.get("name", names.get(key, key))}
         if "error" in r:
@@ -375,11 +420,33 @@ def table_markdown(res: ComparisonResult) -> str:
         "Which LQR: `lqr` is the paper's continuous-time gain (python-control `lqr` on (Ac, Bc), Q = I, R = 1) "
         "applied with zero-order hold; `lqr_discrete` is the discrete-time gain of the sampled linearisation "
         "(`dlqr` on (A, B)), which is the optimal linear law for the sampled cost.\n\n"
-        "Differences from the paper: see docs/studies/compare.md. In short: a converged NMPC on the true model "
-        "(horizon 25, terminal cost 3|x|^2) does not lose to LQR here; the paper's 3.6x NMPC cost is not "
-        "reproduced. Our Koopman MPC solves the lifted model's optimal-control problem over the actions only, "
-        "which is why it runs in milliseconds rather than the paper's minutes.\n")
+        + _differences(res)
+    )
     return head + "\n".join(body) + "\n" + notes
+
+
+def _differences(res: ComparisonResult) -> str:
+    """Where this run differs from the paper, stated from this run's numbers."""
+    rows = {r["key"]: r for r in res.rows if r.get("cost") is not None}
+    out = ["Differences from the paper (computed from this run; see docs/studies/compare.md):\n"]
+    if "nmpc_do_mpc" in rows and "lqr" in rows:
+        ratio = rows["nmpc_do_mpc"]["cost"] / rows["lqr"]["cost"]
+        verdict = "does not lose to" if ratio <= 1.0 + 1e-3 else "loses to"
+        out.append(f"- NMPC vs LQR: the converged do-mpc NMPC on the true model (horizon {res.settings.horizon}, "
+                   f"terminal cost 3|x|^2) costs {ratio:.3f}x LQR here, i.e. it {verdict} LQR; the paper reports "
+                   f"{0.236 / 0.065:.2f}x. docs/nmpc_vs_lqr.md tests horizon, terminal cost and initial guess.")
+    for key, label in (("koopman_mpc_radial", "radial"), ("koopman_mpc_linear_radial", "linear-radial")):
+        if key in rows and "lqr" in rows:
+            r = rows[key]
+            out.append(f"- Koopman MPC ({label}): cost {r['cost'] / rows['lqr']['cost']:.3f}x LQR (paper "
+                       f"{PAPER_TABLE[key][0] / PAPER_LQR_COST:.2f}x), {_fmt_time(r['time_per_step_s'])} per step "
+                       f"(paper {_fmt_time(PAPER_TABLE[key][1])}): the MPC optimises over the horizon's actions "
+                       "only, with exact sensitivities of the coefficient recursion, instead of carrying the "
+                       "m x horizon coefficients as decision variables.")
+    if "lqr" in rows:
+        out.append(f"- Absolute costs differ from the paper's because the 12 initial states are not published "
+                   f"(ours: uniform in X, seed {res.settings.seed}); compare the cost / LQR columns.")
+    return "\n".join(out) + "\n"
 
 
 def write_outputs(res: ComparisonResult, out, figures: bool, log_lines: list) -> Path:

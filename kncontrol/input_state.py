@@ -31,7 +31,7 @@ import functools
 
 import numpy as np
 
-from ._validation import as_batch, check_finite, check_no_kwargs
+from ._validation import as_batch, check_finite, check_no_kwargs, check_positive
 from .edmd import KernelEDMD
 from .kernels import LinearRadialKernel, RadialKernel
 
@@ -39,7 +39,7 @@ __all__ = ["InputStateKoopman", "kernel_derivatives"]
 
 _OPTIONS = ("sparsity_target", "scale_factors", "regularization_grid", "drop_origin",
             "selection_subsample", "seed")
-EVALUATE_METHODS = ("auto", "exact", "rank", "loop")
+EVALUATE_METHODS = ("auto", "exact", "loop")
 
 
 @functools.lru_cache(maxsize=None)
@@ -154,11 +154,6 @@ class InputStateKoopman(KernelEDMD):
     regularization : float or "auto"
         ``beta`` in :math:`\Theta = (G + m\beta I)^{-1}`, or chosen by
         leave-one-out error (see :class:`~kncontrol.edmd.KernelEDMD`).
-    rank : int, optional
-        Rank-``r`` compression of the propagator ``P`` (see
-        :class:`~kncontrol.edmd.KernelEDMD`), used by
-        ``evaluate(method="rank")``. One-step predictions, rollouts and the
-        MPC always use the full model.
     scales : {"auto", "sparsity", "fixed"}
     add_equilibrium : bool or None, default None
         Append the datum ``(x, a) = (0, 0) -> 0`` (Bold et al.), so that a
@@ -206,17 +201,20 @@ class InputStateKoopman(KernelEDMD):
     _fit_kwargs: tuple = ()
     _chunk_columns = 2048
 
-    def __init__(self, state_kernel=None, action_kernel=None, regularization="auto", rank=None,
-                 scales="auto", add_equilibrium=None, **kwargs):
+    def __init__(self, state_kernel=None, action_kernel=None, regularization="auto", scales="auto",
+                 add_equilibrium=None, **kwargs):
         check_no_kwargs(kwargs, "InputStateKoopman", _OPTIONS)
+        # No rank-r option: the composed recursion of evaluate() cannot share a
+        # per-policy matrix, and a compressed P is amplified by |C| (measured
+        # 10-30 % cost errors on the CSTR at r = 100-300), so only the full model is offered.
         super().__init__(state_kernel=state_kernel, input_kernel=action_kernel,
-                         regularization=regularization, rank=rank, scales=scales, **kwargs)
+                         regularization=regularization, rank=None, scales=scales, **kwargs)
         self.action_kernel = action_kernel
         self.add_equilibrium = add_equilibrium
 
     def get_params(self) -> dict:
         return {"state_kernel": self.state_kernel, "action_kernel": self.action_kernel,
-                "regularization": self.regularization, "rank": self.rank, "scales": self.scales,
+                "regularization": self.regularization, "scales": self.scales,
                 "add_equilibrium": self.add_equilibrium, "sparsity_target": self.sparsity_target}
 
     @property
@@ -317,9 +315,7 @@ class InputStateKoopman(KernelEDMD):
         if arr.shape[1] == 0:
             raise ValueError(f"{name} must hold at least one step; got shape {arr.shape}")
         if steps is not None:
-            from .edmd import _check_steps
-
-            steps = _check_steps(steps)
+            steps = int(check_positive(steps, "steps", integer=True))
             if arr.shape[1] != steps:
                 raise ValueError(f"{name} has the wrong length: expected {steps} steps instead of "
                                  f"{arr.shape[1]} (shape {arr.shape})")
@@ -490,14 +486,20 @@ class InputStateKoopman(KernelEDMD):
             ``u(x_hat_t | v)`` in both cases.
         batch_size : policies per chunk (all of a chunk's policies × initial
             states are propagated as one matrix product per step).
-        method : {"auto", "exact", "rank", "loop"}
-            ``"exact"`` (the default for ``"auto"``) is the batched lifted
-            recursion; ``"rank"`` uses the rank-``r`` factors ``P ~= A B^T``
-            (needs ``rank``; an approximation: check its error on your model,
-            the recursion amplifies errors in ``P`` by the norm of ``C``);
-            ``"loop"`` is the literal per-policy, per-state recursion
+        method : {"auto", "exact", "loop"}
+            ``"exact"`` (= ``"auto"``) is the batched lifted recursion;
+            ``"loop"`` the literal per-policy, per-state recursion
             :math:`\alpha^{t+1} = \Theta(k_A(a_t) \circ (G_{XY}\alpha^t))` (a
             reference, slow).
+
+        Notes
+        -----
+        Unlike the Koopman–Nemytskii evaluation, where a policy's kernel
+        vector is shared by all initial states (so the recursion can run on
+        the readout side, independent of ``n_x0``), here the action kernel
+        vector depends on each predicted state: every (policy, initial
+        state) pair carries its own ``m``-vector, and a step costs one
+        ``m x m`` matrix product per pair, ``2 m^2 n_policies n_x0`` flops.
 
         Examples
         --------
@@ -534,8 +536,6 @@ class InputStateKoopman(KernelEDMD):
             raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS}; got {action_cost!r}")
         if method not in EVALUATE_METHODS:
             raise ValueError(f"method must be one of {EVALUATE_METHODS}; got {method!r}")
-        if method == "rank" and self.rank is None:
-            raise ValueError("method='rank' needs a model fitted with rank=r")
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer; got {batch_size!r}")
         Vb = family.check_params(V, "V")
@@ -555,17 +555,16 @@ class InputStateKoopman(KernelEDMD):
         KX0 = self.state_kernel_.gram(self.X_, X0b)                     # (m, n_x0)
         for s in chunks:
             Vc = Vb[s:s + int(batch_size)]
-            out[s:s + Vc.shape[0]] = self._evaluate_batch(cost, Vc, X0b, KX0, family, action_cost,
-                                                          method == "rank")
+            out[s:s + Vc.shape[0]] = self._evaluate_batch(cost, Vc, X0b, KX0, family, action_cost)
         return out
 
-    def _evaluate_batch(self, cost, Vc, X0, KX0, family, action_cost, use_rank):
+    def _evaluate_batch(self, cost, Vc, X0, KX0, family, action_cost):
         """Composed recursion for all ``(policy, x0)`` pairs of a chunk as one batch of columns.
 
         Column ``p * n_x0 + i`` is policy ``p`` from ``x0_i``. Per step: the
         policy's actions at the predicted states, the action kernel columns,
         ``c = k_A ∘ b``, then ``x_hat = C c`` and ``b = P c`` (one matrix
-        product for the whole batch; with ``rank``, ``b = A (B^T c)``).
+        product for the whole batch).
         """
         from .operators import KoopmanNemytskii
 
@@ -580,8 +579,6 @@ class InputStateKoopman(KernelEDMD):
         if action_cost == "observable" and T > 1:
             UY = family.outer_unchecked(self.Y_, Vc)                     # (n_p, m, n_a)
             ThU = np.einsum("ij,pja->pia", self.Theta_, UY)             # Theta u(Y | v)
-        if use_rank:
-            Af, Bf, _ = self.propagator_factors_
         for t in range(T):
             A = family.eval_unchecked(Xh, Vr)
             c = self.input_kernel_.gram(self.W_, A) * b
@@ -591,7 +588,7 @@ class InputStateKoopman(KernelEDMD):
                 cc = c.reshape(-1, n_p, n0)
                 Ahat[:, t] = np.einsum("pja,jpn->pna", ThU, cc)
             if t < T - 1:
-                b = Af @ (Bf.T @ c) if use_rank else self._propagate(c)
+                b = self._propagate(c)
         return KoopmanNemytskii._accumulate(self, cost, family, Vc, X0, Xhat, Ahat, action_cost)
 
     def _evaluate_loop(self, cost, v, X0, family, action_cost):

@@ -99,13 +99,14 @@ def test_rollout_is_the_operator_recursion_not_relifting(conditioned_model):
     assert np.max(np.abs(relift - roll)) > 0                     # different predictors after
 
 
-def test_reduced_recursion_agrees_with_dense_recursion():
+def test_reduced_recursion_agrees_with_dense_recursion(monkeypatch):
+    monkeypatch.setattr(KoopmanNemytskii, "_union_chunk", 7)   # several chunks, uneven last one
     p, f = cstr.plant(), cstr.policy_family(2)
     data = sample_snapshots(p, f, 300, seed=3)
     m = fixed_model(data, f)
     cost = QuadraticCost.create(2, 1, Q=1, R=1, Qf=3, horizon=15)
     rng = np.random.default_rng(0)
-    V, X0 = rng.uniform(-1, 1, (70, 2)), rng.uniform(-0.25, 0.25, (9, 2))
+    V, X0 = rng.uniform(-1, 1, (24, 2)), rng.uniform(-0.25, 0.25, (9, 2))
     for reading in ("observable", "plugin"):
         J_red = m.evaluate(cost, V, X0, action_cost=reading)
         J_dense = m.evaluate(cost, V, X0, action_cost=reading, method="dense")

@@ -20,39 +20,42 @@ with the predicted states ``x_t`` of one of two formulations:
 
 Solvers
 -------
-``solver="sqp"`` (default): a sequential quadratic programming method on the
-condensed problem. Each iteration evaluates the cost by a forward sweep and
-its exact gradient by an adjoint sweep of the recursion (the recursion is
-bilinear in ``(k_A(a_t), b_t)``, so both are ``N`` matrix–vector products
-with ``P``, and ``d k_A/da`` comes from the Wendland profile), then solves the
-box-constrained QP in the ``N n_actions`` actions exactly (primal active set)
-and takes an Armijo step. The Hessian model (``hessian=``):
+``solver="sqp"`` (default): sequential quadratic programming on the
+condensed problem. The recursion is bilinear in ``(k_A(a_t), b_t)``, so its
+derivatives are matrix products: one forward pass computes the trajectory
+together with the forward sensitivities ``S_t = db_t/du`` (column 0 of each
+product with ``P`` is the trajectory, the others the sensitivities, up to
+``N n_actions`` columns), which give the exact gradient and the
+Gauss–Newton Hessian; ``d k_A/da`` comes from the Wendland profile. The
+box-constrained QP in the ``N n_actions`` actions is solved exactly (primal
+active set) and an Armijo step is taken on the true objective.
 
-- ``"exact"``: the exact Hessian of the condensed problem, from forward
-  sensitivities of the recursion and second-order adjoint terms (``N``
-  matrix–matrix products with up to ``N n_actions`` columns);
-- ``"gauss-newton"``: the same sensitivities without the second-order terms;
-- ``"bfgs"`` (lifted default): the exact Hessian on a cold start, then the
-  previous step's Hessian shifted by one stage and updated by damped BFGS
-  with the exact gradients; it is recomputed exactly when an iteration has
-  to backtrack or a solve reaches its iteration limit. Steps then cost two
-  sweeps per iteration.
+- ``hessian="gauss-newton"`` (default): positive definite by construction.
+- ``hessian="exact"``: adds the second-order terms (one adjoint sweep for
+  ``mu_t = dJ/dc_t``); quadratic convergence near a solution, but the lifted
+  objective is not convex away from it, so it is meant for converged solves
+  from good starts (indefinite Hessians are floored at the curvature of the
+  action penalty).
 
-Relift problems are cheap (``O(N m)`` per sweep) and use the exact
-Gauss–Newton Hessian by default.
-
-Because the gradient is exact, every fixed point of the iteration is a KKT
-point of the same NLP, whichever Hessian model is used.
+Lifted default: a *real-time iteration* (``max_iter=1``): one Gauss–Newton QP
+per sampling instant, from the previous plan shifted by one step, and
+``cold_max_iter=3`` iterations after a reset. Because the gradient is exact,
+the fixed points of the iteration are the KKT points of the NLP; with
+``max_iter`` large and ``tol`` small it is a converged solver (it matches
+IPOPT to ``1e-9`` in the tests). Relift problems cost ``O(N m)`` per pass and
+are iterated to convergence by default.
 
 ``solver="ipopt"``: the straightforward reference: single shooting in CasADi
-(MX, with ``P``, ``C`` and the centres as DM constants inside one lifted step
-Function called ``N`` times), exact Hessian by CasADi's AD, IPOPT, tight
-tolerance, warm-started with the shifted plan.
+(MX, with ``P``, ``C`` and the centres as DM constants inside one lifted
+step Function called ``N`` times), exact Hessian by CasADi's AD, IPOPT with
+tolerance ``1e-10``, warm-started with the shifted plan and bound multipliers
+(``warm_start_init_point``, ``mu_init = 1e-6``, as the NMPC baseline does).
 
-Matrix–vector products with a dense ``m x m`` matrix are memory bound; on a
-loaded machine multi-threaded BLAS is many times slower for them than one
-thread, so the SQP limits BLAS to ``blas_threads`` threads (default 1, via
-``threadpoolctl`` when installed) during each solve.
+Matrix products with the dense ``m x m`` matrix ``P`` are memory bound for
+few columns; on a loaded machine multi-threaded BLAS is many times slower
+for them than one thread, so the SQP limits BLAS to ``blas_threads`` threads
+(default 1, via ``threadpoolctl`` when it is installed) during each solve.
+See ``docs/koopman_mpc.md`` for measured times.
 """
 from __future__ import annotations
 
@@ -70,9 +73,9 @@ __all__ = ["KoopmanMPC", "box_qp"]
 
 _FORMULATIONS = ("lifted", "relift")
 _SOLVERS = ("sqp", "ipopt")
-_HESSIANS = ("bfgs", "exact", "gauss-newton")
+_HESSIANS = ("gauss-newton", "exact")
 _GUESSES = ("lqr", "zero")
-_ALLOWED = {"sqp": ("line_search", "refresh_every", "refresh_hessian"), "ipopt": ("ipopt_options", "hessian_approximation")}
+_ALLOWED = {"sqp": ("line_search",), "ipopt": ("ipopt_options", "hessian_approximation")}
 
 
 # ------------------------------------------------------------------ BLAS threads
@@ -155,48 +158,23 @@ def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, x0=None
 
 
 def _positive_definite(H: np.ndarray, floor: float) -> np.ndarray:
-    """``H`` if it is positive definite, else ``H + (floor - lambda_min) I``."""
+    """``H`` with its eigenvalues below ``floor`` raised to ``floor`` (unchanged if they are not)."""
     H = 0.5 * (H + H.T)
-    try:
-        np.linalg.cholesky(H)
+    ev, V = np.linalg.eigh(H)
+    if ev[0] >= floor:
         return H
-    except np.linalg.LinAlgError:
-        ev = float(np.linalg.eigvalsh(H)[0])
-        return H + (floor - ev) * np.eye(H.shape[0])
-
-
-def _damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Powell-damped BFGS update of a positive definite ``B`` (Nocedal & Wright, Proc. 18.2)."""
-    Bs = B @ s
-    sBs = float(s @ Bs)
-    if sBs <= 1e-300:
-        return B
-    sy = float(s @ y)
-    if sy < 0.2 * sBs:
-        th = 0.8 * sBs / (sBs - sy)
-        y = th * y + (1.0 - th) * Bs
-        sy = float(s @ y)
-    return B - np.outer(Bs, Bs) / sBs + np.outer(y, y) / sy
-
-
-def _shift_hessian(H: np.ndarray, s: int, na: int) -> np.ndarray:
-    """The Hessian of the shifted problem: drop the first ``s`` stages, repeat the last diagonal block."""
-    n = H.shape[0]
-    k = s * na
-    if k <= 0:
-        return H.copy()
-    out = np.zeros_like(H)
-    if k < n:
-        out[: n - k, : n - k] = H[k:, k:]
-    last = H[n - na:, n - na:]
-    for j in range(max(n - k, 0), n, na):
-        out[j:j + na, j:j + na] = last
-    return out
+    return (V * np.maximum(ev, floor)) @ V.T
 
 
 # ------------------------------------------------------------ the two problems
 class _Traj:
-    """One evaluation of the condensed problem at ``(x0, U)``."""
+    """One evaluation of the condensed problem at ``(x0, U)``: objective ``J``, states ``X``.
+
+    Lifted: ``K``, ``dK`` are the action kernel columns and their gradients,
+    ``B`` the coefficients ``b_t``, ``mu`` the adjoint. Relift: ``K``, ``dK``
+    hold the stage Jacobians ``A_t = dF/dx``, ``B_t = dF/da``. ``jac`` holds
+    ``d x_{t+1} / du`` once computed.
+    """
 
     __slots__ = ("x0", "U", "J", "X", "K", "dK", "B", "mu", "jac")
 
@@ -277,40 +255,66 @@ class _LiftedOCP(_Condensed):
         tr.mu = mu
         return g.ravel()
 
-    def hessian(self, tr, kind):
-        """Exact (or Gauss–Newton) Hessian from forward sensitivities ``S_t = db_t/du``.
+    def linearize(self, x0, U, kind="gauss-newton"):
+        """Trajectory, exact gradient and Hessian (``kind``) from one forward pass with sensitivities.
 
-        ``dc_t/du = [k_t ∘ S_t | dK_t ∘ b_t]``, ``S_{t+1} = P dc_t/du``; the
-        second-order terms are ``sum_t mu_t' (d2K_t ∘ b_t)`` on the diagonal
-        block of ``a_t`` and the cross terms ``(mu_t ∘ dK_t)' S_t``.
+        Column 0 of each product with ``P`` is ``c_t`` (the forward sweep),
+        the others ``dc_t/du = [k_t ∘ S_t | dK_t ∘ b_t]`` with
+        ``S_{t+1} = P dc_t/du`` (``S_t = db_t/du``). With ``G_t = C dc_t/du``
+        the gradient ``2 Wa a + sum_t G_t' 2 W x_{t+1}`` is exact and the
+        Gauss–Newton Hessian is ``2 Wa + sum_t 2 G_t' W G_t``. ``kind="exact"``
+        adds the second-order terms, which need the adjoint ``mu_t = dJ/dc_t``
+        (one more sweep): ``mu_t' (d2K_t ∘ b_t)`` on the diagonal block of
+        ``a_t`` and the cross terms ``(mu_t ∘ dK_t)' S_t``.
         """
-        N, na, m = self.N, self.na, self.m
-        Gx = np.zeros((N, self.nx, self.n_var))
-        S = np.zeros((m, self.n_var))
+        mdl, N, na, m, nx = self.model, self.N, self.na, self.m, self.nx
         second = kind == "exact"
-        Hs = np.zeros((self.n_var, self.n_var)) if second else None
-        if second:
-            if tr.mu is None:
-                self.gradient(tr)
-            _, _, d2K = _action_derivatives(self.model, tr.U, order=2)
+        K, dK = _action_derivatives(mdl, U)
+        X = np.empty((N + 1, nx))
+        X[0] = x0
+        Bm = np.empty((m, N))
+        Gx = np.zeros((N, nx, self.n_var))
+        M = np.empty((m, 1 + self.n_var))
+        S = np.zeros((m, self.n_var))
+        cross_rows = [] if second else None
+        b = mdl.state_kernel_.gram(mdl.X_, x0[None])[:, 0]
         for t in range(N):
+            Bm[:, t] = b
             k = t * na
-            D = np.empty((m, k + na))
-            D[:, :k] = tr.K[:, t, None] * S[:, :k]
-            D[:, k:] = tr.dK[:, t, :] * tr.B[:, t, None]
-            Gx[t, :, :k + na] = self.C @ D
+            M[:, 0] = K[:, t] * b
+            M[:, 1:1 + k] = K[:, t, None] * S[:, :k]
+            M[:, 1 + k:1 + k + na] = dK[:, t, :] * b[:, None]
             if second:
-                mb = tr.mu[:, t] * tr.B[:, t]
-                Hs[k:k + na, k:k + na] += np.einsum("j,jab->ab", mb, d2K[:, t])
-                if k:
-                    cross = (tr.mu[:, t, None] * tr.dK[:, t, :]).T @ S[:, :k]     # (na, k)
-                    Hs[k:k + na, :k] += cross
-                    Hs[:k, k:k + na] += cross.T
+                cross_rows.append(S[:, :k].copy())
+            out = self.C @ M[:, :1 + k + na]
+            X[t + 1] = out[:, 0]
+            Gx[t, :, :k + na] = out[:, 1:]
             if t < N - 1:
-                S[:, :k + na] = self.P @ D
+                R = self.P @ M[:, :1 + k + na]
+                b = R[:, 0]
+                S[:, :k + na] = R[:, 1:]
+        tr = _Traj(x0=x0, U=U, J=self._objective(x0, X, U), X=X, K=K, dK=dK, B=Bm)
         tr.jac = Gx
+        g = np.concatenate([2.0 * self.Wa[t] @ U[t] for t in range(N)])
+        for t in range(N):
+            g += Gx[t].T @ (2.0 * self.Wx[t + 1] @ X[t + 1])
         H = self._condensed_gn(Gx)
-        return H + Hs if second else H
+        if second:
+            self.gradient(tr)                                   # the adjoint mu
+            _, _, d2K = _action_derivatives(mdl, U, order=2)
+            for t in range(N):
+                k = t * na
+                mb = tr.mu[:, t] * Bm[:, t]
+                H[k:k + na, k:k + na] += np.einsum("j,jab->ab", mb, d2K[:, t])
+                if k:
+                    cross = (tr.mu[:, t, None] * dK[:, t, :]).T @ cross_rows[t]        # (na, k)
+                    H[k:k + na, :k] += cross
+                    H[:k, k:k + na] += cross.T
+        return tr, g, H
+
+    def hessian(self, tr, kind):
+        """The Hessian of ``kind`` at the trajectory ``tr`` (recomputes the sensitivities)."""
+        return self.linearize(tr.x0, tr.U, kind)[2]
 
 
 class _ReliftOCP(_Condensed):
@@ -347,6 +351,10 @@ class _ReliftOCP(_Condensed):
                 lam = 2.0 * self.Wx[t] @ tr.X[t] + tr.K[t].T @ lam
         return g.ravel()
 
+    def linearize(self, x0, U, kind="gauss-newton"):
+        tr = self.evaluate(x0, U)
+        return tr, self.gradient(tr), self.hessian(tr, kind)
+
     def hessian(self, tr, kind):
         N, nx, na = self.N, self.nx, self.na
         Gx = np.zeros((N, nx, self.n_var))
@@ -366,38 +374,41 @@ def _action_derivatives(model, U, order=1):
 
 # ------------------------------------------------------------------ SQP
 class _SQP:
-    """SQP on the condensed problem with an exact gradient and a chosen Hessian model."""
+    """SQP on the condensed problem: exact gradient, Gauss–Newton or exact Hessian, exact box QP.
 
-    def __init__(self, problem, lo, hi, hessian, max_iter, tol, line_search=True, refresh_kind="gauss-newton"):
+    Each iteration solves ``min g'd + d'Hd/2`` over the action box and takes
+    an Armijo step on the true objective. With ``"gauss-newton"`` the trial
+    point is evaluated together with its sensitivities (one pass), so an
+    accepted step costs no extra sweep. ``line_search=False`` on the last
+    iteration takes the QP step as it is (a pure real-time iteration).
+    """
+
+    def __init__(self, problem, lo, hi, hessian, max_iter, tol, line_search=True):
         self.problem = problem
-        self.refresh_kind = refresh_kind
         self.lo, self.hi = lo, hi
         self.hessian = hessian
         self.max_iter = max_iter
         self.tol = tol
         self.line_search = bool(line_search)
 
-    def _exact_kind(self):
-        return self.refresh_kind if self.refresh_kind in self.problem.hessians else "gauss-newton"
+    def _model(self, x0, u):
+        """Trajectory, exact gradient and Hessian at ``u``."""
+        return self.problem.linearize(x0, u.reshape(-1, self.problem.na), self.hessian)
 
-    def solve(self, x0, U0, H0=None):
+    def solve(self, x0, U0, max_iter=None):
         pb = self.problem
         na = pb.na
+        max_iter = self.max_iter if max_iter is None else max_iter
         u = np.clip(U0.ravel(), self.lo, self.hi)
-        tr = pb.evaluate(x0, u.reshape(-1, na))
-        g = pb.gradient(tr)
-        n_f, n_h = 1, 0
-        H = None
-        if self.hessian == "bfgs" and H0 is not None:
-            H = H0
+        tr, g, H = self._model(x0, u)
+        n_f = n_h = 1
         status, ok, it = "iteration limit", True, 0
-        floor = 1e-8 * (1.0 + max(float(np.abs(w).max()) for w in pb.Wa))
+        # eigenvalue floor: half the curvature of the action penalty alone (the Gauss-Newton
+        # Hessian is never below it); it only acts on an indefinite exact Hessian
+        floor = min(float(np.linalg.eigvalsh(w)[0]) for w in pb.Wa)
         noise = 1e-13 * (1.0 + abs(tr.J))
-        for it in range(1, self.max_iter + 1):
-            if H is None or self.hessian != "bfgs":
-                kind = self._exact_kind() if self.hessian == "bfgs" else self.hessian
-                H = pb.hessian(tr, kind)
-                n_h += 1
+        states_valid = True
+        for it in range(1, max_iter + 1):
             H = _positive_definite(H, floor)
             d, _ = box_qp(H, g, self.lo - u, self.hi - u)
             step = float(np.abs(d).max(initial=0.0))
@@ -405,32 +416,47 @@ class _SQP:
             if step <= self.tol or -slope <= noise:
                 status = "converged"
                 break
+            last = it == max_iter
+            if last and not self.line_search:
+                u = u + d                      # real-time iteration: the QP step as it is
+                states_valid = False
+                break
+            full = not last
             t = 1.0
             while True:
-                tr_new = pb.evaluate(x0, (u + t * d).reshape(-1, na))
+                cand = np.clip(u + t * d, self.lo, self.hi)
+                if full:
+                    tr_new, g_new, H_new = self._model(x0, cand)
+                    n_h += 1
+                else:
+                    tr_new = pb.evaluate(x0, cand.reshape(-1, na))
                 n_f += 1
                 if not self.line_search or tr_new.J <= tr.J + 1e-4 * t * slope + noise:
                     break
                 t *= 0.5
+                full = False                   # after a rejection, evaluate the trials cheaply
                 if t < 1e-8:
                     break
             if t < 1e-8:
-                status, ok = "line search failed", it > 1
+                # no decrease along a descent direction: the iterate is at the noise floor of the
+                # objective (the lifted recursion loses digits to the conditioning of Theta)
+                status, ok = "stalled", it > 1
                 break
-            g_new = pb.gradient(tr_new)
-            if self.hessian == "bfgs":
-                if t < 1.0:
-                    H = None                     # backtracked: the model was poor; refresh
-                else:
-                    H = _damped_bfgs(H, t * d, g_new - g)
-            u, tr, g = u + t * d, tr_new, g_new
-            if t == 1.0 and t * step <= self.tol:
+            if not full and not last:
+                tr_new, g_new, H_new = self._model(x0, cand)
+                n_f += 1
+                n_h += 1
+            u, tr = cand, tr_new
+            if not last:
+                g, H = g_new, H_new
+            if t == 1.0 and step <= self.tol:
                 status = "converged"
                 break
         if not (np.isfinite(tr.J) and np.all(np.isfinite(u))):
             ok, status = False, "non-finite iterate"
-        return u.reshape(-1, na), tr, H, {"status": status, "success": ok, "iterations": it,
-                                           "function_evaluations": n_f, "hessian_evaluations": n_h}
+        return u.reshape(-1, na), (tr if states_valid else None), {
+            "status": status, "success": ok, "iterations": it, "function_evaluations": n_f,
+            "hessian_evaluations": n_h, "objective": tr.J if states_valid else float("nan")}
 
 
 # ------------------------------------------------------------------ IPOPT
@@ -474,20 +500,40 @@ class _Ipopt:
             opts["ipopt.max_iter"] = int(mpc.max_iter)
         for k, v in (ipopt_options or {}).items():
             opts[k if k.startswith("ipopt.") or k in ("print_time",) else f"ipopt.{k}"] = v
+        warm = dict(opts)
+        for k, v in {"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
+                     "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-6}.items():
+            warm.setdefault(k, v)
+        nlp = {"x": ca.vec(U), "p": x0, "f": J}
         try:
-            self.solver = ca.nlpsol("koopman_mpc", "ipopt", {"x": ca.vec(U), "p": x0, "f": J}, opts)
+            self.cold = ca.nlpsol("koopman_mpc_cold", "ipopt", nlp, opts)
+            self.warm = ca.nlpsol("koopman_mpc_warm", "ipopt", nlp, warm)
         except RuntimeError as exc:
             raise ValueError(f"invalid IPOPT options {sorted(ipopt_options or {})}: {exc}") from exc
         lo, hi = mpc.a_bounds[:, 0], mpc.a_bounds[:, 1]
         self.lbx, self.ubx = np.tile(lo, N), np.tile(hi, N)
         self.mpc = mpc
+        self._lam = None
 
-    def solve(self, x, U0):
+    def reset(self):
+        self._lam = None
+
+    def solve(self, x, U0, shift):
+        """Cold, or warm-started in the primal and (shifted) bound multipliers when ``shift > 0``."""
+        kw = dict(x0=np.clip(U0.ravel(), self.lbx, self.ubx), p=x, lbx=self.lbx, ubx=self.ubx)
+        S = self.cold
+        if shift > 0 and self._lam is not None:
+            na = self.mpc.n_actions
+            lam = self._lam.reshape(-1, na)
+            kw["lam_x0"] = np.vstack([lam[shift:], np.zeros((min(shift, lam.shape[0]), na))]).ravel()
+            S = self.warm
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            r = self.solver(x0=np.clip(U0.ravel(), self.lbx, self.ubx), p=x, lbx=self.lbx, ubx=self.ubx)
-        st = self.solver.stats()
+            r = S(**kw)
+        st = S.stats()
         u = np.asarray(r["x"]).ravel()
+        if st.get("success", False):
+            self._lam = np.asarray(r["lam_x"]).ravel()
         X = np.asarray(self.states(u, x)).T
         return u.reshape(-1, self.mpc.n_actions), X, float(r["f"]), st
 
@@ -506,12 +552,16 @@ class KoopmanMPC(MPCController):
     formulation : {"lifted", "relift"}, default "lifted"
         The prediction model (see the module docstring).
     solver : {"sqp", "ipopt"}, default "sqp"
-    hessian : {"bfgs", "exact", "gauss-newton"}, optional
-        SQP Hessian model; default ``"bfgs"`` for ``"lifted"`` and
-        ``"gauss-newton"`` for ``"relift"`` (the only one it offers).
+    hessian : {"gauss-newton", "exact"}, default "gauss-newton"
+        SQP Hessian model (``"exact"``: lifted formulation only).
     max_iter : int, optional
-        SQP iterations per step (default 3 for lifted, 50 for relift) or
-        IPOPT iterations (IPOPT's default).
+        SQP iterations per warm-started step: default 1 for ``"lifted"`` (a
+        real-time iteration: one Gauss–Newton QP per sampling instant, from
+        the shifted previous plan) and 50 for ``"relift"``. IPOPT: its
+        iteration limit.
+    cold_max_iter : int, optional
+        SQP iterations on a cold start (first call after :meth:`reset`, or
+        ``warm_start=False``); default 3 (lifted) or 50 (relift).
     tol : float, optional
         SQP: stop when the QP step ``max |d|`` is below ``tol`` (default
         ``1e-6``); IPOPT: its ``tol`` (default ``1e-10``).
@@ -519,30 +569,30 @@ class KoopmanMPC(MPCController):
         Start from the previous plan shifted by one step (padded with the
         learned model's LQR loop).
     initial_guess : {"lqr", "zero"}, default "lqr"
-        Cold-start actions: the LQR loop of the learned model's linearisation
-        at the origin, or zeros.
+        Cold-start actions: the LQR loop of the learned surrogate's
+        linearisation at the origin, or zeros.
     plant : Plant, optional
-        Only its action box and ``dt`` are used (the prediction model is the
-        learned one). Default: the action box of the model's training data
+        Only its action box and ``dt`` are used; the prediction model is the
+        learned one. Default box: the action box of the training data
         (``model.a_bounds_``).
     a_bounds : (n_actions, 2), optional
         The action box; overrides ``plant``.
     blas_threads : int or None, default 1
-        BLAS threads during a solve (``None`` leaves them alone).
+        BLAS threads during an SQP solve (``None`` leaves them alone).
     fallback : {"shift", "lqr", "zero"}, default "shift"
-        See :class:`MPCController`; the LQR fallback uses the learned model's
-        linearisation, not the plant's.
+        See :class:`MPCController`; the LQR fallback uses the learned
+        surrogate's linearisation, not the plant's.
     name : str, optional
     **options
-        SQP: ``line_search`` (default True), ``refresh_every`` (recompute the
-        exact Hessian every so many steps; default never, apart from the
-        automatic refreshes). IPOPT: ``ipopt_options``,
-        ``hessian_approximation`` (``"exact"`` or ``"limited-memory"``).
+        SQP: ``line_search`` (default True; ``False`` takes the last QP step
+        without checking the objective). IPOPT: ``ipopt_options``,
+        ``hessian_approximation`` (``"exact"``, the default, or
+        ``"limited-memory"``).
 
     Attributes
     ----------
-    stats, failures, summary(), reset() : see :class:`MPCController`; each
-        record also holds ``function_evaluations`` and ``hessian_evaluations``.
+    stats, failures, summary(), reset() : see :class:`MPCController`; SQP
+        records also hold ``function_evaluations`` and ``hessian_evaluations``.
 
     Examples
     --------
@@ -552,14 +602,14 @@ class KoopmanMPC(MPCController):
     ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
     >>> mpc = KoopmanMPC(model, QuadraticCost.create(2, 1, Q=1, R=1, Qf=3), horizon=10)
     >>> a = mpc([0.2, -0.2])
-    >>> a.shape, mpc.failures, mpc.stats[0]["status"]
-    ((1,), 0, 'converged')
+    >>> a.shape, mpc.failures
+    ((1,), 0)
     """
 
     def __init__(self, model, cost, horizon=None, formulation: str = "lifted", *, solver: str = "sqp",
-                 hessian: str | None = None, max_iter: int | None = None, tol: float | None = None,
-                 warm_start: bool = True, initial_guess: str = "lqr", plant=None, a_bounds=None,
-                 blas_threads: int | None = 1, fallback: str = "shift", name: str | None = None,
+                 hessian: str | None = None, max_iter: int | None = None, cold_max_iter: int | None = None,
+                 tol: float | None = None, warm_start: bool = True, initial_guess: str = "lqr", plant=None,
+                 a_bounds=None, blas_threads: int | None = 1, fallback: str = "shift", name: str | None = None,
                  **options):
         from ..input_state import InputStateKoopman
         from ..plant import Plant
@@ -597,12 +647,15 @@ class KoopmanMPC(MPCController):
         self.initial_guess, self.warm_start = initial_guess, bool(warm_start)
         if tol is None:
             tol = 1e-6 if solver == "sqp" else 1e-10
-        tol = float(tol)
+        try:
+            tol = float(tol)
+        except (TypeError, ValueError):
+            raise TypeError(f"tol must be a positive number; got {tol!r}") from None
         if not (np.isfinite(tol) and tol > 0):
             raise ValueError(f"tol must be a positive number; got {tol!r}")
-        if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer))
-                                     or max_iter < 1):
-            raise ValueError(f"max_iter must be an integer >= 1 or None; got {max_iter!r}")
+        for nm, v in (("max_iter", max_iter), ("cold_max_iter", cold_max_iter)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+                raise ValueError(f"{nm} must be an integer >= 1 or None; got {v!r}")
         if blas_threads is not None and (isinstance(blas_threads, bool) or
                                          not isinstance(blas_threads, (int, np.integer)) or blas_threads < 1):
             raise ValueError(f"blas_threads must be a positive integer or None; got {blas_threads!r}")
@@ -610,38 +663,30 @@ class KoopmanMPC(MPCController):
         N = self.horizon
         if solver == "sqp":
             problem = (_LiftedOCP if formulation == "lifted" else _ReliftOCP)(model, self.cost, N)
-            if hessian is None:
-                hessian = "bfgs" if formulation == "lifted" else "gauss-newton"
+            hessian = "gauss-newton" if hessian is None else hessian
             if hessian not in _HESSIANS:
                 raise ValueError(f"hessian must be one of {_HESSIANS}; got {hessian!r}")
-            if hessian == "exact" and formulation == "relift":
-                raise ValueError("hessian='exact' is implemented for formulation='lifted'; "
-                                 "use 'gauss-newton' or 'bfgs' for 'relift'")
-            self.max_iter = max_iter if max_iter is not None else (3 if formulation == "lifted" else 50)
+            if hessian not in problem.hessians:
+                raise ValueError(f"hessian={hessian!r} is not available for formulation={formulation!r}; "
+                                 f"use one of {problem.hessians}")
+            lifted = formulation == "lifted"
+            self.max_iter = max_iter if max_iter is not None else (1 if lifted else 50)
+            cold = cold_max_iter if cold_max_iter is not None else (3 if lifted else 50)
+            self.cold_max_iter = max(self.max_iter, cold)
             self.hessian = hessian
-            refresh = options.get("refresh_every")
-            if refresh is not None and (isinstance(refresh, bool) or not isinstance(refresh, (int, np.integer))
-                                        or refresh < 1):
-                raise ValueError(f"refresh_every must be a positive integer or None; got {refresh!r}")
-            refresh_kind = options.get("refresh_hessian", "gauss-newton")
-            if refresh_kind not in ("exact", "gauss-newton"):
-                raise ValueError(f"refresh_hessian must be 'exact' or 'gauss-newton'; got {refresh_kind!r}")
             self._impl = _SQP(problem, np.tile(self.a_bounds[:, 0], N), np.tile(self.a_bounds[:, 1], N),
-                              hessian, self.max_iter, tol, line_search=options.get("line_search", True),
-                              refresh_kind=refresh_kind)
-            self.refresh_every = refresh
+                              hessian, self.max_iter, tol, line_search=options.get("line_search", True))
         else:
-            if hessian is not None:
-                raise ValueError("hessian= is an SQP option; for IPOPT use hessian_approximation=")
-            self.max_iter, self.hessian = max_iter, None
+            if hessian is not None or cold_max_iter is not None:
+                raise ValueError("hessian= and cold_max_iter= are SQP options; for IPOPT use "
+                                 "hessian_approximation= and max_iter=")
+            self.max_iter, self.cold_max_iter, self.hessian = max_iter, max_iter, None
             self._impl = _Ipopt(self, **options)
-        self._H = None
-        self._since_refresh = 0
 
     # ---------------------------------------------------- learned-model LQR
     @property
     def lqr_gain(self) -> np.ndarray:
-        """Discrete LQR gain of the learned surrogate's linearisation at the origin."""
+        """Discrete LQR gain ``K`` (``a = -K x``) of the learned surrogate linearised at the origin."""
         if self._K is None:
             from ..input_state import kernel_derivatives
 
@@ -657,48 +702,42 @@ class KoopmanMPC(MPCController):
         return self._K
 
     def model_step(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """One step of the learned one-step surrogate ``F_hat(x, a)``."""
+        """One step of the learned one-step surrogate ``F_hat(x, a)`` (used to pad warm starts)."""
         with np.errstate(all="ignore"):
-            return self.model._features(x[None], np.asarray(a, float).reshape(1, -1))[0] @ self.model.C_.T
+            feat = self.model._features(np.asarray(x, float)[None], np.asarray(a, float).reshape(1, -1))
+            return feat[0] @ self.model.C_.T
 
     # ------------------------------------------------------------- solving
     def _guess(self, x):
+        """``(actions, shift)``: the shifted plan (``shift >= 1``) or the cold guess (``shift = 0``)."""
         g = self.shifted_guess(x) if self.warm_start else None
         if g is not None:
             return g[1], g[2]
         return self.cold_guess(x, self.initial_guess)[1], 0
 
+    def _reset_solver(self) -> None:
+        if self.solver == "ipopt":
+            self._impl.reset()
+
     def _solve(self, x: np.ndarray) -> SolveOutcome:
         U0, shift = self._guess(x)
+        cold = shift == 0
         t0 = time.perf_counter()
         if self.solver == "ipopt":
-            U, X, J, st = self._impl.solve(x, U0)
+            U, X, J, st = self._impl.solve(x, U0, shift)
             return SolveOutcome(actions=U, states=X, success=bool(st.get("success", False)),
                                 status=str(st.get("return_status", "")), iterations=int(st.get("iter_count", 0)),
                                 objective=J, solver_time_s=time.perf_counter() - t0)
-        H0 = None
-        if self.hessian == "bfgs" and shift > 0 and self._H is not None:
-            if self.refresh_every is None or self._since_refresh < self.refresh_every:
-                H0 = _shift_hessian(self._H, shift, self.n_actions)
         with _blas_threads(self.blas_threads):
-            U, tr, H, info = self._impl.solve(x, U0, H0)
-        if H0 is None:
-            self._since_refresh = 0
-        self._since_refresh += 1
-        if info["success"] and H is not None:
-            self._H = H
-        return SolveOutcome(actions=U, states=tr.X, success=info["success"], status=info["status"],
-                            iterations=info["iterations"], objective=tr.J,
+            U, tr, info = self._impl.solve(x, U0, max_iter=self.cold_max_iter if cold else None)
+        return SolveOutcome(actions=U, states=None if tr is None else tr.X, success=info["success"],
+                            status=info["status"], iterations=info["iterations"], objective=info["objective"],
                             solver_time_s=time.perf_counter() - t0,
                             extra={"function_evaluations": info["function_evaluations"],
                                    "hessian_evaluations": info["hessian_evaluations"]})
 
-    def _reset_solver(self) -> None:
-        self._H = None
-        self._since_refresh = 0
-
     def predict(self, x, actions) -> np.ndarray:
-        """States ``(N + 1, n_states)`` predicted by this controller's formulation for a plan."""
+        """States ``(steps + 1, n_states)`` this controller's formulation predicts for a plan from ``x``."""
         if self.formulation == "lifted":
             return self.model.rollout(x, actions)[0]
         return self.model.rollout_relift(x, actions)[0]

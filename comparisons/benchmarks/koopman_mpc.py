@@ -1,0 +1,188 @@
+"""Koopman MPC on the learned input–state model: fast SQP against a converged IPOPT solve.
+
+Usage (from the repository root)::
+
+    python comparisons/benchmarks/koopman_mpc.py            # table
+    python comparisons/benchmarks/koopman_mpc.py --json     # one JSON object
+    python comparisons/benchmarks/koopman_mpc.py --kernel radial --m 500
+
+Setup (paper §5.3): CSTR sampled at 0.2 (RK4, 4 substeps), ``m`` open-loop
+Sobol snapshots (seed 0), :class:`~kncontrol.InputStateKoopman` with default
+(leave-one-out) scales, stage cost ``|x|^2 + a^2``, terminal ``3 |x|^2``,
+horizon 25, action box [-1, 1], the lifted formulation (the operator
+recursion on RKHS coefficients).
+
+Two controllers solve the same problem on the same model:
+
+- ours: :class:`~kncontrol.baselines.KoopmanMPC` defaults (real-time
+  Gauss–Newton SQP, condensed, exact derivatives of the recursion);
+- reference: ``solver="ipopt"``, single shooting in CasADi, exact Hessian by
+  AD, ``tol = 1e-8`` (the objective itself is only accurate to about 1e-11),
+  warm-started with the shifted plan.
+
+Part A (the required comparison): from the same initial states, a few MPC
+steps of each controller in its own closed loop on the true plant; reported
+are the time per step of each, their ratio, the closed-loop cost
+``sum_{k<S} (|x_k|^2 + a_k^2) + |x_S|^2`` and its relative difference, and
+the largest difference of the applied actions.
+
+Part B (``--orbits``, default 1): full 50-step orbits of ours against our own
+SQP run to convergence (exact Hessian, ``tol = 1e-10``; it agrees with IPOPT
+to 1e-9 in the tests and is much faster than IPOPT), with the paper's
+orbit cost ``sum_{t=0}^{50} (|x_t|^2 + a_t^2)``.
+
+BLAS runs on one thread in our controller (``blas_threads=1``): on this
+shared 2-core machine that is several times faster than two threads for the
+memory-bound matrix–vector products. The default run takes about 4 minutes,
+most of it in IPOPT.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+try:
+    import kncontrol  # noqa: F401
+    import models  # noqa: F401
+except ImportError:  # run from a checkout without installation
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from kncontrol import InputStateKoopman, QuadraticCost, sample_open_loop  # noqa: E402
+from kncontrol.baselines.koopman_mpc import KoopmanMPC  # noqa: E402
+from kncontrol.kernels import LinearRadialKernel, RadialKernel  # noqa: E402
+from models import cstr  # noqa: E402
+
+
+def closed_loop(plant, controller, x0, steps):
+    """States ``(steps + 1, 2)``, actions ``(steps, 1)`` and per-call times of one orbit."""
+    controller.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")           # the plant warns when a state leaves its box
+        res = plant.simulate(x0, controller, steps, on_error="record")
+    times = [r["time_s"] for r in controller.stats]
+    return res.states[0], res.actions[0], times
+
+
+def short_cost(xs, us):
+    return float(np.sum(xs[:-1] ** 2) + np.sum(us ** 2) + np.sum(xs[-1] ** 2))
+
+
+def orbit_cost(plant, controller, xs, us):
+    """The paper's ``sum_{t=0}^{T} (|x_t|^2 + a_t^2)``, ``a_T`` the controller's answer at ``x_T``."""
+    aT = plant.clip_actions(np.asarray(controller(xs[-1]), float).reshape(1, -1))[0]
+    return float(np.sum(xs ** 2) + np.sum(us ** 2) + np.sum(aT ** 2))
+
+
+def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_steps=2, orbits=1, steps=50,
+              seed=0, progress=None):
+    say = progress or (lambda *a: None)
+    plant = cstr.plant()
+    cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=horizon)
+    t0 = time.perf_counter()
+    data = sample_open_loop(plant, m, method="sobol", seed=seed)
+    sk = LinearRadialKernel(k=2) if kernel == "linear-radial" else RadialKernel(k=2)
+    model = InputStateKoopman(state_kernel=sk).fit(data)
+    fit_s = time.perf_counter() - t0
+    say(f"fit: m = {model.n_samples_}, {fit_s:.1f} s, condition number {model.fit_info_.condition_number:.2e}")
+    fast = KoopmanMPC(model, cost, plant=plant)
+    rng = np.random.default_rng(seed)
+    X0 = rng.uniform(-0.25, 0.25, (max(ref_orbits, orbits), 2))
+
+    # ---- part A: ours against IPOPT, a few steps each, same initial states
+    t0 = time.perf_counter()
+    ref = KoopmanMPC(model, cost, plant=plant, solver="ipopt", tol=1e-8)
+    ref_setup_s = time.perf_counter() - t0
+    A = {"fast_times": [], "ref_times": [], "cost_rel_diff": [], "action_diff": [], "ref_iterations": [],
+         "ref_status": []}
+    for x0 in X0[:ref_orbits]:
+        xs_f, us_f, t_f = closed_loop(plant, fast, x0, ref_steps)
+        xs_r, us_r, t_r = closed_loop(plant, ref, x0, ref_steps)
+        Jf, Jr = short_cost(xs_f, us_f), short_cost(xs_r, us_r)
+        A["fast_times"] += t_f
+        A["ref_times"] += t_r
+        A["cost_rel_diff"].append(abs(Jf - Jr) / Jr)
+        A["action_diff"].append(float(np.abs(us_f - us_r).max()))
+        A["ref_iterations"] += [r["iterations"] for r in ref.stats]
+        A["ref_status"] += [r["status"] for r in ref.stats]
+        say(f"part A, x0 = {np.round(x0, 3).tolist()}: cost {Jf:.6f} (ours) vs {Jr:.6f} (IPOPT), "
+            f"max |da| {A['action_diff'][-1]:.1e}, IPOPT {np.mean(t_r):.1f} s/step")
+
+    # ---- part B: full orbits, ours against our converged SQP
+    B = {"fast_times": [], "cost_rel_diff": [], "costs": [], "conv_times": []}
+    if orbits:
+        conv = KoopmanMPC(model, cost, plant=plant, hessian="exact", max_iter=50, cold_max_iter=50, tol=1e-10)
+        for x0 in X0[:orbits]:
+            xs_f, us_f, t_f = closed_loop(plant, fast, x0, steps)
+            Jf = orbit_cost(plant, fast, xs_f, us_f)
+            xs_c, us_c, t_c = closed_loop(plant, conv, x0, steps)
+            Jc = orbit_cost(plant, conv, xs_c, us_c)
+            B["fast_times"] += t_f
+            B["conv_times"] += t_c
+            B["costs"].append((Jf, Jc))
+            B["cost_rel_diff"].append(abs(Jf - Jc) / Jc)
+            say(f"part B, x0 = {np.round(x0, 3).tolist()}: orbit cost {Jf:.6f} (ours) vs {Jc:.6f} (converged), "
+                f"{np.median(t_f) * 1e3:.1f} ms/step")
+    all_fast = np.array(A["fast_times"] + B["fast_times"])
+    t_fast, t_ref = float(np.median(all_fast)), float(np.median(A["ref_times"]))
+    return {
+        "kernel": kernel, "m": int(model.n_samples_), "horizon": horizon, "fit_s": fit_s,
+        "time_per_step_s": t_fast,
+        "time_per_step_mean_s": float(all_fast.mean()),
+        "time_per_step_max_s": float(all_fast.max()),
+        "reference_time_per_step_s": t_ref,
+        "reference_setup_s": ref_setup_s,
+        "speedup": t_ref / t_fast,
+        "cost_rel_diff": float(max(A["cost_rel_diff"])),
+        "max_action_diff": float(max(A["action_diff"])),
+        "reference_iterations_mean": float(np.mean(A["ref_iterations"])),
+        "reference_status": sorted(set(A["ref_status"])),
+        "orbit_cost_rel_diff": float(max(B["cost_rel_diff"])) if B["cost_rel_diff"] else None,
+        "orbit_costs": B["costs"],
+        "converged_time_per_step_s": float(np.median(B["conv_times"])) if B["conv_times"] else None,
+        "ref_orbits": ref_orbits, "ref_steps": ref_steps, "orbits": orbits, "steps": steps,
+        "paper_time_per_step_s": {"radial": 155.0, "linear-radial": 195.0},
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--kernel", choices=("linear-radial", "radial"), default="linear-radial")
+    ap.add_argument("--m", type=int, default=1000, help="open-loop snapshots (default 1000)")
+    ap.add_argument("--horizon", type=int, default=25)
+    ap.add_argument("--ref-orbits", type=int, default=1, help="initial states compared with IPOPT")
+    ap.add_argument("--ref-steps", type=int, default=2, help="MPC steps per IPOPT comparison")
+    ap.add_argument("--orbits", type=int, default=1, help="50-step orbits against the converged SQP (0: skip)")
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    say = None if args.json else (lambda *a: print(*a, flush=True))
+    out = benchmark(args.kernel, args.m, args.horizon, args.ref_orbits, args.ref_steps, args.orbits, args.steps,
+                    args.seed, progress=say)
+    if args.json:
+        print(json.dumps(out))
+        return
+    paper = out["paper_time_per_step_s"][args.kernel]
+    print()
+    print(f"Koopman MPC, CSTR, {args.kernel} kernel, m = {out['m']}, horizon {out['horizon']} (lifted)")
+    print(f"  ours (real-time GN-SQP)   {out['time_per_step_s'] * 1e3:9.1f} ms/step  "
+          f"(mean {out['time_per_step_mean_s'] * 1e3:.1f}, max {out['time_per_step_max_s'] * 1e3:.1f})")
+    print(f"  IPOPT, exact Hessian      {out['reference_time_per_step_s']:9.1f} s/step   "
+          f"({out['reference_iterations_mean']:.1f} iterations, {out['reference_status']})")
+    print(f"  paper (do-mpc, 14 cores)  {paper:9.1f} s/step")
+    print(f"  speedup over IPOPT        {out['speedup']:9.0f} x")
+    print(f"  closed-loop cost, {args.ref_steps} steps: rel. diff {out['cost_rel_diff']:.2e}, "
+          f"max |a - a_ref| {out['max_action_diff']:.1e}")
+    if out["orbit_cost_rel_diff"] is not None:
+        print(f"  {args.steps}-step orbit cost vs converged SQP: rel. diff {out['orbit_cost_rel_diff']:.2e} "
+              f"(converged SQP {out['converged_time_per_step_s']:.2f} s/step)")
+
+
+if __name__ == "__main__":
+    main()
