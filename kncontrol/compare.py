@@ -71,7 +71,7 @@ class Settings:
     n_candidates: int = 512
     n_x0_synthesis: int = 50
     horizon: int = 25
-    n_candidates_open_loop: int = 128
+    n_candidates_open_loop: int = 64
     workers: int = 1
     only: tuple | None = None
     dask: str | None = None
@@ -143,8 +143,9 @@ def _learn_task(task: str, settings: Settings) -> dict:
         else:
             n = int(task[-1])
             fam = cstr.policy_family(n)
+            # the composed open-loop evaluation costs ~100x a KN one: a smaller budget
             res = synthesize(model, fam, cost, X0_syn, n_candidates=settings.n_candidates_open_loop,
-                             seed=settings.seed)
+                             seed=settings.seed, polish_evaluations=2 * settings.n_candidates_open_loop)
             out = {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
                    "sos_params": res.sos_params}
     return {"task": task, "value": out, "seconds": time.perf_counter() - t0}
@@ -274,7 +275,7 @@ def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 10
     if bad:
         raise ValueError(f"only: unknown strategy key(s) {bad}; expected a subset of {KEYS}")
     settings = Settings(orbits=orbits, steps=steps, seed=seed, m=m, n_candidates=n_candidates,
-                        n_candidates_open_loop=max(16, n_candidates // 4), workers=workers, only=only_keys, dask=dask)
+                        n_candidates_open_loop=max(16, n_candidates // 8), workers=workers, only=only_keys, dask=dask)
     lines: list[str] = []
 
     def log(msg: str):

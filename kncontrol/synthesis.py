@@ -80,7 +80,8 @@ def _check_model(model, family):
 
 def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str = "kernel-sos",
                seed: int | None = 0, polish: str = "model", sos_options: dict | None = None,
-               candidates=None, progress: bool = False, **kwargs) -> SynthesisResult:
+               candidates=None, progress: bool = False, polish_evaluations: int = 512,
+               **kwargs) -> SynthesisResult:
     """Synthesise an explicit feedback law ``u(. | v*)`` from a learned operator.
 
     Parameters
@@ -97,6 +98,7 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
     polish : ``"model"`` (a batched local trust-region search on the model's
         predicted cost, started at the optimiser's answer) or ``"none"``.
     sos_options : keyword arguments for :func:`~kncontrol.kernel_sos_minimize`.
+    polish_evaluations : budget of model evaluations for the polish (8 iterations).
     candidates : optional explicit candidate array (overrides the sampler).
 
     Examples
@@ -172,7 +174,7 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
     t3 = time.perf_counter()
     v_star, J_star = start, J_start
     if polish == "model":
-        v_star, J_star = _polish(predicted, start, J_start, family.bounds, V, J)
+        v_star, J_star = _polish(predicted, start, J_start, family.bounds, V, J, budget=polish_evaluations)
     t_pol = time.perf_counter() - t3
 
     meta = {"source": f"kncontrol.synthesize ({type(model).__name__}, {optimizer})",
@@ -188,7 +190,7 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
                                     "total": time.perf_counter() - t0})
 
 
-def _polish(predicted, z, Jz, bounds, V, J, iterations: int = 8, seed: int = 0):
+def _polish(predicted, z, Jz, bounds, V, J, iterations: int = 8, seed: int = 0, budget: int = 512):
     """Local trust-region polish on the model's predicted cost, in batches.
 
     Starts at the better of the optimiser's answer and the best candidate;
@@ -207,7 +209,8 @@ def _polish(predicted, z, Jz, bounds, V, J, iterations: int = 8, seed: int = 0):
     c, Jc = (z, Jz) if Jz <= J[i_best] else (V[i_best].copy(), float(J[i_best]))
     w = 0.05 * width
     n_terms = (d + 1) * (d + 2) // 2
-    n_batch = 1 << int(np.ceil(np.log2(4 * n_terms + 8)))   # Sobol balance wants a power of 2
+    want = min(4 * n_terms + 8, max(n_terms + 2, budget // iterations))
+    n_batch = 1 << int(np.ceil(np.log2(want)))   # Sobol balance wants a power of 2
     sob = qmc.Sobol(d, scramble=True, seed=seed)
     for _ in range(iterations):
         U = 2.0 * sob.random(n_batch) - 1.0

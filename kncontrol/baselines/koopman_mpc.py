@@ -274,25 +274,24 @@ class _LiftedOCP(_Condensed):
         X[0] = x0
         Bm = np.empty((m, N))
         Gx = np.zeros((N, nx, self.n_var))
-        M = np.empty((m, 1 + self.n_var))
-        S = np.zeros((m, self.n_var))
+        # column-major buffers: R = [b_t | S_t], M = [c_t | dc_t/du]; column blocks are contiguous
+        M = np.empty((m, 1 + self.n_var), order="F")
+        R = np.empty((m, 1 + self.n_var), order="F")
         cross_rows = [] if second else None
-        b = mdl.state_kernel_.gram(mdl.X_, x0[None])[:, 0]
+        R[:, 0] = mdl.state_kernel_.gram(mdl.X_, x0[None])[:, 0]
         for t in range(N):
-            Bm[:, t] = b
             k = t * na
-            M[:, 0] = K[:, t] * b
-            M[:, 1:1 + k] = K[:, t, None] * S[:, :k]
-            M[:, 1 + k:1 + k + na] = dK[:, t, :] * b[:, None]
+            cols = 1 + k + na
+            Bm[:, t] = R[:, 0]
             if second:
-                cross_rows.append(S[:, :k].copy())
-            out = self.C @ M[:, :1 + k + na]
+                cross_rows.append(R[:, 1:1 + k].copy())
+            np.multiply(R[:, :1 + k], K[:, t, None], out=M[:, :1 + k])
+            np.multiply(dK[:, t, :], R[:, :1], out=M[:, 1 + k:cols])
+            out = self.C @ M[:, :cols]
             X[t + 1] = out[:, 0]
             Gx[t, :, :k + na] = out[:, 1:]
             if t < N - 1:
-                R = self.P @ M[:, :1 + k + na]
-                b = R[:, 0]
-                S[:, :k + na] = R[:, 1:]
+                np.matmul(self.P, M[:, :cols], out=R[:, :cols])
         tr = _Traj(x0=x0, U=U, J=self._objective(x0, X, U), X=X, K=K, dK=dK, B=Bm)
         tr.jac = Gx
         g = np.concatenate([2.0 * self.Wa[t] @ U[t] for t in range(N)])
@@ -377,25 +376,24 @@ class _SQP:
     """SQP on the condensed problem: exact gradient, Gauss–Newton or exact Hessian, exact box QP.
 
     Each iteration solves ``min g'd + d'Hd/2`` over the action box and takes
-    an Armijo step on the true objective. With ``"gauss-newton"`` the trial
-    point is evaluated together with its sensitivities (one pass), so an
-    accepted step costs no extra sweep. ``line_search=False`` on the last
-    iteration takes the QP step as it is (a pure real-time iteration).
+    an Armijo step on the true objective; the trial point is evaluated
+    together with its derivatives (one pass), so an accepted step costs no
+    extra pass. ``check_last=False`` takes the last iteration's QP step as it
+    is, without evaluating it (a pure real-time iteration).
     """
 
-    def __init__(self, problem, lo, hi, hessian, max_iter, tol, line_search=True):
+    def __init__(self, problem, lo, hi, hessian, max_iter, tol):
         self.problem = problem
         self.lo, self.hi = lo, hi
         self.hessian = hessian
         self.max_iter = max_iter
         self.tol = tol
-        self.line_search = bool(line_search)
 
     def _model(self, x0, u):
         """Trajectory, exact gradient and Hessian at ``u``."""
         return self.problem.linearize(x0, u.reshape(-1, self.problem.na), self.hessian)
 
-    def solve(self, x0, U0, max_iter=None):
+    def solve(self, x0, U0, max_iter=None, check_last=True):
         pb = self.problem
         na = pb.na
         max_iter = self.max_iter if max_iter is None else max_iter
@@ -417,7 +415,7 @@ class _SQP:
                 status = "converged"
                 break
             last = it == max_iter
-            if last and not self.line_search:
+            if last and not check_last:
                 u = u + d                      # real-time iteration: the QP step as it is
                 states_valid = False
                 break
@@ -431,7 +429,7 @@ class _SQP:
                 else:
                     tr_new = pb.evaluate(x0, cand.reshape(-1, na))
                 n_f += 1
-                if not self.line_search or tr_new.J <= tr.J + 1e-4 * t * slope + noise:
+                if tr_new.J <= tr.J + 1e-4 * t * slope + noise:
                     break
                 t *= 0.5
                 full = False                   # after a rejection, evaluate the trials cheaply
@@ -455,6 +453,7 @@ class _SQP:
         if not (np.isfinite(tr.J) and np.all(np.isfinite(u))):
             ok, status = False, "non-finite iterate"
         return u.reshape(-1, na), (tr if states_valid else None), {
+            "x_end": tr.X[-1].copy(),
             "status": status, "success": ok, "iterations": it, "function_evaluations": n_f,
             "hessian_evaluations": n_h, "objective": tr.J if states_valid else float("nan")}
 
@@ -566,8 +565,8 @@ class KoopmanMPC(MPCController):
         SQP: stop when the QP step ``max |d|`` is below ``tol`` (default
         ``1e-6``); IPOPT: its ``tol`` (default ``1e-10``).
     warm_start : bool, default True
-        Start from the previous plan shifted by one step (padded with the
-        learned model's LQR loop).
+        Start from the previous plan shifted by one step, padded with the
+        learned model's LQR loop (:meth:`MPCController.shifted_guess`).
     initial_guess : {"lqr", "zero"}, default "lqr"
         Cold-start actions: the LQR loop of the learned surrogate's
         linearisation at the origin, or zeros.
@@ -584,8 +583,12 @@ class KoopmanMPC(MPCController):
         surrogate's linearisation, not the plant's.
     name : str, optional
     **options
-        SQP: ``line_search`` (default True; ``False`` takes the last QP step
-        without checking the objective). IPOPT: ``ipopt_options``,
+        SQP: ``line_search``: ``"auto"`` (default) checks every step with an
+        Armijo line search except the last step of a warm-started solve, which
+        is taken as the QP gives it (the real-time iteration: with
+        ``max_iter=1`` one pass over the recursion per sampling instant);
+        ``True`` checks every step (one more forward sweep per solve), ``False``
+        none of the last steps. IPOPT: ``ipopt_options``,
         ``hessian_approximation`` (``"exact"``, the default, or
         ``"limited-memory"``).
 
@@ -660,6 +663,7 @@ class KoopmanMPC(MPCController):
                                          not isinstance(blas_threads, (int, np.integer)) or blas_threads < 1):
             raise ValueError(f"blas_threads must be a positive integer or None; got {blas_threads!r}")
         self.tol, self.blas_threads = tol, blas_threads
+        self._x_end = None
         N = self.horizon
         if solver == "sqp":
             problem = (_LiftedOCP if formulation == "lifted" else _ReliftOCP)(model, self.cost, N)
@@ -674,8 +678,12 @@ class KoopmanMPC(MPCController):
             cold = cold_max_iter if cold_max_iter is not None else (3 if lifted else 50)
             self.cold_max_iter = max(self.max_iter, cold)
             self.hessian = hessian
+            ls = options.get("line_search", "auto")
+            if ls not in (True, False, "auto"):
+                raise ValueError(f"line_search must be True, False or 'auto'; got {ls!r}")
+            self.line_search = ls
             self._impl = _SQP(problem, np.tile(self.a_bounds[:, 0], N), np.tile(self.a_bounds[:, 1], N),
-                              hessian, self.max_iter, tol, line_search=options.get("line_search", True))
+                              hessian, self.max_iter, tol)
         else:
             if hessian is not None or cold_max_iter is not None:
                 raise ValueError("hessian= and cold_max_iter= are SQP options; for IPOPT use "
@@ -709,13 +717,18 @@ class KoopmanMPC(MPCController):
 
     # ------------------------------------------------------------- solving
     def _guess(self, x):
-        """``(actions, shift)``: the shifted plan (``shift >= 1``) or the cold guess (``shift = 0``)."""
-        g = self.shifted_guess(x) if self.warm_start else None
-        if g is not None:
-            return g[1], g[2]
+        """``(actions, shift)``: the last plan shifted by ``shift >= 1`` steps and padded with the
+        learned model's LQR loop from the plan's predicted final state (as
+        :meth:`MPCController.shifted_guess`, without re-simulating the plan), or the cold
+        guess (``shift = 0``)."""
+        if self.warm_start and self.has_plan() and self._x_end is not None:
+            s = self._plan_age + 1
+            _, pad = self.lqr_rollout(self._x_end, s)
+            return np.vstack([self._plan_actions[s:], pad]), s
         return self.cold_guess(x, self.initial_guess)[1], 0
 
     def _reset_solver(self) -> None:
+        self._x_end = None
         if self.solver == "ipopt":
             self._impl.reset()
 
@@ -725,11 +738,17 @@ class KoopmanMPC(MPCController):
         t0 = time.perf_counter()
         if self.solver == "ipopt":
             U, X, J, st = self._impl.solve(x, U0, shift)
+            self._x_end = X[-1].copy()
             return SolveOutcome(actions=U, states=X, success=bool(st.get("success", False)),
                                 status=str(st.get("return_status", "")), iterations=int(st.get("iter_count", 0)),
                                 objective=J, solver_time_s=time.perf_counter() - t0)
         with _blas_threads(self.blas_threads):
-            U, tr, info = self._impl.solve(x, U0, max_iter=self.cold_max_iter if cold else None)
+            check = self.line_search is True or (self.line_search == "auto" and cold)
+            U, tr, info = self._impl.solve(x, U0, max_iter=self.cold_max_iter if cold else None, check_last=check)
+        if info["success"]:
+            # predicted final state of the plan (of the last evaluated iterate when the last
+            # real-time step was not evaluated): where the next warm start is padded from
+            self._x_end = info["x_end"]
         return SolveOutcome(actions=U, states=None if tr is None else tr.X, success=info["success"],
                             status=info["status"], iterations=info["iterations"], objective=info["objective"],
                             solver_time_s=time.perf_counter() - t0,
