@@ -51,8 +51,9 @@ class KoopmanNemytskii(KernelEDMD):
     policy_kernel : kernel on policy parameters; default radial Wendland (``k = 2``).
     regularization : ``beta`` (the loss is ``1/m``-normalised), or ``"auto"``.
     rank : ``None`` or ``r``: compress the multi-step propagator
-        ``P = G_XY Theta`` to rank ``r`` (truncated SVD), which makes policy
-        evaluation an ``r x r`` recursion per policy.
+        ``P = G_XY Theta`` to rank ``r`` through a pivoted-Cholesky (Nyström)
+        factorisation of the state kernel, ``G_XY ~= Phi_X Phi_Y^T``, which makes
+        policy evaluation an ``r x r`` recursion per policy.
     scales : ``"auto"`` (leave-one-out), ``"sparsity"`` (paper) or ``"fixed"``.
     **kwargs : ``sparsity_target``, ``scale_factors``, ``regularization_grid``,
         ``drop_origin`` (see :class:`~kncontrol.edmd.KernelEDMD`).

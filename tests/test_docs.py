@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 import subprocess
 import sys
@@ -172,8 +173,9 @@ def test_mkdocs_build_strict(tmp_path):
         pytest.skip(f"the docs toolchain is not installed ({', '.join(missing)}); "
                     'pip install -e ".[docs]" to run the strict build')
     site = tmp_path / "site"
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}     # silence Material's end-of-life banner
     proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, f"mkdocs build --strict failed:\n{proc.stderr[-6000:]}"
     # the tutorial pages include the scripts and their recorded output (snippets)
     page = (site / "tutorials" / "custom-plant" / "index.html").read_text()

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 import warnings
@@ -59,12 +60,28 @@ from kncontrol.kernels import LinearRadialKernel, RadialKernel  # noqa: E402
 from models import cstr  # noqa: E402
 
 
-def closed_loop(plant, controller, x0, steps):
-    """States ``(steps + 1, 2)``, actions ``(steps, 1)`` and per-call times of one orbit."""
+class _Timed:
+    """Records the process CPU time of each call (wall time is in ``controller.stats``)."""
+
+    def __init__(self, controller):
+        self.controller, self.cpu = controller, []
+
+    def __call__(self, x):
+        t0 = time.process_time()
+        a = self.controller(x)
+        self.cpu.append(time.process_time() - t0)
+        return a
+
+
+def closed_loop(plant, controller, x0, steps, cpu=None):
+    """States ``(steps + 1, 2)``, actions ``(steps, 1)`` and per-call wall times of one orbit."""
     controller.reset()
+    timed = _Timed(controller)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")           # the plant warns when a state leaves its box
-        res = plant.simulate(x0, controller, steps, on_error="record")
+        res = plant.simulate(x0, timed, steps, on_error="record")
+    if cpu is not None:
+        cpu += timed.cpu
     times = [r["time_s"] for r in controller.stats]
     return res.states[0], res.actions[0], times
 
@@ -100,8 +117,9 @@ def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_step
     ref_setup_s = time.perf_counter() - t0
     A = {"fast_times": [], "ref_times": [], "cost_rel_diff": [], "action_diff": [], "ref_iterations": [],
          "ref_status": []}
+    cpu = []
     for x0 in X0[:ref_orbits]:
-        xs_f, us_f, t_f = closed_loop(plant, fast, x0, ref_steps)
+        xs_f, us_f, t_f = closed_loop(plant, fast, x0, ref_steps, cpu)
         xs_r, us_r, t_r = closed_loop(plant, ref, x0, ref_steps)
         Jf, Jr = short_cost(xs_f, us_f), short_cost(xs_r, us_r)
         A["fast_times"] += t_f
@@ -118,7 +136,7 @@ def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_step
     if orbits:
         conv = KoopmanMPC(model, cost, plant=plant, hessian="exact", max_iter=50, cold_max_iter=50, tol=1e-10)
         for x0 in X0[:orbits]:
-            xs_f, us_f, t_f = closed_loop(plant, fast, x0, steps)
+            xs_f, us_f, t_f = closed_loop(plant, fast, x0, steps, cpu)
             Jf = orbit_cost(plant, fast, xs_f, us_f)
             xs_c, us_c, t_c = closed_loop(plant, conv, x0, steps)
             Jc = orbit_cost(plant, conv, xs_c, us_c)
@@ -135,6 +153,8 @@ def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_step
         "time_per_step_s": t_fast,
         "time_per_step_mean_s": float(all_fast.mean()),
         "time_per_step_max_s": float(all_fast.max()),
+        "cpu_time_per_step_s": float(np.median(cpu)),
+        "load_average_1min": float(os.getloadavg()[0]),
         "reference_time_per_step_s": t_ref,
         "reference_setup_s": ref_setup_s,
         "speedup": t_ref / t_fast,
@@ -172,7 +192,8 @@ def main(argv=None):
     print()
     print(f"Koopman MPC, CSTR, {args.kernel} kernel, m = {out['m']}, horizon {out['horizon']} (lifted)")
     print(f"  ours (real-time GN-SQP)   {out['time_per_step_s'] * 1e3:9.1f} ms/step  "
-          f"(mean {out['time_per_step_mean_s'] * 1e3:.1f}, max {out['time_per_step_max_s'] * 1e3:.1f})")
+          f"(mean {out['time_per_step_mean_s'] * 1e3:.1f}, max {out['time_per_step_max_s'] * 1e3:.1f}; "
+          f"CPU {out['cpu_time_per_step_s'] * 1e3:.1f} ms; load average {out['load_average_1min']:.1f})")
     print(f"  IPOPT, exact Hessian      {out['reference_time_per_step_s']:9.1f} s/step   "
           f"({out['reference_iterations_mean']:.1f} iterations, {out['reference_status']})")
     print(f"  paper (do-mpc, 14 cores)  {paper:9.1f} s/step")

@@ -23,7 +23,6 @@ import numpy as np
 from kncontrol import KoopmanNemytskii, Plant, PolicyFamily, QuadraticCost, sample_snapshots, synthesize
 from kncontrol.baselines import NonlinearMPC, lqr
 from kncontrol.diagnostics import sector_bound, single_step_rmse, true_costs
-from kncontrol.kernels import LinearRadialKernel, RadialKernel
 
 t_start = time.perf_counter()
 
@@ -60,21 +59,24 @@ report("family", family)
 # --- 3. Learn the Koopman-Nemytskii operator --------------------------------
 # Closed-loop snapshots (x, v, y = F(x, u(x | v))) on X x V (scrambled Sobol).
 data = sample_snapshots(plant, family, 512, method="sobol", seed=0)
-# The default scales="auto" picks the support radii and the regularisation by
-# leave-one-out error; on this plant it takes about two minutes on 2 cores and
-# chooses radii of about 8 (states) and 12 (policy gains), i.e. supports that
-# cover the whole box. We pass those radii to keep the tutorial fast.
-# rank=60 compresses the multi-step propagator (see Concepts > Policy
+# Default kernels: linear-radial Wendland (k = 2) on states, radial Wendland
+# (k = 2) on policy parameters. scales="auto" (the default) picks the support
+# radii and the regularisation by leave-one-out error of the one-step
+# prediction. rank=60 compresses the multi-step propagator (Concepts > Policy
 # evaluation): policy evaluation becomes a 60 x 60 recursion per policy.
 t0 = time.perf_counter()
-model = KoopmanNemytskii(state_kernel=LinearRadialKernel(k=2, scale=8.0),
-                         policy_kernel=RadialKernel(k=2, scale=12.0),
-                         scales="fixed", regularization=1e-12, rank=60)
-with warnings.catch_warnings():          # the wide supports make the Gram ill-conditioned
+model = KoopmanNemytskii(rank=60)
+with warnings.catch_warnings():          # wide supports make the Gram matrix ill-conditioned
     warnings.simplefilter("ignore", RuntimeWarning)
     model.fit(data, family=family)
 report("fit seconds", time.perf_counter() - t0, "{:.2f}")
-report("condition number", model.fit_info_.condition_number, "{:.3g}")
+info = model.fit_info_
+report("support radii (state, policy)", [info.state_scale, info.input_scale], "{:.3f}")
+report("regularization", info.regularization, "{:.3g}")
+report("condition number", info.condition_number, "{:.3g}")
+# To experiment quickly, freeze what "auto" chose and skip the search:
+#   KoopmanNemytskii(state_kernel=model.state_kernel_, policy_kernel=model.policy_kernel_,
+#                    regularization=model.regularization_, scales="fixed", rank=60)
 
 test = sample_snapshots(plant, family, 500, method="uniform", seed=1)
 report("one-step RMSE", single_step_rmse(model, test), "{:.3e}")

@@ -7,6 +7,7 @@
   OSQP, or IPOPT).
 - :class:`LinearMPC` — MPC on the discrete linearisation, a sparse QP solved
   by OSQP.
+- :class:`KoopmanMPC` — MPC on a learned input–state kernel Koopman model.
 
 Every MPC controller derives from :class:`MPCController` (statistics,
 ``reset()``, ``summary()``, fallback on a failed solve). Submodules are
@@ -21,6 +22,7 @@ _LAZY = {
     "lqr_gain": "lqr",
     "NonlinearMPC": "nmpc",
     "LinearMPC": "linear_mpc",
+    "KoopmanMPC": "koopman_mpc",
     "MPCController": "_mpc_common",
     "SolveOutcome": "_mpc_common",
     "SparseOCPQP": "_mpc_common",

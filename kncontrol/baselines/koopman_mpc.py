@@ -447,9 +447,6 @@ class _SQP:
             u, tr = cand, tr_new
             if not last:
                 g, H = g_new, H_new
-            if t == 1.0 and step <= self.tol:
-                status = "converged"
-                break
         if not (np.isfinite(tr.J) and np.all(np.isfinite(u))):
             ok, status = False, "non-finite iterate"
         return u.reshape(-1, na), (tr if states_valid else None), {

@@ -312,8 +312,7 @@ def default_kernel_scale(points, quantile: float = SCALE_QUANTILE,
     The default ``quantile = 0.5`` is the paper's rule (§4.3): half of the
     off-diagonal Gram entries are exact zeros, so a sample's support holds
     about half of the others. Why so wide: the certificate
-    :math:`J - c = \langle arphi, A arphi 
-angle` couples only samples
+    :math:`J - c = \langle \varphi, A \varphi \rangle` couples only samples
     within a support radius, and on multimodal test functions in 1–3
     dimensions (tests/test_kernel_sos.py) the parabola centre and the
     polished minimiser got steadily more accurate as the support grew from
