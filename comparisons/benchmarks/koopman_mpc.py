@@ -18,7 +18,8 @@ Two controllers solve the same problem on the same model:
   Gauss–Newton SQP, condensed, exact derivatives of the recursion);
 - reference: ``solver="ipopt"``, single shooting in CasADi, exact Hessian by
   AD, ``tol = 1e-8`` (the objective itself is only accurate to about 1e-11),
-  warm-started with the shifted plan.
+  at most ``--ref-max-iter`` (60) iterations, warm-started with the shifted
+  plan and multipliers.
 
 Part A (the required comparison): from the same initial states, a few MPC
 steps of each controller in its own closed loop on the true plant; reported
@@ -97,7 +98,7 @@ def orbit_cost(plant, controller, xs, us):
 
 
 def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_steps=2, orbits=1, steps=50,
-              seed=0, progress=None):
+              seed=0, ref_max_iter=60, progress=None):
     say = progress or (lambda *a: None)
     plant = cstr.plant()
     cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=horizon)
@@ -113,7 +114,7 @@ def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_step
 
     # ---- part A: ours against IPOPT, a few steps each, same initial states
     t0 = time.perf_counter()
-    ref = KoopmanMPC(model, cost, plant=plant, solver="ipopt", tol=1e-8)
+    ref = KoopmanMPC(model, cost, plant=plant, solver="ipopt", tol=1e-8, max_iter=ref_max_iter)
     ref_setup_s = time.perf_counter() - t0
     A = {"fast_times": [], "ref_times": [], "cost_rel_diff": [], "action_diff": [], "ref_iterations": [],
          "ref_status": []}
@@ -181,10 +182,12 @@ def main(argv=None):
     ap.add_argument("--orbits", type=int, default=1, help="50-step orbits against the converged SQP (0: skip)")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ref-max-iter", type=int, default=60,
+                    help="IPOPT iteration limit (its objective noise can keep it from meeting tol)")
     args = ap.parse_args(argv)
     say = None if args.json else (lambda *a: print(*a, flush=True))
     out = benchmark(args.kernel, args.m, args.horizon, args.ref_orbits, args.ref_steps, args.orbits, args.steps,
-                    args.seed, progress=say)
+                    args.seed, args.ref_max_iter, progress=say)
     if args.json:
         print(json.dumps(out))
         return
