@@ -70,7 +70,6 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--sweep", default=None, metavar="seeds=A:B", help="aggregate tables over seeds A..B-1")
     cp.add_argument("--only", default=None, help="comma-separated strategy keys to run (default all)")
     cp.add_argument("--no-figures", action="store_true", help="skip the orbit figure")
-    cp.add_argument("--cache", default=None, help="folder to cache learned artefacts, keyed by data hash")
     return p
 
 

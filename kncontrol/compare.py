@@ -297,7 +297,10 @@ def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 10
     results: dict = {}
     t1 = time.perf_counter()
     if dask:
-        from distributed import Client
+        try:
+            from distributed import Client
+        except ImportError:
+            raise ImportError("--dask needs the optional extra: pip install 'kncontrol[dask]'") from None
 
         with Client(dask) as client:
             futs = {k: client.submit(_worker, (k, art, settings, X0), pure=False) for k in tasks}
