@@ -59,8 +59,9 @@ def test_state_linear_plant_lifted_rollout_matches_truth():
     truth = true_rollout(p, X0, U)
     errs = []
     for n in (100, 400):
-        m = InputStateKoopman(state_kernel=LinearRadialKernel(k=2, scale=3.0), action_kernel=RadialKernel(k=2, scale=3.0),
-                              scales="fixed", regularization=1e-10).fit(sample_open_loop(p, n, "sobol", seed=0))
+        m = InputStateKoopman(state_kernel=LinearRadialKernel(k=2, scale=3.0),
+                              action_kernel=RadialKernel(k=2, scale=3.0), scales="fixed",
+                              regularization=1e-10).fit(sample_open_loop(p, n, "sobol", seed=0))
         errs.append(np.abs(m.rollout(X0, U) - truth).max())
     assert errs[1] < 1.5e-3
     assert errs[1] < errs[0] / 4                  # the error is the interpolation error: it shrinks with m
