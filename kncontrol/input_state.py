@@ -566,8 +566,6 @@ class InputStateKoopman(KernelEDMD):
         ``c = k_A ∘ b``, then ``x_hat = C c`` and ``b = P c`` (one matrix
         product for the whole batch).
         """
-        from .operators import KoopmanNemytskii
-
         T, nx = cost.horizon, self.n_states_
         n_p, n0 = Vc.shape[0], X0.shape[0]
         Vr = np.repeat(Vc, n0, axis=0)
@@ -589,7 +587,7 @@ class InputStateKoopman(KernelEDMD):
                 Ahat[:, t] = np.einsum("pja,jpn->pna", ThU, cc)
             if t < T - 1:
                 b = self._propagate(c)
-        return KoopmanNemytskii._accumulate(self, cost, family, Vc, X0, Xhat, Ahat, action_cost)
+        return self._accumulate(cost, family, Vc, X0, Xhat, Ahat, action_cost)
 
     def _evaluate_loop(self, cost, v, X0, family, action_cost):
         """The literal composed recursion on ``alpha``, one initial state at a time (a reference)."""
