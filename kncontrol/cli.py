@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--workers", type=_positive_int, default=None,
                     help="local worker processes (default: min(2, CPU count))")
     cp.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a dask.distributed scheduler")
+    cp.add_argument("--cache", default=None, metavar="DIR",
+                    help="reuse learned models and laws stored in DIR, keyed by the data hash (default: learn "
+                         "everything from scratch)")
     cp.add_argument("--sweep", default=None, metavar="seeds=A:B", help="aggregate tables over seeds A..B-1")
     cp.add_argument("--only", default=None, help="comma-separated strategy keys to run (default all)")
     cp.add_argument("--no-figures", action="store_true", help="skip the orbit figure")

@@ -75,6 +75,7 @@ class Settings:
     workers: int = 1
     only: tuple | None = None
     dask: str | None = None
+    cache: str | None = None
 
 
 @dataclass
@@ -104,13 +105,25 @@ def initial_states(orbits: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-0.25, 0.25, (orbits, 2))
 
 
-def _learn_task(task: str, settings: Settings) -> dict:
+# learning tasks that need another learned artefact: open-loop synthesis runs on the fitted
+# linear–radial input–state model (fitted once, shared with its Koopman MPC row)
+LEARN_DEPS = {"ol_synthesis_2": ("ol_linear_radial",), "ol_synthesis_3": ("ol_linear_radial",)}
+# scheduling order of ready tasks, longest chains first, so that two workers stay busy
+# (estimated on this machine: Koopman MPC rows ~45 s, open-loop synthesis ~20 s, KN ~12 s,
+# do-mpc ~10 s, the rest seconds)
+PRIORITY = [("learn", "ol_radial"), ("learn", "ol_linear_radial"), ("run", "koopman_mpc_radial"),
+            ("run", "koopman_mpc_linear_radial"), ("learn", "ol_synthesis_3"), ("learn", "ol_synthesis_2"),
+            ("run", "nmpc_do_mpc"), ("learn", "kn_synthesis_3"), ("learn", "kn_synthesis_2"),
+            ("run", "nmpc_casadi"), ("run", "linear_mpc_osqp")]
+
+
+def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict:
     """One unit of learning (runs in a worker process when ``workers > 1``).
 
     ``kn_synthesis_N``: KN model on the N-parameter family + synthesis;
     ``ol_radial`` / ``ol_linear_radial``: the input–state models;
-    ``ol_synthesis_N``: open-loop synthesis on the linear–radial input–state model
-    (refitted in the task: the same seeded data gives the same model).
+    ``ol_synthesis_N``: open-loop synthesis on the linear–radial input–state
+    model ``deps["ol_linear_radial"]``.
     """
     from models import cstr
 
@@ -126,35 +139,75 @@ def _learn_task(task: str, settings: Settings) -> dict:
     plant = cstr.plant()
     X0_syn = np.random.default_rng(settings.seed + 10_000).uniform(-0.25, 0.25, (settings.n_x0_synthesis, 2))
     cost = cstr_cost()
+    cache = None
+    if settings.cache:
+        from .cache import ArtefactCache
+
+        cache = ArtefactCache(settings.cache)
+
+    def cached(data_hash: str, compute):
+        """``compute()``, or its stored value for this task, data hash and settings."""
+        if cache is None:
+            return compute(), False
+        key = cache.key(task, data_hash, {"m": settings.m, "seed": settings.seed,
+                                          "n_candidates": settings.n_candidates,
+                                          "n_candidates_open_loop": settings.n_candidates_open_loop,
+                                          "n_x0_synthesis": settings.n_x0_synthesis})
+        hit = cache.get(key)
+        if hit is not None:
+            return hit, True
+        value = compute()
+        cache.put(key, value)
+        return value, False
+
+    def synthesis_summary(res, model):
+        return {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
+                "sos_params": res.sos_params}
+
     if task.startswith("kn_synthesis_"):
         n = int(task[-1])
         fam = cstr.policy_family(n)
         data = sample_snapshots(plant, fam, settings.m, method="uniform", seed=settings.seed + n)
-        model = KoopmanNemytskii().fit(data, family=fam)
-        res = synthesize(model, fam, cost, X0_syn, n_candidates=settings.n_candidates, seed=settings.seed)
-        out = {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
-               "sos_params": res.sos_params}
-    else:
+
+        def compute():
+            model = KoopmanNemytskii().fit(data, family=fam)
+            res = synthesize(model, fam, cost, X0_syn, n_candidates=settings.n_candidates, seed=settings.seed)
+            return synthesis_summary(res, model)
+
+        out, hit = cached(data.data_hash(), compute)
+    elif task in ("ol_radial", "ol_linear_radial"):
         data = sample_open_loop(plant, settings.m, method="uniform", seed=settings.seed + 7)
         kernel = RadialKernel(k=2) if task == "ol_radial" else LinearRadialKernel(k=2)
-        model = InputStateKoopman(state_kernel=kernel).fit(data)
-        if task in ("ol_radial", "ol_linear_radial"):
-            out = model
-        else:
-            n = int(task[-1])
-            fam = cstr.policy_family(n)
-            # the composed open-loop evaluation costs ~100x a KN one: a smaller budget
-            res = synthesize(model, fam, cost, X0_syn, n_candidates=settings.n_candidates_open_loop,
-                             seed=settings.seed, polish_evaluations=2 * settings.n_candidates_open_loop)
-            out = {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
-                   "sos_params": res.sos_params}
-    return {"task": task, "value": out, "seconds": time.perf_counter() - t0}
+        out, hit = cached(data.data_hash(), lambda: InputStateKoopman(state_kernel=kernel).fit(data))
+    elif task.startswith("ol_synthesis_"):
+        model = (deps or {}).get("ol_linear_radial")
+        if model is None:
+            raise ValueError(f"{task} needs the fitted ol_linear_radial model in deps")
+        n = int(task[-1])
+        fam = cstr.policy_family(n)
+
+        def compute():
+            # the composed open-loop evaluation costs ~100x a KN one (2 m^2 flops per policy,
+            # state and step): a smaller candidate set and a 4-iteration polish
+            budget = settings.n_candidates_open_loop
+            res = synthesize(model, fam, cost, X0_syn, n_candidates=budget, seed=settings.seed,
+                             polish_evaluations=budget, polish_iterations=4)
+            return synthesis_summary(res, model)
+
+        out, hit = cached(model.data_hash_, compute)
+    else:
+        raise ValueError(f"unknown learning task {task!r}; expected one of {sorted(_LEARN_TASKS)}")
+    return {"task": task, "value": out, "seconds": time.perf_counter() - t0, "cached": hit}
+
+
+_LEARN_TASKS = ("kn_synthesis_2", "kn_synthesis_3", "ol_radial", "ol_linear_radial", "ol_synthesis_2",
+                "ol_synthesis_3")
 
 
 def _limit_blas(settings: Settings) -> None:
     """One BLAS thread per worker process: two processes x two threads on two cores
     oversubscribe the machine and slow dense algebra several-fold."""
-    if settings.workers > 1:
+    if settings.workers > 1 or settings.dask:
         try:
             from threadpoolctl import threadpool_limits
 
@@ -163,31 +216,182 @@ def _limit_blas(settings: Settings) -> None:
             pass
 
 
-def learn_artefacts(settings: Settings, needed: set, log: Callable[[str], None]) -> dict:
-    """Learn the data-driven models and synthesise the explicit laws the strategies need."""
-    order = ["ol_synthesis_3", "ol_synthesis_2", "ol_linear_radial", "ol_radial", "kn_synthesis_3", "kn_synthesis_2"]
-    tasks = [t for t in order if t in needed]
-    art: dict = {"timings": {}}
+@dataclass
+class _Failed:
+    """A learning task that raised: the strategies that need it become failed rows."""
 
-    def record(r):
-        art[r["task"]] = r["value"]
-        art["timings"][r["task"]] = r["seconds"]
-        v = r["value"]
-        extra = f"v* = {np.round(v['params'], 4).tolist()} " if isinstance(v, dict) else ""
-        log(f"learned {r['task']}: {extra}({r['seconds']:.1f} s)")
+    task: str
+    error: str
 
-    if settings.workers > 1 and len(tasks) > 1:
+
+def task_graph(only_keys) -> dict:
+    """``node -> dependencies`` for the strategies ``only_keys``; nodes are
+    ``("learn", task)`` and ``("run", key)``."""
+    graph: dict = {}
+
+    def add_learn(t):
+        if ("learn", t) not in graph:
+            graph[("learn", t)] = tuple(("learn", d) for d in LEARN_DEPS.get(t, ()))
+            for d in LEARN_DEPS.get(t, ()):
+                add_learn(d)
+
+    for s in STRATEGIES:
+        if s.key in only_keys:
+            for t in s.needs:
+                add_learn(t)
+            graph[("run", s.key)] = tuple(("learn", t) for t in s.needs)
+    return graph
+
+
+def _rank(node) -> int:
+    return PRIORITY.index(node) if node in PRIORITY else len(PRIORITY) + KEYS.index(node[1])
+
+
+class _LocalPool:
+    """Futures on a local process pool (spawned: CasADi and BLAS state are not fork-safe)."""
+
+    def __init__(self, workers: int):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=settings.workers, mp_context=mp.get_context("spawn")) as pool:
-            futs = [pool.submit(_learn_task, t, settings) for t in tasks]
-            for f in progress_bar(futs, desc="learning"):
-                record(f.result())
+        self.capacity = workers
+        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+
+    def submit(self, fn, *args):
+        return self._pool.submit(fn, *args)
+
+    def wait_any(self, futures):
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        return wait(futures, return_when=FIRST_COMPLETED)[0]
+
+    def close(self):
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _DaskPool:
+    """Futures on a dask.distributed cluster at ``address`` (the optional ``dask`` extra)."""
+
+    def __init__(self, address: str):
+        try:
+            from distributed import Client
+        except ImportError:
+            raise ImportError("--dask needs the optional extra: pip install 'kncontrol[dask]'") from None
+        self._client = Client(address)
+        self.capacity = max(1, sum(self._client.nthreads().values()))
+
+    def submit(self, fn, *args):
+        return self._client.submit(fn, *args, pure=False)
+
+    def wait_any(self, futures):
+        from distributed import wait
+
+        return wait(list(futures), return_when="FIRST_COMPLETED").done
+
+    def close(self):
+        self._client.close()
+
+
+class _Serial:
+    """Runs each task when it is submitted (``workers = 1``)."""
+
+    capacity = 1
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        f = Future()
+        try:
+            f.set_result(fn(*args))
+        except Exception as exc:  # noqa: BLE001 - reported like a worker's exception
+            f.set_exception(exc)
+        return f
+
+    def wait_any(self, futures):
+        return set(futures)
+
+    def close(self):
+        pass
+
+
+def execute(settings: Settings, only_keys, X0: np.ndarray, log: Callable[[str], None]) -> tuple[dict, dict]:
+    """Learn the artefacts and simulate the strategies as one task graph.
+
+    A task starts as soon as its inputs are learned (a Koopman MPC row runs
+    while the explicit laws are still being synthesised), in :data:`PRIORITY`
+    order, at most ``capacity`` at a time. A learning task that raises is
+    recorded and the rows that need it are reported as failed; the run goes on.
+    Returns ``(artefacts, results)``.
+    """
+    graph = task_graph(only_keys)
+    art: dict = {"timings": {}}
+    results: dict = {}
+    done: set = set()
+    if settings.dask:
+        pool = _DaskPool(settings.dask)
+    elif settings.workers > 1 and len(graph) > 1:
+        pool = _LocalPool(settings.workers)
     else:
-        for t in progress_bar(tasks, desc="learning"):
-            record(_learn_task(t, settings))
-    return art
+        pool = _Serial()
+    waiting = sorted(graph, key=_rank)
+    running: dict = {}
+    bar = progress_bar(total=len(graph), desc="compare", unit="task")
+    try:
+        while waiting or running:
+            for node in [n for n in waiting if all(d in done for d in graph[n])]:
+                if len(running) >= pool.capacity:
+                    break
+                waiting.remove(node)
+                kind, name = node
+                failed = [art[d[1]] for d in graph[node] if isinstance(art.get(d[1]), _Failed)]
+                if kind == "run" and failed:
+                    results[name] = {"key": name, "error": f"learning {failed[0].task} failed: {failed[0].error}"}
+                    done.add(node)
+                    log(_status(results[name]))
+                    bar.update()
+                    continue
+                if kind == "learn":
+                    deps = {d[1]: art[d[1]] for d in graph[node]}
+                    if any(isinstance(v, _Failed) for v in deps.values()):
+                        art[name] = _Failed(name, "a learning task it needs failed")
+                        done.add(node)
+                        bar.update()
+                        continue
+                    running[pool.submit(_learn_task, name, settings, deps)] = node
+                else:
+                    needs = {d[1]: art[d[1]] for d in graph[node]}
+                    running[pool.submit(_worker, (name, needs, settings, X0))] = node
+            if not running:
+                continue
+            for fut in pool.wait_any(list(running)):
+                kind, name = running.pop(fut)
+                try:
+                    r = fut.result()
+                except Exception as exc:  # noqa: BLE001 - a failed task is a table row, not a crash
+                    msg = f"{type(exc).__name__}: {exc}"
+                    if kind == "learn":
+                        art[name] = _Failed(name, msg)
+                        log(f"learning {name} FAILED: {msg}")
+                    else:
+                        results[name] = {"key": name, "error": msg, "traceback": traceback.format_exc()}
+                        log(_status(results[name]))
+                else:
+                    if kind == "learn":
+                        art[name] = r["value"]
+                        art["timings"][name] = r["seconds"]
+                        v = r["value"]
+                        extra = f"v* = {np.round(v['params'], 4).tolist()} " if isinstance(v, dict) else ""
+                        src = ", from the cache" if r.get("cached") else ""
+                        log(f"learned {name}: {extra}({r['seconds']:.1f} s{src})")
+                    else:
+                        results[name] = r
+                        log(_status(r))
+                done.add((kind, name))
+                bar.update()
+    finally:
+        bar.close()
+        pool.close()
+    return art, results
 
 
 def build_controller(key: str, art: dict, settings: Settings):
@@ -265,9 +469,15 @@ def default_workers() -> int:
 
 def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 1000, workers: int | None = None,
                    only=None, out=None, figures: bool = True, n_candidates: int = 512, dask: str | None = None,
-                   verbose: bool = True, extra_strategies: dict | None = None) -> ComparisonResult:
-    """Run the comparison; see the module docstring. ``extra_strategies`` maps
-    ``key -> (name, controller)`` for user-supplied rows (e.g. a test's failing one)."""
+                   verbose: bool = True, extra_strategies: dict | None = None,
+                   cache=None) -> ComparisonResult:
+    """Run the comparison; see the module docstring.
+
+    ``cache``: a folder of learned artefacts (:class:`~kncontrol.cache.ArtefactCache`),
+    reused when the task, the data hash and the settings match; ``None``
+    (default) learns everything from scratch. ``extra_strategies`` maps
+    ``key -> (name, controller)`` for user-supplied rows (e.g. a test's failing one).
+    """
     t_start = time.perf_counter()
     workers = default_workers() if workers is None else workers
     only_keys = tuple(KEYS) if only is None else tuple(only)
@@ -275,7 +485,8 @@ def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 10
     if bad:
         raise ValueError(f"only: unknown strategy key(s) {bad}; expected a subset of {KEYS}")
     settings = Settings(orbits=orbits, steps=steps, seed=seed, m=m, n_candidates=n_candidates,
-                        n_candidates_open_loop=max(16, n_candidates // 8), workers=workers, only=only_keys, dask=dask)
+                        n_candidates_open_loop=max(16, n_candidates // 8), workers=workers, only=only_keys, dask=dask,
+                        cache=None if cache is None else str(cache))
     lines: list[str] = []
 
     def log(msg: str):
@@ -284,53 +495,23 @@ def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 10
             print(f"[compare] {msg}", flush=True)
 
     log(f"settings: orbits={orbits} steps={steps} seed={seed} m={m} workers={workers} strategies={list(only_keys)}")
-    needed = set()
-    for s in STRATEGIES:
-        if s.key in only_keys:
-            needed.add(s.key)
-            needed.update(s.needs)
-    t0 = time.perf_counter()
-    art = learn_artefacts(settings, needed, log)
-    t_learn = time.perf_counter() - t0
     X0 = initial_states(orbits, seed)
-    tasks = [k for k in KEYS if k in only_keys]
-    results: dict = {}
-    t1 = time.perf_counter()
-    if dask:
-        try:
-            from distributed import Client
-        except ImportError:
-            raise ImportError("--dask needs the optional extra: pip install 'kncontrol[dask]'") from None
-
-        with Client(dask) as client:
-            futs = {k: client.submit(_worker, (k, art, settings, X0), pure=False) for k in tasks}
-            for k in progress_bar(tasks, desc="strategies"):
-                results[k] = futs[k].result()
-                log(_status(results[k]))
-    elif workers > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        # slow MPC rows first so that the pool stays busy
-        order = sorted(tasks, key=lambda k: 0 if "mpc" in k else 1)
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            futs = {k: pool.submit(_worker, (k, art, settings, X0)) for k in order}
-            for k in progress_bar(order, desc="strategies"):
-                results[k] = futs[k].result()
-                log(_status(results[k]))
-    else:
-        for k in progress_bar(tasks, desc="strategies"):
-            results[k] = run_orbits(k, art, settings, X0)
-            log(_status(results[k]))
+    t0 = time.perf_counter()
+    art, results = execute(settings, only_keys, X0, log)
+    results = {k: results[k] for k in KEYS if k in results}       # table order, whatever finished first
     for key, (name, ctrl) in (extra_strategies or {}).items():
         results[key] = run_orbits(key, art, settings, X0, controller=ctrl)
         results[key]["name"] = name
         log(_status(results[key]))
-    t_sim = time.perf_counter() - t1
     rows = _rows(results, art, settings)
+    # learning and simulation overlap: their seconds are summed task times (worker-seconds)
+    t_learn = float(sum(art["timings"].values()))
+    t_sim = float(sum(np.sum(r["times"]) for r in results.values() if "times" in r))
     res = ComparisonResult(settings, rows, art, results,
-                           {"learning": t_learn, "simulation": t_sim, "total": time.perf_counter() - t_start})
-    log(f"done: learning {t_learn:.1f} s, simulation {t_sim:.1f} s, total {res.seconds['total']:.1f} s")
+                           {"learning_task_s": t_learn, "controller_time_s": t_sim,
+                            "wall": time.perf_counter() - t0, "total": time.perf_counter() - t_start})
+    log(f"done in {res.seconds['total']:.1f} s wall ({settings.workers if not dask else 'dask'} workers): "
+        f"learning tasks {t_learn:.1f} s, controller calls {t_sim:.1f} s (summed over workers)")
     if out is not None:
         write_outputs(res, out, figures, lines)
     return res
@@ -579,7 +760,7 @@ def run_from_cli(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
     kwargs = dict(orbits=args.orbits, steps=args.steps, m=args.m, workers=args.workers, only=only,
-                  figures=not args.no_figures, dask=args.dask, n_candidates=args.candidates)
+                  figures=not args.no_figures, dask=args.dask, n_candidates=args.candidates, cache=args.cache)
     if args.sweep:
         seeds = _parse_sweep(args.sweep)
         sweep(seeds, args.out, **kwargs)

@@ -81,7 +81,7 @@ def _check_model(model, family):
 def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str = "kernel-sos",
                seed: int | None = 0, polish: str = "model", sos_options: dict | None = None,
                candidates=None, progress: bool = False, polish_evaluations: int = 512,
-               **kwargs) -> SynthesisResult:
+               polish_iterations: int = 8, **kwargs) -> SynthesisResult:
     """Synthesise an explicit feedback law ``u(. | v*)`` from a learned operator.
 
     Parameters
@@ -98,7 +98,10 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
     polish : ``"model"`` (a batched local trust-region search on the model's
         predicted cost, started at the optimiser's answer) or ``"none"``.
     sos_options : keyword arguments for :func:`~kncontrol.kernel_sos_minimize`.
-    polish_evaluations : budget of model evaluations for the polish (8 iterations).
+    polish_evaluations : budget of model evaluations for the polish.
+    polish_iterations : trust-region iterations of the polish (the radius halves
+        each one); each evaluates ``polish_evaluations / polish_iterations``
+        points (rounded up to a power of two, at least enough for a quadratic fit).
     candidates : optional explicit candidate array (overrides the sampler).
 
     Examples
@@ -129,6 +132,8 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
         raise ValueError(f"optimizer must be one of {OPTIMIZERS}; got {optimizer!r}")
     if polish not in ("model", "none"):
         raise ValueError(f"polish must be 'model' or 'none'; got {polish!r}")
+    polish_evaluations = check_positive(polish_evaluations, "polish_evaluations", integer=True)
+    polish_iterations = check_positive(polish_iterations, "polish_iterations", integer=True)
     if candidates is None:
         n_candidates = check_positive(n_candidates, "n_candidates", integer=True)
         if n_candidates < family.n_params + 2:
@@ -174,7 +179,8 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
     t3 = time.perf_counter()
     v_star, J_star = start, J_start
     if polish == "model":
-        v_star, J_star = _polish(predicted, start, J_start, family.bounds, V, J, budget=polish_evaluations)
+        v_star, J_star = _polish(predicted, start, J_start, family.bounds, V, J, iterations=polish_iterations,
+                                 budget=polish_evaluations)
     t_pol = time.perf_counter() - t3
 
     meta = {"source": f"kncontrol.synthesize ({type(model).__name__}, {optimizer})",

@@ -19,8 +19,9 @@ def run_cli(*args, check=True):
 
 def test_cli_smoke_every_strategy_and_schema(tmp_path):
     out = tmp_path / "cmp"
-    r = run_cli("compare", "cstr", "--out", str(out), *TINY[:-1])
+    r = run_cli("compare", "cstr", "--out", str(out), "--cache", str(tmp_path / "cache"), *TINY[:-1])
     assert "| Strategy |" in r.stdout
+    assert len(list((tmp_path / "cache").glob("*.pkl"))) == 6      # 2 KN laws, 2 models, 2 open-loop laws
     for f in ("table.md", "table.csv", "results.json", "run.log", "run_log.json", "orbits.png"):
         assert (out / f).exists(), f
     res = json.loads((out / "results.json").read_text())
@@ -81,3 +82,66 @@ def test_cli_bad_arguments_give_usage_errors():
     assert r.returncode == 2 and "--sweep must look like seeds=A:B" in r.stderr
     r = run_cli("frobnicate", check=False)
     assert r.returncode == 2
+
+
+def test_dask_local_cluster_gives_the_local_table(tmp_path):
+    """``--dask ADDRESS`` runs the same task graph on a dask.distributed cluster: same rows as in-process."""
+    distributed = pytest.importorskip("distributed", reason="the optional dask extra is not installed")
+    only = ["lqr", "kn_synthesis_2", "ol_synthesis_2", "koopman_mpc_linear_radial"]
+    kw = dict(orbits=2, steps=4, m=100, n_candidates=16, only=only, figures=False, verbose=False)
+    local = run_comparison(workers=1, **kw)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        with distributed.get_task_stream(client) as stream:
+            remote = run_comparison(dask=cluster.scheduler_address, out=tmp_path, **kw)
+    ran = {t["key"].split("-")[0] for t in stream.data}       # the cluster ran the tasks, not this process
+    assert {"_learn_task", "_worker"} <= ran, ran
+    assert sum(1 for t in stream.data if t["key"].startswith("_worker")) == len(only)
+    assert [r["key"] for r in remote.rows] == [k for k in KEYS if k in only]
+    for a, b in zip(local.rows, remote.rows):
+        assert b["error"] is None, (b["key"], b["error"])
+        assert a["key"] == b["key"] and a["params"] == b["params"]
+        assert a["orbit_costs"] == b["orbit_costs"]
+    assert json.loads((tmp_path / "run_log.json").read_text())["settings"]["dask"] == cluster.scheduler_address
+
+
+def test_failed_learning_task_fails_its_rows_only(monkeypatch):
+    """A learning task that raises is recorded; the rows that need it are failed rows, the others run."""
+    import kncontrol.compare as cmp
+
+    real = cmp._learn_task
+
+    def flaky(task, settings, deps=None):
+        if task == "kn_synthesis_2":
+            raise np.linalg.LinAlgError("Gram matrix not positive definite")
+        return real(task, settings, deps)
+
+    monkeypatch.setattr(cmp, "_learn_task", flaky)
+    res = run_comparison(orbits=2, steps=4, m=100, n_candidates=16, only=["lqr", "kn_synthesis_2", "kn_synthesis_3"],
+                         workers=1, figures=False, verbose=False)
+    assert res.row("kn_synthesis_2")["cost"] is None
+    assert "learning kn_synthesis_2 failed: LinAlgError: Gram matrix" in res.row("kn_synthesis_2")["error"]
+    assert res.row("kn_synthesis_3")["cost"] > 0 and res.row("lqr")["cost"] > 0
+    assert "FAILED" in cmp.table_markdown(res)
+
+
+def test_cache_reuses_learned_artefacts_by_data_hash(tmp_path):
+    """A second run with ``cache=`` reads every learned artefact back (same rows); another seed misses;
+    a damaged entry is reported and recomputed."""
+    only = ["kn_synthesis_2", "koopman_mpc_linear_radial"]
+    kw = dict(orbits=2, steps=4, m=100, n_candidates=16, only=only, workers=1, figures=False, verbose=False,
+              cache=tmp_path / "cache")
+    first = run_comparison(**kw)
+    entries = sorted(p.name for p in (tmp_path / "cache").glob("*.pkl"))
+    assert [e.split("-")[0] for e in entries] == ["kn_synthesis_2", "ol_linear_radial"]
+    second = run_comparison(out=tmp_path / "out", **kw)
+    log = (tmp_path / "out" / "run.log").read_text()
+    assert log.count("from the cache") == 2
+    for a, b in zip(first.rows, second.rows):
+        assert a["params"] == b["params"] and a["orbit_costs"] == b["orbit_costs"]
+    run_comparison(**{**kw, "seed": 1, "only": ["kn_synthesis_2"]})
+    assert len(list((tmp_path / "cache").glob("kn_synthesis_2-*.pkl"))) == 2
+    (tmp_path / "cache" / entries[0]).write_bytes(b"not a pickle")
+    with pytest.warns(RuntimeWarning, match="unreadable"):
+        third = run_comparison(**{**kw, "only": ["kn_synthesis_2"]})
+    assert third.row("kn_synthesis_2")["params"] == first.row("kn_synthesis_2")["params"]
