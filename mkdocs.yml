@@ -124,4 +124,5 @@ nav:
       - Kernel sum-of-squares: api/optimize.md
       - Baselines: api/baselines.md
       - Diagnostics: api/diagnostics.md
+      - Comparison: api/compare.md
       - Errors and warnings: api/errors.md

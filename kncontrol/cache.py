@@ -36,7 +36,8 @@ class ArtefactCache:
     >>> k = cache.key("kn_synthesis_2", "0123abcd", {"m": 1000, "seed": 0})
     >>> cache.get(k) is None
     True
-    >>> cache.put(k, {"params": [-0.49, 0.04]})
+    >>> cache.put(k, {"params": [-0.49, 0.04]}).name == k + ".pkl"
+    True
     >>> cache.get(k)
     {'params': [-0.49, 0.04]}
     """

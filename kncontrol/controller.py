@@ -88,7 +88,18 @@ class ExplicitController:
         return A[0] if single else A
 
     def to_casadi(self, name: str | None = None) -> ca.Function:
-        """A CasADi Function ``a = f(x)`` with the parameters baked in as constants."""
+        """A CasADi Function ``a = f(x)`` with the parameters baked in as constants.
+
+        Examples
+        --------
+        >>> from models import cstr
+        >>> c = cstr.policy_family(3).fixed([-0.5, 0.2, 0.8])
+        >>> F = c.to_casadi()
+        >>> x = np.array([0.1, -0.2])
+        >>> hand = -0.5 * 0.1 + 0.2 * -0.2 + 0.8 * 3 * 0.1 / (3 + 2 * 0.1)
+        >>> F.name_in(), bool(np.isclose(float(F(x)), hand)), bool(np.isclose(c(x)[0], hand))
+        (['x'], True, True)
+        """
         if self._fun is None or name is not None:
             x = ca.SX.sym("x", self.n_states)
             expr = self.family.function(x, ca.DM(self.params))
@@ -100,6 +111,17 @@ class ExplicitController:
 
     # ------------------------------------------------------------- JSON I/O
     def to_dict(self) -> dict:
+        """A JSON-able description: format tag, family, parameters (also as exact hex), metadata.
+
+        Examples
+        --------
+        >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([-0.1, 0.3], metadata={"source": "doc"})
+        >>> d = json.loads(json.dumps(c.to_dict()))
+        >>> d["format"], d["params"], d["metadata"]["source"]
+        ('kncontrol.explicit-controller/1', [-0.1, 0.3], 'doc')
+        >>> [float.fromhex(h) for h in d["params_hex"]] == c.params.tolist()
+        True
+        """
         return {
             "format": FORMAT,
             "name": self.name,
@@ -111,7 +133,19 @@ class ExplicitController:
         }
 
     def save(self, path) -> Path:
-        """Write the controller as JSON (written to a temporary file, then renamed)."""
+        """Write the controller as JSON (written to a temporary file, then renamed).
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from models import cstr
+        >>> c = cstr.policy_family(3).fixed([-0.546, 0.05, 0.1], name="demo")
+        >>> path = c.save(Path(tempfile.mkdtemp()) / "demo.json")
+        >>> back = ExplicitController.load(path)
+        >>> X = np.array([[0.1, -0.2], [-0.25, 0.25]])
+        >>> back.name, bool(np.array_equal(back(X), c(X))), back.params.tolist() == c.params.tolist()
+        ('demo', True, True)
+        """
         path = Path(path)
         tmp = path.with_suffix(path.suffix + ".tmp")
         tmp.write_text(json.dumps(self.to_dict(), indent=2))
@@ -120,7 +154,22 @@ class ExplicitController:
 
     @classmethod
     def load(cls, path) -> "ExplicitController":
-        """Read a controller written by :meth:`save`; a corrupt or foreign file raises ``ValueError``."""
+        """Read a controller written by :meth:`save`; a corrupt or foreign file raises ``ValueError``.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([0.1, -0.7], metadata={"seed": 4})
+        >>> back = ExplicitController.load(c.save(folder / "c.json"))
+        >>> back.metadata == c.metadata, back.params.tolist()
+        (True, [0.1, -0.7])
+        >>> _ = (folder / "other.json").write_text('{"format": "something-else"}')
+        >>> ExplicitController.load(folder / "other.json")
+        Traceback (most recent call last):
+            ...
+        ValueError: ...other.json is not a kncontrol controller file: expected format 'kncontrol.explicit-controller/1', got 'something-else'
+        """
         path = Path(path)
         try:
             d = json.loads(path.read_text())
@@ -147,6 +196,18 @@ class ExplicitController:
         header also declares a convenience wrapper
         ``void <name>_eval(const double* x, double* a)``.
         Returns a dict with the paths and the function name.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([-0.5, 0.1], name="lqr gain")
+        >>> out = c.generate_c(tempfile.mkdtemp())
+        >>> out["function"], out["c"].name, out["h"].name, out["c"].exists(), out["h"].exists()
+        ('lqr_gain', 'lqr_gain.c', 'lqr_gain.h', True, True)
+        >>> "void lqr_gain_eval(const double* x, double* a);" in out["h"].read_text()
+        True
+        >>> "int lqr_gain(const casadi_real** arg" in out["c"].read_text()
+        True
         """
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)

@@ -48,7 +48,19 @@ class QuadraticCost:
     @classmethod
     def create(cls, n_states: int, n_actions: int, Q=1.0, R=1.0, Qf=0.0, horizon: int = 25,
                discount: float = 1.0) -> "QuadraticCost":
-        """Build with scalars standing for multiples of the identity; shapes and PSD are checked."""
+        """Build with scalars standing for multiples of the identity; shapes and PSD are checked.
+
+        Examples
+        --------
+        >>> c = QuadraticCost.create(n_states=2, n_actions=1, Q=[[2.0, 0.5], [0.5, 1.0]], R=0.1,
+        ...                          horizon=5, discount=0.9)
+        >>> c.R.tolist(), c.Qf.tolist(), c.horizon, c.discount
+        ([[0.1]], [[0.0, 0.0], [0.0, 0.0]], 5, 0.9)
+        >>> QuadraticCost.create(2, 1, Q=[[1.0, 2.0], [2.0, 1.0]])     # eigenvalues 3 and -1
+        Traceback (most recent call last):
+            ...
+        ValueError: Q must be positive semidefinite; its smallest eigenvalue is -1
+        """
         check_positive(horizon, "horizon", integer=True)
         discount = check_positive(discount, "discount")
         if discount > 1:
@@ -78,11 +90,39 @@ class QuadraticCost:
                 f"the model has {n_states} states and {n_actions} actions")
 
     def weights(self) -> np.ndarray:
-        """Stage weights ``discount^t`` for ``t = 0..horizon-1``."""
+        """Stage weights ``discount^t`` for ``t = 0..horizon-1``.
+
+        Examples
+        --------
+        >>> QuadraticCost.create(1, 1, horizon=4, discount=0.5).weights().tolist()
+        [1.0, 0.5, 0.25, 0.125]
+        >>> QuadraticCost.create(1, 1, horizon=3).weights().tolist()
+        [1.0, 1.0, 1.0]
+        """
         return self.discount ** np.arange(self.horizon)
 
     def of_trajectory(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Cost of trajectories ``states (..., horizon+1, n_states)``, ``actions (..., horizon, n_actions)``."""
+        """Cost of trajectories ``states (..., horizon+1, n_states)``, ``actions (..., horizon, n_actions)``.
+
+        Examples
+        --------
+        Against the sum written out, for a batch of three random trajectories:
+
+        >>> c = QuadraticCost.create(2, 1, Q=[[2.0, 0.5], [0.5, 1.0]], R=0.1, Qf=3.0,
+        ...                          horizon=4, discount=0.9)
+        >>> rng = np.random.default_rng(0)
+        >>> xs, us = rng.normal(size=(3, 5, 2)), rng.normal(size=(3, 4, 1))
+        >>> hand = [sum(0.9 ** t * (x[t] @ c.Q @ x[t] + 0.1 * u[t, 0] ** 2) for t in range(4))
+        ...         + 3.0 * x[4] @ x[4] for x, u in zip(xs, us)]
+        >>> bool(np.allclose(c.of_trajectory(xs, us), hand))
+        True
+
+        A longer trajectory is cut at ``horizon`` (terminal cost at ``x_T``, ``T = horizon``):
+
+        >>> c1 = QuadraticCost.create(1, 1, Qf=10.0, horizon=2)
+        >>> float(c1.of_trajectory(np.array([[1.0], [2.0], [3.0], [4.0]]), np.ones((3, 1))))
+        97.0
+        """
         w = self.weights()
         xs = states[..., : self.horizon, :]
         stage = np.einsum("...ti,ij,...tj->...t", xs, self.Q, xs) + \

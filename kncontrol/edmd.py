@@ -326,7 +326,27 @@ class KernelEDMD:
         return Yhat[0] if single else Yhat
 
     def coefficients(self, x, w) -> np.ndarray:
-        """One-step RKHS coefficients ``alpha = Theta (k_X(x) ∘ k_W(w))``; shape ``(n, m)``."""
+        """One-step RKHS coefficients ``alpha = Theta (k_X(x) ∘ k_W(w))``; shape ``(n, m)``.
+
+        Examples
+        --------
+        Against a direct solve with ``(G + m beta I)``, and ``x_hat+ = Y^T alpha``:
+
+        >>> from kncontrol import InputStateKoopman, sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> x, a = np.array([[0.1, -0.2], [0.2, 0.1]]), np.array([[0.3], [-0.5]])
+        >>> alpha = model.coefficients(x, a)
+        >>> kx, ka, m = model.state_kernel_, model.action_kernel_, model.n_samples_
+        >>> G = kx.gram(model.X_) * ka.gram(model.W_)
+        >>> rhs = kx.gram(model.X_, x) * ka.gram(model.W_, a)
+        >>> ref = np.linalg.solve(G + m * 1e-8 * np.eye(m), rhs).T
+        >>> alpha.shape, bool(np.allclose(alpha, ref, atol=1e-12))
+        ((2, 200), True)
+        >>> bool(np.allclose(alpha @ model.Y_, model.predict(x, a)))
+        True
+        """
         self._check_fitted()
         X, _ = self._state_batch(x)
         Wq = self._input_batch(w, X.shape[0], self._input_name)

@@ -254,7 +254,23 @@ class InputStateKoopman(KernelEDMD):
         return bool(add)
 
     def fit(self, snapshots, **kwargs):
-        """Learn the operator from open-loop snapshots; returns ``self``."""
+        """Learn the operator from open-loop snapshots; returns ``self``.
+
+        Examples
+        --------
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> p = cstr.plant()
+        >>> data = sample_open_loop(p, 200, method="sobol", seed=0)
+        >>> model = InputStateKoopman().fit(data)              # scales and beta by leave-one-out
+        >>> model.n_samples_, model.equilibrium_index_, model.x_bounds_.tolist(), model.a_bounds_.tolist()
+        (200, None, [[-0.25, 0.25], [-0.25, 0.25]], [[-1.0, 1.0]])
+        >>> model.data_hash_ == data.data_hash()
+        True
+        >>> X, A = np.array([[0.1, -0.2], [0.2, 0.1]]), np.array([[0.3], [-0.5]])
+        >>> bool(np.abs(model.predict(X, A) - p.step(X, A)).max() < 2e-2)
+        True
+        """
         from .snapshots import Snapshots
 
         check_no_kwargs(kwargs, "InputStateKoopman.fit")
@@ -293,6 +309,21 @@ class InputStateKoopman(KernelEDMD):
         """One-step successors ``x_hat+ = F_hat(x, a)`` for paired rows: ``(n, n_states)``.
 
         A single ``a`` is broadcast to every ``x``; a single ``x`` gives a single row.
+
+        Examples
+        --------
+        The first step of :meth:`rollout`; exactly 0 at ``x = 0`` (linear–radial kernel):
+
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> X = np.array([[0.1, -0.2], [0.2, 0.1]])
+        >>> x1 = model.predict(X, [0.3])                           # one action for both states
+        >>> x1.shape, bool(np.allclose(x1, model.rollout(X, [[0.3]])[:, 1]))
+        ((2, 2), True)
+        >>> model.predict([0.1, -0.2], [0.3]).shape, model.predict([0.0, 0.0], [0.7]).tolist()
+        ((2,), [0.0, 0.0])
         """
         return self._predict_pairs(x, a, "a")
 
@@ -337,7 +368,24 @@ class InputStateKoopman(KernelEDMD):
         return X0, A
 
     def lift(self, x) -> np.ndarray:
-        """Lifted initial coefficients ``b^0 = k_X(x)``: shape ``(m, n)`` (one column per state)."""
+        """Lifted initial coefficients ``b^0 = k_X(x)``: shape ``(m, n)`` (one column per state).
+
+        Examples
+        --------
+        One step of the lifted model, ``x_hat+ = C (k_A(a) ∘ b^0)``, is :meth:`predict`:
+
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> X, A = np.array([[0.1, -0.2], [0.2, 0.1]]), np.array([[0.3], [-0.5]])
+        >>> b0 = model.lift(X)
+        >>> b0.shape
+        (200, 2)
+        >>> x1 = (model.C_ @ (model.action_kernel_.gram(model.W_, A) * b0)).T
+        >>> bool(np.allclose(x1, model.predict(X, A)))
+        True
+        """
         self._check_fitted()
         X, _ = self._state_batch(x)
         return self.state_kernel_.gram(self.X_, X)
@@ -368,6 +416,26 @@ class InputStateKoopman(KernelEDMD):
         Returns
         -------
         ndarray, shape (n, steps + 1, n_states); ``[:, 0]`` is ``x0``.
+
+        Examples
+        --------
+        Against the recursion on ``alpha`` written out with ``Theta`` and ``G_XY``:
+
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> A = np.array([[0.3], [-0.1], [0.5], [0.0]])
+        >>> traj = model.rollout([0.1, -0.2], A)
+        >>> ka = lambda a: model.action_kernel_.gram(model.W_, a[None])
+        >>> alpha = model.Theta_ @ (ka(A[0]) * model.lift([0.1, -0.2]))
+        >>> hand = []
+        >>> for t in range(4):
+        ...     hand.append((model.Y_.T @ alpha).ravel())
+        ...     if t < 3:
+        ...         alpha = model.Theta_ @ (ka(A[t + 1]) * (model.GXY_ @ alpha))
+        >>> traj.shape, bool(np.allclose(traj[0, 1:], hand))
+        ((1, 5, 2), True)
         """
         X0, A = self._rollout_inputs(x0, actions, steps)
         n, T = A.shape[0], A.shape[1]
@@ -387,6 +455,22 @@ class InputStateKoopman(KernelEDMD):
         """The re-lifting predictor ``x_hat_{t+1} = F_hat(x_hat_t, a_t)`` (not the operator recursion).
 
         Arguments and shape as :meth:`rollout`.
+
+        Examples
+        --------
+        Against :meth:`predict` applied step by step:
+
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> A = np.array([[0.3], [-0.1], [0.5]])
+        >>> x, hand = np.array([0.1, -0.2]), [np.array([0.1, -0.2])]
+        >>> for a in A:
+        ...     x = model.predict(x, a)
+        ...     hand.append(x)
+        >>> bool(np.allclose(model.rollout_relift([0.1, -0.2], A)[0], hand))
+        True
         """
         X0, A = self._rollout_inputs(x0, actions, steps)
         n, T = A.shape[0], A.shape[1]

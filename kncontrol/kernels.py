@@ -450,7 +450,18 @@ class RadialKernel(_Kernel):
         return {"type": "RadialKernel", "dim": self.dim, "k": self.k, "scale": scale}
 
     def with_scale(self, scale) -> "RadialKernel":
-        """A copy with another support radius (scalar or per coordinate)."""
+        """A copy with another support radius (scalar or per coordinate).
+
+        Examples
+        --------
+        Scaling the radius by 3 is scaling the points by 1/3:
+
+        >>> kern = RadialKernel(dim=2, k=2, scale=1.0)
+        >>> wide = kern.with_scale(3.0)
+        >>> X = np.array([[0.0, 0.0], [1.0, 0.5], [2.0, -1.0]])
+        >>> bool(np.allclose(wide.gram(X), kern.gram(X / 3.0))), kern.scale, wide.scale
+        (True, 1.0, 3.0)
+        """
         return RadialKernel(self.dim, self.k, scale)
 
     def with_dim(self, dim: int) -> "RadialKernel":
@@ -519,6 +530,21 @@ class RadialKernel(_Kernel):
         Returns
         -------
         ndarray or scipy.sparse.csr_matrix, shape (n_X, n_Y)
+
+        Examples
+        --------
+        Against the closed form ``phi_{2,1}(r) = (1 - r)_+^4 (4 r + 1)`` with
+        one radius per coordinate:
+
+        >>> kern = RadialKernel(dim=2, k=1, scale=[1.0, 0.6])
+        >>> X = np.array([[0.0, 0.0], [0.3, -0.2]])
+        >>> Y = np.array([[0.5, 0.3], [0.1, 0.1], [2.0, 0.0]])
+        >>> r = np.sqrt((((X[:, None, :] - Y[None, :, :]) / [1.0, 0.6]) ** 2).sum(-1))
+        >>> ref = np.where(r < 1, (1 - r) ** 4 * (4 * r + 1), 0.0)
+        >>> bool(np.allclose(kern.gram(X, Y), ref)), bool(np.allclose(kern.gram(X, Y, sparse=True).toarray(), ref))
+        (True, True)
+        >>> kern.gram(X, Y, sparse=True).nnz          # the point (2, 0) is outside both supports
+        4
         """
         sparse = _check_sparse_flag(sparse)
         Xa, Ya, phi = self._validated(X, Y)
@@ -530,7 +556,15 @@ class RadialKernel(_Kernel):
         return _finish_sparse(rows, cols, vals, (Xs.shape[0], Ys.shape[0]), sparse)
 
     def diag(self, X) -> np.ndarray:
-        """``k(x_i, x_i)`` for every row of ``X`` (all ones: ``phi(0) = 1``)."""
+        """``k(x_i, x_i)`` for every row of ``X`` (all ones: ``phi(0) = 1``).
+
+        Examples
+        --------
+        >>> kern = RadialKernel(dim=2, k=3, scale=0.5)
+        >>> X = np.array([[0.0, 0.0], [0.3, -0.2], [5.0, 1.0]])
+        >>> kern.diag(X).tolist(), bool(np.array_equal(kern.diag(X), np.diag(kern.gram(X))))
+        ([1.0, 1.0, 1.0], True)
+        """
         Xa = _points(X, "X", self.dim)
         return np.ones(Xa.shape[0])
 
@@ -643,7 +677,22 @@ class LinearRadialKernel(_Kernel):
         return LinearRadialKernel(self.radial.with_dim(dim))
 
     def gram(self, X, Y=None, sparse=False):
-        """Gram matrix ``(X @ Y.T) * radial.gram(X, Y)``; arguments as :meth:`RadialKernel.gram`."""
+        """Gram matrix ``(X @ Y.T) * radial.gram(X, Y)``; arguments as :meth:`RadialKernel.gram`.
+
+        Examples
+        --------
+        Against the closed form ``(x . y) phi_{1,2}(r)`` with
+        ``phi_{1,2}(r) = (1 - r)_+^5 (8 r^2 + 5 r + 1)``:
+
+        >>> kern = LinearRadialKernel(dim=1, k=2, scale=1.5)
+        >>> X, Y = np.array([[0.0], [0.5], [-1.0]]), np.array([[0.2], [1.0], [2.0]])
+        >>> r = np.abs(X - Y.T) / 1.5
+        >>> ref = (X @ Y.T) * np.where(r < 1, (1 - r) ** 5 * (8 * r ** 2 + 5 * r + 1), 0.0)
+        >>> bool(np.allclose(kern.gram(X, Y), ref)), bool(np.allclose(kern.gram(X, Y, sparse=True).toarray(), ref))
+        (True, True)
+        >>> kern.gram(X)[0].tolist()                  # kappa(0, .) = 0
+        [0.0, 0.0, 0.0]
+        """
         sparse = _check_sparse_flag(sparse)
         rad = self.radial
         Xa, Ya, phi = rad._validated(X, Y)
@@ -740,6 +789,22 @@ class ProductKernel(_Kernel):
 
         ``sparse`` as in :meth:`RadialKernel.gram`; with ``True`` both factors
         are built sparse and multiplied on their common pattern.
+
+        Examples
+        --------
+        Against the closed forms of the factors, ``(x . x') (1 - r)_+^3 (3 r + 1)``
+        on the state and ``(1 - r)_+`` (``k = 0``) on the second variable:
+
+        >>> kern = ProductKernel(LinearRadialKernel(dim=1, k=1, scale=2.0),
+        ...                      RadialKernel(dim=1, k=0, scale=1.0), split=1)
+        >>> Z = np.array([[1.0, 0.0], [0.5, 0.5], [-1.0, 0.9]])
+        >>> Z2 = np.array([[1.5, 0.2], [0.0, 0.0], [-0.5, 0.5]])
+        >>> rx = np.abs(Z[:, :1] - Z2[:, :1].T) / 2.0
+        >>> rw = np.abs(Z[:, 1:] - Z2[:, 1:].T)
+        >>> ref = ((Z[:, :1] @ Z2[:, :1].T) * np.clip(1 - rx, 0, None) ** 3 * (3 * rx + 1)
+        ...        * np.clip(1 - rw, 0, None))
+        >>> bool(np.allclose(kern.gram(Z, Z2), ref)), bool(np.allclose(kern.gram(Z, Z2, sparse=True).toarray(), ref))
+        (True, True)
         """
         sparse = _check_sparse_flag(sparse)
         X, W = self._split(Z, "Z", self.dim)

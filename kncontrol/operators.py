@@ -117,6 +117,22 @@ class KoopmanNemytskii(KernelEDMD):
         """One-step successors ``x_hat+`` for paired ``(x_i, v_i)``: shape ``(n, n_states)``.
 
         A single ``v`` is broadcast to every ``x``.
+
+        Examples
+        --------
+        The first step of :meth:`rollout`, and close to the true successor:
+
+        >>> from kncontrol import sample_snapshots
+        >>> from models import tank
+        >>> p, f = tank.plant(), tank.policy_family()
+        >>> model = KoopmanNemytskii(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_snapshots(p, f, 200, method="sobol", seed=0), family=f)
+        >>> X0, v = np.array([[1.0], [-1.5]]), np.array([0.2])
+        >>> x1 = model.predict(X0, v)
+        >>> bool(np.allclose(x1, model.rollout(X0, v, 1)[:, 1]))
+        True
+        >>> bool(np.abs(x1 - p.step(X0, f(X0, v))).max() < 1e-2)
+        True
         """
         return self._predict_pairs(x, v, "v")
 
@@ -151,6 +167,30 @@ class KoopmanNemytskii(KernelEDMD):
 
         ``alpha^1 = Theta (k_V(v) ∘ k_X(x0))``, ``alpha^{t+1} = Theta (k_V(v) ∘ (G_XY alpha^t))``,
         ``x_hat_t = Y^T alpha^t``. ``v`` is one policy or one per initial state.
+
+        Examples
+        --------
+        Against the recursion on ``alpha`` written out with the dense
+        matrices (the method itself runs a reduced recursion on ``P``):
+
+        >>> from kncontrol import sample_snapshots
+        >>> from models import tank
+        >>> p, f = tank.plant(), tank.policy_family()
+        >>> model = KoopmanNemytskii(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_snapshots(p, f, 200, method="sobol", seed=0), family=f)
+        >>> X0, v = np.array([[1.0], [-1.5]]), np.array([0.2])
+        >>> traj = model.rollout(X0, v, 5)
+        >>> kv = model.policy_kernel_.gram(v[None], model.W_)[0][:, None]
+        >>> alpha = model.Theta_ @ (kv * model.state_kernel_.gram(model.X_, X0))
+        >>> hand = []
+        >>> for t in range(5):
+        ...     hand.append((model.Y_.T @ alpha).T)
+        ...     alpha = model.Theta_ @ (kv * (model.GXY_ @ alpha))
+        >>> traj.shape, bool(np.allclose(traj[:, 1:], np.stack(hand, axis=1)))
+        ((2, 6, 1), True)
+        >>> truth = p.simulate(X0, f.fixed(v), 5).states
+        >>> bool(np.abs(traj - truth).max() < 2e-2)
+        True
         """
         self._check_fitted()
         X0, _ = self._state_batch(x0, "x0")
@@ -165,7 +205,25 @@ class KoopmanNemytskii(KernelEDMD):
         return out
 
     def rollout_relift(self, x0, v, steps: int) -> np.ndarray:
-        """The re-lifting predictor ``x_hat_{t+1} = F_hat(x_hat_t, v)`` (not the operator recursion)."""
+        """The re-lifting predictor ``x_hat_{t+1} = F_hat(x_hat_t, v)`` (not the operator recursion).
+
+        Examples
+        --------
+        Against :meth:`predict` applied step by step:
+
+        >>> from kncontrol import sample_snapshots
+        >>> from models import tank
+        >>> p, f = tank.plant(), tank.policy_family()
+        >>> model = KoopmanNemytskii(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_snapshots(p, f, 200, method="sobol", seed=0), family=f)
+        >>> X0, v = np.array([[1.0], [-1.5]]), np.array([0.2])
+        >>> x, hand = X0, [X0]
+        >>> for t in range(4):
+        ...     x = model.predict(x, v)
+        ...     hand.append(x)
+        >>> bool(np.allclose(model.rollout_relift(X0, v, 4), np.stack(hand, axis=1)))
+        True
+        """
         self._check_fitted()
         X0, _ = self._state_batch(x0, "x0")
         steps = _check_steps(steps)
@@ -184,6 +242,24 @@ class KoopmanNemytskii(KernelEDMD):
         prediction ``sum_i alpha_i g(y_i)``, shape ``(n, p)``. Otherwise the
         operator recursion for ``t = 0..steps``: shape ``(n, steps + 1, p)``
         (``t = 0`` is ``g(x0)`` itself).
+
+        Examples
+        --------
+        One step: ``sum_i alpha_i g(y_i)`` with the coefficients of
+        :meth:`~kncontrol.edmd.KernelEDMD.coefficients`; several steps of the
+        identity observable: :meth:`rollout`.
+
+        >>> from kncontrol import sample_snapshots
+        >>> from models import tank
+        >>> p, f = tank.plant(), tank.policy_family()
+        >>> model = KoopmanNemytskii(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_snapshots(p, f, 200, method="sobol", seed=0), family=f)
+        >>> X0, v = np.array([[1.0], [0.5]]), np.array([0.2])
+        >>> g = lambda Y: Y[:, 0] ** 2
+        >>> bool(np.allclose(model.predict_observable(g, X0, v), model.coefficients(X0, v) @ g(model.Y_)[:, None]))
+        True
+        >>> bool(np.allclose(model.predict_observable(lambda Y: Y, X0, v, steps=4), model.rollout(X0, v, 4)))
+        True
         """
         self._check_fitted()
         X0, _ = self._state_batch(x0, "x0")
@@ -221,6 +297,30 @@ class KoopmanNemytskii(KernelEDMD):
         method : ``"auto"`` (the rank-``r`` recursion when ``rank`` is set, else
             the exact reduced recursion), ``"reduced"`` or ``"dense"`` (the plain
             ``m x m`` recursion, one policy at a time; a reference).
+
+        Examples
+        --------
+        With ``action_cost="plugin"`` the cost is the sum along :meth:`rollout`
+        with ``a_t = u(x_hat_t | v)``; by hand:
+
+        >>> from kncontrol import sample_snapshots
+        >>> from models import tank
+        >>> p, f = tank.plant(), tank.policy_family()
+        >>> model = KoopmanNemytskii(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_snapshots(p, f, 200, method="sobol", seed=0), family=f)
+        >>> from kncontrol import QuadraticCost
+        >>> cost = QuadraticCost.create(1, 1, Q=1.0, R=0.5, Qf=2.0, horizon=8)
+        >>> V, X0 = np.array([[0.2], [-0.5]]), np.array([[1.0], [-1.5]])
+        >>> J = model.evaluate(cost, V, X0, action_cost="plugin")
+        >>> hand = np.empty((2, 2))
+        >>> for i, v in enumerate(V):
+        ...     xs = model.rollout(X0, v, 8)[..., 0]                      # (n_x0, 9)
+        ...     us = np.stack([f(xs[:, [t]], v)[:, 0] for t in range(8)], axis=1)
+        ...     hand[i] = (xs[:, :8] ** 2).sum(1) + 0.5 * (us ** 2).sum(1) + 2.0 * xs[:, 8] ** 2
+        >>> J.shape, bool(np.allclose(J, hand))
+        ((2, 2), True)
+        >>> bool(np.allclose(model.evaluate(cost, V, X0), model.evaluate(cost, V, X0, method="dense")))
+        True
         """
         from .cost import QuadraticCost
 

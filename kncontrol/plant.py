@@ -67,6 +67,23 @@ class Linearization:
         """Return a python-control ``StateSpace`` with full state output.
 
         ``kind="discrete"`` (sampling time ``dt``) or ``"continuous"``.
+
+        Examples
+        --------
+        A harmonic oscillator: the continuous system is ``(Ac, Bc)`` itself,
+        the discrete one the RK4 map, which agrees with ``expm(Ac dt)``:
+
+        >>> import casadi as ca
+        >>> import scipy.linalg as sla
+        >>> x, a = ca.SX.sym("x", 2), ca.SX.sym("a")
+        >>> p = Plant.continuous(x, a, ca.vertcat(x[1], -x[0] + a), dt=0.1,
+        ...                      x_bounds=[(-1, 1), (-1, 1)], a_bounds=(-1, 1))
+        >>> lin = p.linearize()
+        >>> sc, sd = lin.to_statespace("continuous"), lin.to_statespace()
+        >>> np.asarray(sc.A).tolist(), np.asarray(sc.B).ravel().tolist(), sd.dt
+        ([[0.0, 1.0], [-1.0, 0.0]], [0.0, 1.0], 0.1)
+        >>> bool(np.allclose(sd.A, sla.expm(0.1 * np.asarray(sc.A)), atol=1e-6))
+        True
         """
         import control
 
@@ -111,7 +128,21 @@ class SimulationResult:
         return self.actions.shape[1]
 
     def stage_costs(self, Q=None, R=None) -> np.ndarray:
-        """Stage costs ``x_t'Q x_t + a_t'R a_t`` for ``t = 0..steps-1``; shape (n_orbits, steps)."""
+        """Stage costs ``x_t'Q x_t + a_t'R a_t`` for ``t = 0..steps-1``; shape (n_orbits, steps).
+
+        Examples
+        --------
+        >>> rng = np.random.default_rng(0)
+        >>> res = SimulationResult(rng.normal(size=(2, 4, 2)), rng.normal(size=(2, 3, 1)),
+        ...                        np.zeros((2, 3)), dt=0.1)
+        >>> Q, R = np.diag([1.0, 2.0]), 0.5
+        >>> hand = [[res.states[o, t] @ Q @ res.states[o, t] + R * res.actions[o, t, 0] ** 2
+        ...          for t in range(3)] for o in range(2)]
+        >>> bool(np.allclose(res.stage_costs(Q, R), hand))
+        True
+        >>> res.stage_costs().shape     # identity weights by default
+        (2, 3)
+        """
         nx, na = self.states.shape[2], self.actions.shape[2]
         Q = np.eye(nx) if Q is None else np.atleast_2d(np.asarray(Q, float))
         R = np.eye(na) if R is None else np.atleast_2d(np.asarray(R, float))
@@ -125,6 +156,18 @@ class SimulationResult:
         state part of the stage cost at ``t = steps`` (the paper's table sums
         ``t = 0..50`` with 50 steps; the final action is the controller's
         answer at ``x_T``, added by :func:`kncontrol.compare` itself).
+
+        Examples
+        --------
+        One orbit of two steps, by hand: stages ``1 + 1`` and ``4 + 0``, final
+        state ``x_T = 3``.
+
+        >>> res = SimulationResult(np.array([[[1.0], [2.0], [3.0]]]), np.array([[[1.0], [0.0]]]),
+        ...                        np.zeros((1, 2)), dt=1.0)
+        >>> res.total_cost().tolist()
+        [6.0]
+        >>> res.total_cost(Qf=10.0).tolist(), res.total_cost(include_final_stage=True).tolist()
+        ([96.0], [15.0])
         """
         c = self.stage_costs(Q, R).sum(axis=1)
         xT = self.states[:, -1]
@@ -192,6 +235,27 @@ class Plant:
         integrator : ``"rk4"`` (fixed step, ``substeps`` per ``dt``) or ``"cvodes"``.
         equilibrium : optional ``(x_eq, a_eq)`` to shift to the origin; the boxes
             are given in the original coordinates and shifted with it.
+
+        Examples
+        --------
+        A pendulum with RK4 substeps, against ``scipy.integrate.solve_ivp``:
+
+        >>> import casadi as ca
+        >>> from scipy.integrate import solve_ivp
+        >>> x, a = ca.SX.sym("x", 2), ca.SX.sym("a")
+        >>> p = Plant.continuous(x, a, ca.vertcat(x[1], -ca.sin(x[0]) + a), dt=0.2,
+        ...                      x_bounds=[(-1, 1), (-1, 1)], a_bounds=(-1, 1), substeps=4)
+        >>> ref = solve_ivp(lambda t, z: [z[1], -np.sin(z[0]) + 0.5], (0.0, 0.2), [0.3, -0.2],
+        ...                 rtol=1e-12, atol=1e-12).y[:, -1]
+        >>> bool(np.allclose(p.step([0.3, -0.2], [0.5]), ref, atol=1e-8))
+        True
+
+        An equilibrium elsewhere is shifted to the origin, boxes with it:
+
+        >>> q = Plant.continuous(x[:1], a, 1 - x[0] + a, dt=0.1, x_bounds=(0, 2), a_bounds=(-1, 1),
+        ...                      equilibrium=([1.0], [0.0]))
+        >>> q.x_bounds.tolist(), float(q.step([0.0], [0.0])[0])
+        ([[-1.0, 1.0]], 0.0)
         """
         check_no_kwargs(kwargs, "Plant.continuous")
         x, a = _sym_vector(x, "x"), _sym_vector(a, "a")
@@ -230,7 +294,27 @@ class Plant:
     def discrete(cls, x, a, x_next, x_bounds, a_bounds, *, name: str = "plant", dt: float = 1.0,
                  equilibrium=None, tol: float = 1e-9, on_out_of_bounds: str = "warn",
                  source: str = "", **kwargs) -> "Plant":
-        """A discrete-time plant ``x+ = x_next(x, a)`` from CasADi symbols."""
+        """A discrete-time plant ``x+ = x_next(x, a)`` from CasADi symbols.
+
+        Examples
+        --------
+        The tank of ``models.tank`` against its formula in numpy:
+
+        >>> import casadi as ca
+        >>> x, a = ca.SX.sym("x"), ca.SX.sym("a")
+        >>> p = Plant.discrete(x, a, x + 0.2 - (11 + 7 * (1 + 0.05 ** a)) ** -0.5,
+        ...                    x_bounds=(-2, 2), a_bounds=(-1, 1), dt=2.0)
+        >>> X, A = np.array([[-1.5], [0.5], [1.8]]), np.array([[0.3], [-1.0], [1.0]])
+        >>> bool(np.allclose(p.step(X, A), X + 0.2 - (11 + 7 * (1 + 0.05 ** A)) ** -0.5))
+        True
+
+        ``x+ = x/2 + a + 1`` has its equilibrium at ``x = 2``; shifted, it is ``x+ = x/2 + a``:
+
+        >>> q = Plant.discrete(x, a, 0.5 * x + a + 1, x_bounds=(0, 4), a_bounds=(-1, 1),
+        ...                    equilibrium=(2.0, 0.0))
+        >>> q.x_bounds.tolist(), q.step([0.5], [0.25]).tolist()
+        ([[-2.0, 2.0]], [0.5])
+        """
         check_no_kwargs(kwargs, "Plant.discrete")
         x, a = _sym_vector(x, "x"), _sym_vector(a, "a")
         if not isinstance(x_next, (ca.SX, ca.MX)):
@@ -285,7 +369,19 @@ class Plant:
         return f
 
     def check_states(self, x: np.ndarray, name: str = "x", on_violation: str | None = None) -> None:
-        """Check states against ``x_bounds``, per ``on_out_of_bounds`` (warn/error/ignore)."""
+        """Check states against ``x_bounds``, per ``on_out_of_bounds`` (warn/error/ignore).
+
+        Examples
+        --------
+        >>> from models import tank
+        >>> p = tank.plant()                       # X = [-2, 2]
+        >>> p.check_states(np.array([[-2.0], [1.5]]), on_violation="error") is None
+        True
+        >>> p.check_states(np.array([[0.0], [2.5]]), on_violation="error")
+        Traceback (most recent call last):
+            ...
+        ValueError: x has 1 of 2 rows outside the box [[-2.0, 2.0]]; first offending row 1: [2.5]
+        """
         check_in_box(x, self.x_bounds, name, on_violation or self.on_out_of_bounds)
 
     def step(self, x, a) -> np.ndarray:
@@ -294,6 +390,30 @@ class Plant:
         ``x`` has shape ``(n, n_states)`` or ``(n_states,)``; ``a`` has shape
         ``(n, n_actions)``, ``(n,)`` (one action each) or ``(n_actions,)``.
         Returns an array of the same rank as ``x``.
+
+        Examples
+        --------
+        The CSTR (RK4, 4 substeps) against a hand-written RK4 with the same
+        substeps, and a batch against single calls:
+
+        >>> from models import cstr
+        >>> p = cstr.plant()
+        >>> def rhs(z, u):
+        ...     r = 9 * (1 + z[0]) / (4 * (3 + 2 * z[0]))
+        ...     return np.array([(3 - z[0]) / 4 - r + (3 - z[0]) / 4 * u,
+        ...                      -3 * (1 + z[1]) / 4 + r - (1 + z[1]) / 4 * u])
+        >>> z, u, h = np.array([0.2, -0.1]), 0.5, 0.2 / 4
+        >>> for _ in range(4):
+        ...     k1 = rhs(z, u)
+        ...     k2 = rhs(z + h / 2 * k1, u)
+        ...     k3 = rhs(z + h / 2 * k2, u)
+        ...     k4 = rhs(z + h * k3, u)
+        ...     z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        >>> bool(np.allclose(p.step([0.2, -0.1], [0.5]), z, rtol=1e-12, atol=1e-14))
+        True
+        >>> X, A = np.array([[0.2, -0.1], [-0.1, 0.05]]), np.array([0.5, -1.0])
+        >>> bool(np.allclose(p.step(X, A), [p.step(X[0], A[:1]), p.step(X[1], A[1:])]))
+        True
         """
         X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
         A, _ = as_batch(a, "a", self.n_actions)
@@ -309,7 +429,23 @@ class Plant:
         return Y[0] if single else Y
 
     def linearize(self) -> Linearization:
-        """Jacobians at the origin, discrete (``A``, ``B``) and, if available, continuous."""
+        """Jacobians at the origin, discrete (``A``, ``B``) and, if available, continuous.
+
+        Examples
+        --------
+        Against central finite differences of :meth:`step`:
+
+        >>> from models import cstr
+        >>> p = cstr.plant()
+        >>> lin, h = p.linearize(), 1e-6
+        >>> A_fd = np.column_stack([(p.step(h * e, [0.0]) - p.step(-h * e, [0.0])) / (2 * h)
+        ...                         for e in np.eye(2)])
+        >>> B_fd = (p.step([0.0, 0.0], [h]) - p.step([0.0, 0.0], [-h])) / (2 * h)
+        >>> bool(np.allclose(lin.A, A_fd, atol=1e-8)), bool(np.allclose(lin.B[:, 0], B_fd, atol=1e-8))
+        (True, True)
+        >>> lin.Bc.ravel().tolist()               # f1(0) = [3/4, -1/4]
+        [0.75, -0.25]
+        """
         xs, as_ = ca.SX.sym("x", self.n_states), ca.SX.sym("a", self.n_actions)
         z = [np.zeros(self.n_states), np.zeros(self.n_actions)]
         if self.integrator == "cvodes":
@@ -328,6 +464,14 @@ class Plant:
         return Linearization(A=A, B=B, dt=self.dt, Ac=Ac, Bc=Bc)
 
     def clip_actions(self, a: np.ndarray) -> np.ndarray:
+        """Saturate actions to ``a_bounds`` (componentwise).
+
+        Examples
+        --------
+        >>> from models import cstr
+        >>> cstr.plant().clip_actions(np.array([[1.5], [-0.25], [-3.0]])).tolist()
+        [[1.0], [-0.25], [-1.0]]
+        """
         return np.clip(a, self.a_bounds[:, 0], self.a_bounds[:, 1])
 
     def simulate(self, x0, controller: Callable, steps: int, *, clip: bool = True,
@@ -344,6 +488,23 @@ class Plant:
         clip : saturate actions to ``a_bounds`` before applying them.
         on_error : ``"raise"`` or ``"record"`` (hold the previous action,
             count a failure and go on).
+
+        Examples
+        --------
+        A saturated linear feedback on the CSTR against a hand-written loop
+        of :meth:`step` and :meth:`clip_actions`:
+
+        >>> from models import cstr
+        >>> p = cstr.plant()
+        >>> K = np.array([-4.0, 4.0])
+        >>> res = p.simulate([[0.2, -0.1], [-0.2, 0.2]], lambda x: K @ x, steps=5)
+        >>> res.states.shape, res.actions.shape, res.failures
+        ((2, 6, 2), (2, 5, 1), 0)
+        >>> x = np.array([-0.2, 0.2])
+        >>> for t in range(5):
+        ...     x = p.step(x, p.clip_actions(np.array([K @ x])))
+        >>> bool(np.allclose(res.states[1, -1], x)), float(res.actions[1, 0, 0])   # 1.6 saturated
+        (True, 1.0)
         """
         X0, _ = as_batch(x0, "x0", self.n_states, allow_1d_as="point")
         check_positive(steps, "steps", integer=True)

@@ -74,13 +74,37 @@ class PolicyFamily:
     # ----------------------------------------------------------- constructors
     @classmethod
     def linear(cls, n_states: int, bounds, name: str = "linear", saturation=None) -> "PolicyFamily":
-        """``u(x | v) = v . x`` with one action and ``n_params = n_states``."""
+        """``u(x | v) = v . x`` with one action and ``n_params = n_states``.
+
+        Examples
+        --------
+        >>> fam = PolicyFamily.linear(3, bounds=[(-1, 1)] * 3)
+        >>> X = np.array([[0.1, -0.2, 0.3], [1.0, 2.0, -1.0]])
+        >>> V = np.array([[0.5, -0.5, 1.0], [0.0, 0.25, -1.0]])
+        >>> bool(np.allclose(fam(X, V)[:, 0], np.sum(X * V, axis=1)))
+        True
+        >>> fam.n_params, fam.n_actions, fam.linear_in_params
+        (3, 1, True)
+        """
         x, v = ca.SX.sym("x", n_states), ca.SX.sym("v", n_states)
         return cls(x, v, ca.dot(v, x), bounds, name=name, saturation=saturation)
 
     @classmethod
     def dictionary(cls, x, basis_exprs, bounds, name: str = "dictionary", saturation=None) -> "PolicyFamily":
-        """``u(x | v) = sum_j v_j psi_j(x)`` for a list of CasADi basis expressions."""
+        """``u(x | v) = sum_j v_j psi_j(x)`` for a list of CasADi basis expressions.
+
+        Examples
+        --------
+        The CSTR's three-parameter family against its formula:
+
+        >>> x = ca.SX.sym("x", 2)
+        >>> fam = PolicyFamily.dictionary(x, [x[0], x[1], 3 * x[0] / (3 + 2 * x[0])], [(-1, 1)] * 3)
+        >>> X = np.array([[0.1, -0.2], [-0.25, 0.2]])
+        >>> v = np.array([-0.5, 0.2, 0.8])
+        >>> hand = v[0] * X[:, 0] + v[1] * X[:, 1] + v[2] * 3 * X[:, 0] / (3 + 2 * X[:, 0])
+        >>> bool(np.allclose(fam(X, v)[:, 0], hand))
+        True
+        """
         basis = [ca.SX(b) for b in basis_exprs]
         if not basis:
             raise ValueError("basis_exprs must hold at least one expression; got none")
@@ -89,12 +113,34 @@ class PolicyFamily:
         return cls(x, v, expr, bounds, name=name, saturation=saturation)
 
     def with_saturation(self, saturation) -> "PolicyFamily":
-        """The same family with actions clipped to ``saturation``."""
+        """The same family with actions clipped to ``saturation``.
+
+        Examples
+        --------
+        >>> fam = PolicyFamily.linear(1, bounds=[(-10, 10)])
+        >>> sat = fam.with_saturation([(-1, 1)])
+        >>> X = np.array([[-0.5], [0.05], [0.5]])
+        >>> bool(np.allclose(sat(X, [4.0]), np.clip(fam(X, [4.0]), -1, 1)))
+        True
+        >>> sat(X, [4.0]).ravel().tolist(), fam.saturation is None
+        ([-1.0, 0.2, 1.0], True)
+        """
         return PolicyFamily(self._x, self._v, self._raw, self.bounds, name=self.name, saturation=saturation)
 
     # -------------------------------------------------------------- checking
     def check_params(self, v, name: str = "v", on_violation: str = "error") -> np.ndarray:
-        """Validate parameters: shape ``(n, n_params)`` and inside ``bounds``."""
+        """Validate parameters: shape ``(n, n_params)`` and inside ``bounds``.
+
+        Examples
+        --------
+        >>> fam = PolicyFamily.linear(2, bounds=[(-1, 1), (0, 2)])
+        >>> fam.check_params([0.5, 2.0]).tolist()        # one point becomes a batch of one
+        [[0.5, 2.0]]
+        >>> fam.check_params([[0.5, 2.5]])
+        Traceback (most recent call last):
+            ...
+        ValueError: v has 1 of 1 rows outside the box [[-1.0, 1.0], [0.0, 2.0]]; first offending row 0: [0.5, 2.5]
+        """
         V, _ = as_batch(v, name, self.n_params, allow_1d_as="point")
         check_in_box(V, self.bounds, name, on_violation, tol=1e-9)
         return V
@@ -123,7 +169,20 @@ class PolicyFamily:
         return self.eval_unchecked(X, V)
 
     def basis_values(self, X: np.ndarray) -> np.ndarray:
-        """``Psi(x)`` for a law ``u = Psi(x) v`` linear in ``v``: shape ``(n, n_actions, n_params)``."""
+        """``Psi(x)`` for a law ``u = Psi(x) v`` linear in ``v``: shape ``(n, n_actions, n_params)``.
+
+        Examples
+        --------
+        >>> x = ca.SX.sym("x", 2)
+        >>> fam = PolicyFamily.dictionary(x, [x[0], x[0] * x[1]], [(-1, 1)] * 2)
+        >>> X = np.array([[0.5, -2.0], [1.0, 3.0]])
+        >>> Psi = fam.basis_values(X)
+        >>> Psi.shape, Psi[:, 0].tolist()            # [x0, x0 * x1] row by row
+        ((2, 1, 2), [[0.5, -1.0], [1.0, 3.0]])
+        >>> v = np.array([0.3, -0.7])
+        >>> bool(np.allclose(Psi @ v, [np.asarray(fam.function(xi, v)).ravel() for xi in X]))
+        True
+        """
         if not self.linear_in_params:
             raise ValueError(f"family {self.name!r} is not linear in its parameters")
         n = X.shape[0]
@@ -144,7 +203,21 @@ class PolicyFamily:
         return np.asarray(out).reshape(self.n_actions, -1).T
 
     def outer(self, x, v) -> np.ndarray:
-        """Actions on the outer product: shape ``(n_v, n_x, n_actions)``."""
+        """Actions on the outer product: shape ``(n_v, n_x, n_actions)``.
+
+        Examples
+        --------
+        The tank's family ``tanh(10^v x)`` (not linear in ``v``):
+
+        >>> from models import tank
+        >>> fam = tank.policy_family()
+        >>> X, V = np.array([[-1.0], [0.1], [0.5]]), np.array([[-1.0], [0.0]])
+        >>> U = fam.outer(X, V)
+        >>> U.shape
+        (2, 3, 1)
+        >>> bool(np.allclose(U[..., 0], np.tanh(10.0 ** V * X.T)))
+        True
+        """
         X, _ = as_batch(x, "x", self.n_states, allow_1d_as="point")
         V = self.check_params(v)
         return self.outer_unchecked(X, V)
@@ -158,14 +231,32 @@ class PolicyFamily:
         return out.reshape(nv, nx, self.n_actions)
 
     def fixed(self, v, name: str | None = None, metadata: dict | None = None):
-        """The explicit controller ``x -> u(x | v)`` for fixed parameters ``v``."""
+        """The explicit controller ``x -> u(x | v)`` for fixed parameters ``v``.
+
+        Examples
+        --------
+        >>> fam = PolicyFamily.linear(2, bounds=[(-1, 1), (-1, 1)])
+        >>> ctrl = fam.fixed([-0.5, 0.25], name="k")
+        >>> X = np.array([[0.2, -0.4], [1.0, 1.0]])
+        >>> bool(np.allclose(ctrl(X), fam(X, [-0.5, 0.25]))), ctrl(np.array([0.2, -0.4])).tolist()
+        (True, [-0.2])
+        """
         from .controller import ExplicitController
 
         return ExplicitController(self, v, name=name, metadata=metadata)
 
     # --------------------------------------------------------- serialisation
     def to_dict(self) -> dict:
-        """A JSON-able description: the CasADi Function serialised, bounds, name."""
+        """A JSON-able description: the CasADi Function serialised, bounds, name.
+
+        Examples
+        --------
+        >>> import json
+        >>> fam = PolicyFamily.linear(2, bounds=[(-1, 1), (-2, 2)], saturation=[(-0.5, 0.5)])
+        >>> d = json.loads(json.dumps(fam.to_dict()))
+        >>> d["name"], d["bounds"], d["saturation"], d["n_params"]
+        ('linear', [[-1.0, 1.0], [-2.0, 2.0]], [[-0.5, 0.5]], 2)
+        """
         raw = ca.Function("u_raw", [self._x, self._v], [self._raw])
         return {
             "name": self.name,
@@ -180,6 +271,19 @@ class PolicyFamily:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyFamily":
+        """Rebuild a family from :meth:`to_dict` output; a bad description raises ``ValueError``.
+
+        Examples
+        --------
+        >>> import json
+        >>> from models import cstr
+        >>> fam = cstr.policy_family(3)
+        >>> back = PolicyFamily.from_dict(json.loads(json.dumps(fam.to_dict())))
+        >>> X = np.array([[0.1, -0.2], [-0.25, 0.2]])
+        >>> v = [-0.5, 0.2, 0.8]
+        >>> back.name, bool(np.array_equal(back(X, v), fam(X, v)))
+        ('rational-3', True)
+        """
         try:
             raw = ca.Function.deserialize(d["casadi"])
             x, v = ca.SX.sym("x", int(d["n_states"])), ca.SX.sym("v", int(d["n_params"]))

@@ -109,7 +109,21 @@ class Snapshots:
         return self
 
     def data_hash(self) -> str:
-        """SHA-256 of the arrays (first 16 hex digits): identifies learned artefacts."""
+        """SHA-256 of the arrays (first 16 hex digits): identifies learned artefacts.
+
+        Examples
+        --------
+        >>> import hashlib
+        >>> from models import tank
+        >>> p, f = tank.plant(), tank.policy_family()
+        >>> s = sample_snapshots(p, f, 50, seed=0)
+        >>> h = hashlib.sha256(s.x.tobytes() + s.v.tobytes() + s.a.tobytes() + s.y.tobytes())
+        >>> s.data_hash() == h.hexdigest()[:16]
+        True
+        >>> same, other = sample_snapshots(p, f, 50, seed=0), sample_snapshots(p, f, 50, seed=1)
+        >>> s.data_hash() == same.data_hash(), s.data_hash() == other.data_hash()
+        (True, False)
+        """
         h = hashlib.sha256()
         for arr in (self.x, self.v, self.a, self.y):
             if arr is not None:
@@ -121,6 +135,27 @@ class Snapshots:
 
         ``sup_{z in box} min_i |z - z_i|``, estimated on ``n_probe`` Sobol probes;
         the box defaults to ``meta["box"]`` or the data's bounding box.
+
+        Examples
+        --------
+        A 5 x 5 grid of the unit square has fill distance ``(1/4) / sqrt(2)``
+        (the centres of its cells):
+
+        >>> Z = sample_box(np.array([[0.0, 1.0], [0.0, 1.0]]), 25, method="grid")
+        >>> grid = Snapshots(Z[:, :1], None, Z[:, 1:], Z[:, :1], kind="open-loop")
+        >>> bool(abs(grid.fill_distance() - 0.25 / np.sqrt(2)) < 2e-3)
+        True
+
+        Tank snapshots against a brute-force estimate on a dense probe grid of ``X x V``:
+
+        >>> from models import tank
+        >>> s = sample_snapshots(tank.plant(), tank.policy_family(), 100, method="sobol", seed=0)
+        >>> gx, gv = np.meshgrid(np.linspace(-2, 2, 161), np.linspace(-1, 1, 81))
+        >>> probes = np.column_stack([gx.ravel(), gv.ravel()])
+        >>> D = np.hstack([s.x, s.v])
+        >>> brute = np.sqrt(((probes[:, None, :] - D[None]) ** 2).sum(-1)).min(1).max()
+        >>> bool(abs(s.fill_distance() - brute) < 0.02 * brute)
+        True
         """
         from scipy.spatial import cKDTree
 
@@ -132,7 +167,23 @@ class Snapshots:
         return float(dist.max())
 
     def save(self, path) -> Path:
-        """Write an ``.npz`` (atomically); :meth:`load` reads it back."""
+        """Write an ``.npz`` (atomically); :meth:`load` reads it back.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from models import tank
+        >>> s = sample_snapshots(tank.plant(), tank.policy_family(), 20, seed=3)
+        >>> path = s.save(Path(tempfile.mkdtemp()) / "tank")        # the suffix is added
+        >>> path.name
+        'tank.npz'
+        >>> back = Snapshots.load(path)
+        >>> [bool(np.array_equal(getattr(back, k), getattr(s, k))) for k in "xvay"]
+        [True, True, True, True]
+        >>> back.kind == s.kind, back.meta == s.meta
+        (True, True)
+        """
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
@@ -146,6 +197,24 @@ class Snapshots:
 
     @classmethod
     def load(cls, path) -> "Snapshots":
+        """Read snapshots written by :meth:`save`; a foreign file raises ``ValueError``.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from models import cstr
+        >>> s = sample_open_loop(cstr.plant(), 30, method="halton", seed=2)
+        >>> back = Snapshots.load(s.save(Path(tempfile.mkdtemp()) / "cstr.npz"))
+        >>> back.v is None, back.kind, back.data_hash() == s.data_hash()
+        (True, 'open-loop', True)
+        >>> bad = Path(tempfile.mkdtemp()) / "bad.npz"
+        >>> _ = bad.write_text("not a snapshot file")
+        >>> Snapshots.load(bad)
+        Traceback (most recent call last):
+            ...
+        ValueError: ...bad.npz is not a kncontrol snapshot file: ...
+        """
         try:
             with np.load(path, allow_pickle=False) as f:
                 return cls(x=f["x"], v=f["v"] if "v" in f else None, a=f["a"], y=f["y"],
@@ -195,7 +264,20 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
 
 def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 0,
                      x_bounds=None, a_bounds=None, **kwargs) -> Snapshots:
-    """Open-loop snapshots: ``(x, a)`` sampled from ``X x A``, ``y = F(x, a)``."""
+    """Open-loop snapshots: ``(x, a)`` sampled from ``X x A``, ``y = F(x, a)``.
+
+    Examples
+    --------
+    >>> from models import cstr
+    >>> p = cstr.plant()
+    >>> s = sample_open_loop(p, 64, method="sobol", seed=0)
+    >>> s.kind, s.v is None, s.x.shape, s.a.shape
+    ('open-loop', True, (64, 2), (64, 1))
+    >>> bool(np.allclose(s.y, p.step(s.x, s.a)))
+    True
+    >>> bool(np.all(np.abs(s.x) <= 0.25) and np.all(np.abs(s.a) <= 1.0))
+    True
+    """
     check_no_kwargs(kwargs, "sample_open_loop")
     n = check_positive(n, "n", integer=True)
     xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)

@@ -145,3 +145,24 @@ def test_cache_reuses_learned_artefacts_by_data_hash(tmp_path):
     with pytest.warns(RuntimeWarning, match="unreadable"):
         third = run_comparison(**{**kw, "only": ["kn_synthesis_2"]})
     assert third.row("kn_synthesis_2")["params"] == first.row("kn_synthesis_2")["params"]
+
+
+def test_task_graph_dependencies():
+    from kncontrol.compare import task_graph
+
+    g = task_graph(["ol_synthesis_2", "lqr"])
+    assert g == {("learn", "ol_synthesis_2"): (("learn", "ol_linear_radial"),),
+                 ("learn", "ol_linear_radial"): (),
+                 ("run", "ol_synthesis_2"): (("learn", "ol_synthesis_2"),),
+                 ("run", "lqr"): ()}
+    full = task_graph(KEYS)
+    assert sum(1 for n in full if n[0] == "run") == len(KEYS)
+    assert sorted(n[1] for n in full if n[0] == "learn") == sorted(
+        ["ol_radial", "ol_linear_radial", "ol_synthesis_2", "ol_synthesis_3", "kn_synthesis_2", "kn_synthesis_3"])
+
+
+def test_cache_rejects_an_empty_folder_name():
+    from kncontrol.cache import ArtefactCache
+
+    with pytest.raises(ValueError, match="cache folder must be a path; got ''"):
+        ArtefactCache("")

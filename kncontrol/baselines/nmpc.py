@@ -170,6 +170,12 @@ class NonlinearMPC(MPCController):
             self._impl = _Ipopt(self, **options)
         else:
             self._impl = _DoMPC(self, **options)
+        # the LQR gain of cold starts and plan padding, solved now: otherwise the first control
+        # call pays for importing python-control and the Riccati solve (about 2 s)
+        try:
+            self.lqr_gain
+        except Exception:  # noqa: BLE001 - lqr_action then falls back to zeros, as before
+            pass
 
     def _solve(self, x):
         return self._impl.solve(x)

@@ -237,7 +237,20 @@ class KernelSOSResult:
     values: np.ndarray = field(default=None)  # type: ignore[assignment]
 
     def summary(self) -> str:
-        """A few lines: outcome, estimates and solver statistics."""
+        """A few lines: outcome, estimates and solver statistics.
+
+        Examples
+        --------
+        >>> u = np.linspace(-1.0, 1.0, 21)
+        >>> res = kernel_sos_minimize(u, (u - 0.3) ** 2 + 0.1, nu=0, polish=False)
+        >>> lines = res.summary().splitlines()
+        >>> lines[0].startswith("KernelSOSResult(success: converged"), len(lines)
+        (True, 5)
+        >>> f"minimum     = {res.minimum:.6g}" in lines[1], lines[2].strip()
+        (True, 'minimizer   = None')
+        >>> bool(0.09 < res.minimum <= res.sample_minimum)      # a lower bound, O(lam) below the best sample
+        True
+        """
         def vec(v):
             return "None" if v is None else np.array2string(np.asarray(v), precision=6, separator=", ")
         pol = ("" if self.polished_minimizer is None else
@@ -272,6 +285,23 @@ class KernelSOSResult:
         residual : ndarray (n,)
             ``values - lower_bound - nu/2 |u|^2 + nu u^T z - diag(Phi^T B Phi)``
             (caller's units; ``z = 0`` terms vanish for ``nu = 0``).
+
+        Examples
+        --------
+        ``B`` is positive semidefinite and the certificate reproduces the values:
+
+        >>> u = np.linspace(-1.0, 1.0, 21)
+        >>> f = (u - 0.3) ** 2 + 0.1
+        >>> res = kernel_sos_minimize(u, f, bounds=[(-1.0, 1.0)], polish=False)
+        >>> Phi, B, resid = res.certificate()
+        >>> Phi.shape, B.shape, bool(res.nu > 0)
+        ((21, 21), (21, 21), True)
+        >>> bool(np.linalg.eigvalsh(B).min() >= 0), bool(np.abs(resid).max() < 1e-8)
+        (True, True)
+        >>> z = res.minimizer
+        >>> lhs = f - res.lower_bound - res.nu / 2 * u ** 2 + res.nu * u * z[0]
+        >>> bool(np.allclose(lhs, np.diag(Phi.T @ B @ Phi), atol=1e-8))
+        True
         """
         K = _gram(_kernel_function(self.kernel), self.points)
         Lk, info = lapack.dpotrf(K, lower=1, clean=1)
