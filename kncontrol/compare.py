@@ -492,7 +492,9 @@ def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 10
     def log(msg: str):
         lines.append(f"[{time.perf_counter() - t_start:7.1f} s] {msg}")
         if verbose:
-            print(f"[compare] {msg}", flush=True)
+            from tqdm.auto import tqdm
+
+            tqdm.write(f"[compare] {msg}")      # above the progress bar, not through it
 
     log(f"settings: orbits={orbits} steps={steps} seed={seed} m={m} workers={workers} strategies={list(only_keys)}")
     X0 = initial_states(orbits, seed)
