@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--workers", type=_positive_int, default=None,
                     help="local worker processes (default: min(2, CPU count))")
     cp.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a dask.distributed scheduler")
+    cp.add_argument("--extended", action="store_true",
+                    help="also run the relift variants of the open-loop Koopman rows (about 25 s more)")
     cp.add_argument("--cache", default=None, metavar="DIR",
                     help="reuse learned models and laws stored in DIR, keyed by the data hash (default: learn "
                          "everything from scratch)")

@@ -23,7 +23,7 @@ import numpy as np
 from ._progress import progress_bar
 from .studies._common import environment, prepare_out, pyplot, write_json
 
-__all__ = ["STRATEGIES", "run_comparison", "ComparisonResult", "PAPER_TABLE"]
+__all__ = ["STRATEGIES", "KEYS", "DEFAULT_KEYS", "run_comparison", "ComparisonResult", "PAPER_TABLE"]
 
 # Paper Table 1 (cost: geometric mean over 12 orbits of sum_{t=0}^{50} |x_t|^2 + a_t^2; time per step)
 PAPER_TABLE = {
@@ -44,6 +44,7 @@ class Strategy:
     name: str
     needs: tuple = ()          # learned artefacts it uses
     stateful: bool = False     # MPC: reset per orbit, one state at a time
+    extended: bool = False     # only with extended=True (--extended): not in the default table
 
 
 STRATEGIES = [
@@ -58,8 +59,19 @@ STRATEGIES = [
     Strategy("nmpc_casadi", "NMPC, true model (native CasADi)", stateful=True),
     Strategy("linear_mpc_osqp", "Linear MPC (OSQP)", stateful=True),
     Strategy("lqr_discrete", "LQR (discrete-time gain)"),
+    # the open-loop rows again with the one-step surrogate composed step by step (relift)
+    # instead of the lifted coefficient recursion: the same learned models
+    Strategy("koopman_mpc_radial_relift", "Open-loop Koopman MPC (radial, relift)", ("ol_radial",), stateful=True,
+             extended=True),
+    Strategy("koopman_mpc_linear_radial_relift", "Open-loop Koopman MPC (lin.-rad., relift)", ("ol_linear_radial",),
+             stateful=True, extended=True),
+    Strategy("ol_synthesis_2_relift", "Open-loop Koopman synthesis, relift (2-par.)", ("ol_synthesis_2_relift",),
+             extended=True),
+    Strategy("ol_synthesis_3_relift", "Open-loop Koopman synthesis, relift (3-par.)", ("ol_synthesis_3_relift",),
+             extended=True),
 ]
 KEYS = [s.key for s in STRATEGIES]
+DEFAULT_KEYS = [s.key for s in STRATEGIES if not s.extended]
 
 
 @dataclass
@@ -107,13 +119,16 @@ def initial_states(orbits: int, seed: int) -> np.ndarray:
 
 # learning tasks that need another learned artefact: open-loop synthesis runs on the fitted
 # linear–radial input–state model (fitted once, shared with its Koopman MPC row)
-LEARN_DEPS = {"ol_synthesis_2": ("ol_linear_radial",), "ol_synthesis_3": ("ol_linear_radial",)}
+LEARN_DEPS = {t: ("ol_linear_radial",) for t in ("ol_synthesis_2", "ol_synthesis_3", "ol_synthesis_2_relift",
+                                                  "ol_synthesis_3_relift")}
 # scheduling order of ready tasks, longest chains first, so that two workers stay busy
 # (estimated on this machine: Koopman MPC rows ~45 s, open-loop synthesis ~20 s, KN ~12 s,
 # do-mpc ~10 s, the rest seconds)
 PRIORITY = [("learn", "ol_radial"), ("learn", "ol_linear_radial"), ("run", "koopman_mpc_radial"),
             ("run", "koopman_mpc_linear_radial"), ("learn", "ol_synthesis_3"), ("learn", "ol_synthesis_2"),
             ("run", "nmpc_do_mpc"), ("learn", "kn_synthesis_3"), ("learn", "kn_synthesis_2"),
+            ("run", "koopman_mpc_linear_radial_relift"), ("run", "koopman_mpc_radial_relift"),
+            ("learn", "ol_synthesis_3_relift"), ("learn", "ol_synthesis_2_relift"),
             ("run", "nmpc_casadi"), ("run", "linear_mpc_osqp")]
 
 
@@ -123,7 +138,8 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
     ``kn_synthesis_N``: KN model on the N-parameter family + synthesis;
     ``ol_radial`` / ``ol_linear_radial``: the input–state models;
     ``ol_synthesis_N``: open-loop synthesis on the linear–radial input–state
-    model ``deps["ol_linear_radial"]``.
+    model ``deps["ol_linear_radial"]`` (lifted composition);
+    ``ol_synthesis_N_relift``: the same with the relift composition.
     """
     from models import cstr
 
@@ -165,7 +181,7 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
                 "sos_params": res.sos_params}
 
     if task.startswith("kn_synthesis_"):
-        n = int(task[-1])
+        n = family_size(task)
         fam = cstr.policy_family(n)
         data = sample_snapshots(plant, fam, settings.m, method="uniform", seed=settings.seed + n)
 
@@ -179,11 +195,26 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
         data = sample_open_loop(plant, settings.m, method="uniform", seed=settings.seed + 7)
         kernel = RadialKernel(k=2) if task == "ol_radial" else LinearRadialKernel(k=2)
         out, hit = cached(data.data_hash(), lambda: InputStateKoopman(state_kernel=kernel).fit(data))
+    elif task.startswith("ol_synthesis_") and task.endswith("_relift"):
+        model = (deps or {}).get("ol_linear_radial")
+        if model is None:
+            raise ValueError(f"{task} needs the fitted ol_linear_radial model in deps")
+        fam = cstr.policy_family(family_size(task))
+
+        def compute():
+            # the lifted rows' budget: the two rows differ only in the composition
+            budget = settings.n_candidates_open_loop
+            res = synthesize(model, fam, cost, X0_syn, n_candidates=budget, seed=settings.seed,
+                             polish_evaluations=budget, polish_iterations=4,
+                             evaluate_options={"formulation": "relift"})
+            return synthesis_summary(res, model)
+
+        out, hit = cached(model.data_hash_, compute)
     elif task.startswith("ol_synthesis_"):
         model = (deps or {}).get("ol_linear_radial")
         if model is None:
             raise ValueError(f"{task} needs the fitted ol_linear_radial model in deps")
-        n = int(task[-1])
+        n = family_size(task)
         fam = cstr.policy_family(n)
 
         def compute():
@@ -201,7 +232,13 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
 
 
 _LEARN_TASKS = ("kn_synthesis_2", "kn_synthesis_3", "ol_radial", "ol_linear_radial", "ol_synthesis_2",
-                "ol_synthesis_3")
+                "ol_synthesis_3", "ol_synthesis_2_relift", "ol_synthesis_3_relift")
+
+
+def family_size(key: str) -> int:
+    """Number of policy parameters of a synthesis row: ``kn_synthesis_3`` -> 3."""
+    return int(key.split("_")[2])
+
 
 
 def _limit_blas(settings: Settings) -> None:
@@ -405,8 +442,8 @@ def build_controller(key: str, art: dict, settings: Settings):
         return lqr(plant, np.eye(2), np.eye(1), kind="continuous")
     if key == "lqr_discrete":
         return lqr(plant, np.eye(2), np.eye(1), kind="discrete")
-    if key in ("kn_synthesis_2", "kn_synthesis_3", "ol_synthesis_2", "ol_synthesis_3"):
-        n = int(key[-1])
+    if "_synthesis_" in key:
+        n = family_size(key)
         return cstr.policy_family(n).fixed(art[key]["params"], name=key,
                                            metadata={"data_hash": art[key]["data_hash"]})
     cost = mpc_cost(settings.horizon)
@@ -416,11 +453,12 @@ def build_controller(key: str, art: dict, settings: Settings):
         return NonlinearMPC(plant, cost, settings.horizon, backend="casadi")
     if key == "linear_mpc_osqp":
         return LinearMPC(plant, cost, settings.horizon)
-    if key in ("koopman_mpc_radial", "koopman_mpc_linear_radial"):
+    if key.startswith("koopman_mpc_"):
         from .baselines.koopman_mpc import KoopmanMPC
 
-        model = art["ol_radial" if key.endswith("_radial") and "linear" not in key else "ol_linear_radial"]
-        return KoopmanMPC(model, cost, settings.horizon, formulation="lifted")
+        model = art["ol_linear_radial" if "linear_radial" in key else "ol_radial"]
+        return KoopmanMPC(model, cost, settings.horizon,
+                          formulation="relift" if key.endswith("_relift") else "lifted")
     raise ValueError(f"unknown strategy key {key!r}; expected one of {KEYS}")
 
 
@@ -470,17 +508,21 @@ def default_workers() -> int:
 def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 1000, workers: int | None = None,
                    only=None, out=None, figures: bool = True, n_candidates: int = 512, dask: str | None = None,
                    verbose: bool = True, extra_strategies: dict | None = None,
-                   cache=None) -> ComparisonResult:
+                   cache=None, extended: bool = False) -> ComparisonResult:
     """Run the comparison; see the module docstring.
 
-    ``cache``: a folder of learned artefacts (:class:`~kncontrol.cache.ArtefactCache`),
+    ``only``: the strategy keys to run (default: :data:`DEFAULT_KEYS`, plus the
+    relift rows with ``extended=True``). ``cache``: a folder of learned artefacts (:class:`~kncontrol.cache.ArtefactCache`),
     reused when the task, the data hash and the settings match; ``None``
     (default) learns everything from scratch. ``extra_strategies`` maps
     ``key -> (name, controller)`` for user-supplied rows (e.g. a test's failing one).
     """
     t_start = time.perf_counter()
     workers = default_workers() if workers is None else workers
-    only_keys = tuple(KEYS) if only is None else tuple(only)
+    if only is None:
+        only_keys = tuple(KEYS if extended else DEFAULT_KEYS)
+    else:
+        only_keys = tuple(only)
     bad = sorted(set(only_keys) - set(KEYS))
     if bad:
         raise ValueError(f"only: unknown strategy key(s) {bad}; expected a subset of {KEYS}")
@@ -630,6 +672,17 @@ def _differences(res: ComparisonResult) -> str:
                        f"(paper {_fmt_time(PAPER_TABLE[key][1])}): the MPC optimises over the horizon's actions "
                        "only, with exact sensitivities of the coefficient recursion, instead of carrying the "
                        "m x horizon coefficients as decision variables.")
+    pairs = [(k, k + "_relift") for k in ("koopman_mpc_radial", "koopman_mpc_linear_radial", "ol_synthesis_2",
+                                          "ol_synthesis_3")]
+    pairs = [(a, b) for a, b in pairs if a in rows and b in rows]
+    if pairs and "lqr" in rows:
+        lq = rows["lqr"]["cost"]
+        txt = "; ".join(f"`{a}` {rows[a]['cost'] / lq:.3f} vs relift {rows[b]['cost'] / lq:.3f}" for a, b in pairs)
+        out.append(f"- Lifted vs relift (cost / LQR, same learned models): {txt}. The paper's open-loop rows "
+                   "propagate the RKHS coefficients (lifted); the relift rows feed each predicted state back "
+                   "through the one-step surrogate. Over seeds the lifted rows are fragile (their 25-step "
+                   "predictions can diverge from the truth), the relift ones are not: see "
+                   "docs/studies/compare.md.")
     if "lqr" in rows:
         out.append(f"- Absolute costs differ from the paper's because the 12 initial states are not published "
                    f"(ours: uniform in X, seed {res.settings.seed}); compare the cost / LQR columns.")
@@ -762,6 +815,7 @@ def run_from_cli(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
     kwargs = dict(orbits=args.orbits, steps=args.steps, m=args.m, workers=args.workers, only=only,
+                  extended=args.extended,
                   figures=not args.no_figures, dask=args.dask, n_candidates=args.candidates, cache=args.cache)
     if args.sweep:
         seeds = _parse_sweep(args.sweep)

@@ -40,6 +40,7 @@ __all__ = ["InputStateKoopman", "kernel_derivatives"]
 _OPTIONS = ("sparsity_target", "scale_factors", "regularization_grid", "drop_origin",
             "selection_subsample", "seed")
 EVALUATE_METHODS = ("auto", "exact", "loop")
+EVALUATE_FORMULATIONS = ("lifted", "relift")
 
 
 @functools.lru_cache(maxsize=None)
@@ -544,7 +545,7 @@ class InputStateKoopman(KernelEDMD):
 
     # -------------------------------------------------- policy evaluation
     def evaluate(self, cost, V, X0, family=None, action_cost: str = "plugin", batch_size: int = 64,
-                 progress: bool = False, method: str = "auto") -> np.ndarray:
+                 progress: bool = False, method: str = "auto", formulation: str = "lifted") -> np.ndarray:
         r"""Predicted accumulated cost of each policy from each initial state: ``(n_policies, n_x0)``.
 
         Open-loop Koopman synthesis (paper strategies 5–6): each policy is
@@ -575,6 +576,14 @@ class InputStateKoopman(KernelEDMD):
             ``"loop"`` the literal per-policy, per-state recursion
             :math:`\alpha^{t+1} = \Theta(k_A(a_t) \circ (G_{XY}\alpha^t))` (a
             reference, slow).
+        formulation : {"lifted", "relift"}
+            ``"lifted"`` (default, the paper's composition) propagates the RKHS
+            coefficients as above. ``"relift"`` composes the policy with the
+            one-step surrogate instead, :math:`\hat x_{t+1} = \hat F(\hat x_t,
+            u(\hat x_t \mid v))` (:meth:`rollout_relift`): ``O(m)`` per pair and
+            step instead of ``O(m^2)``, and it does not carry the lifted
+            recursion's error growth (see the comparison study); only
+            ``action_cost="plugin"`` and ``method="auto"`` apply.
 
         Notes
         -----
@@ -624,6 +633,12 @@ class InputStateKoopman(KernelEDMD):
             raise ValueError(f"batch_size must be a positive integer; got {batch_size!r}")
         Vb = family.check_params(V, "V")
         X0b, _ = as_batch(X0, "X0", self.n_states_, allow_1d_as="point")
+        if formulation not in EVALUATE_FORMULATIONS:
+            raise ValueError(f"formulation must be one of {EVALUATE_FORMULATIONS}; got {formulation!r}")
+        if formulation == "relift" and (action_cost != "plugin" or method != "auto"):
+            raise ValueError("formulation='relift' has no lifted coefficients to read: it takes "
+                             f"action_cost='plugin' and method='auto'; got action_cost={action_cost!r}, "
+                             f"method={method!r}")
         if method == "auto":
             method = "exact"
         out = np.empty((Vb.shape[0], X0b.shape[0]))
@@ -639,8 +654,30 @@ class InputStateKoopman(KernelEDMD):
         KX0 = self.state_kernel_.gram(self.X_, X0b)                     # (m, n_x0)
         for s in chunks:
             Vc = Vb[s:s + int(batch_size)]
-            out[s:s + Vc.shape[0]] = self._evaluate_batch(cost, Vc, X0b, KX0, family, action_cost)
+            if formulation == "relift":
+                out[s:s + Vc.shape[0]] = self._evaluate_relift(cost, Vc, X0b, family)
+            else:
+                out[s:s + Vc.shape[0]] = self._evaluate_batch(cost, Vc, X0b, KX0, family, action_cost)
         return out
+
+    def _evaluate_relift(self, cost, Vc, X0, family, rows: int = 256):
+        """The policy composed with the one-step surrogate, for all ``(policy, x0)`` pairs of a chunk.
+
+        The pairs run in blocks of ``rows``: the ``rows x m`` kernel blocks then stay in cache
+        (about twice as fast as one block for the whole chunk).
+        """
+        T, nx = cost.horizon, self.n_states_
+        n_p, n0 = Vc.shape[0], X0.shape[0]
+        Vr = np.repeat(Vc, n0, axis=0)
+        X = np.tile(X0, (n_p, 1))
+        Xhat = np.empty((n_p * n0, T, nx))
+        for s in range(0, X.shape[0], rows):
+            Xh, Vs = X[s:s + rows], Vr[s:s + rows]
+            for t in range(T):
+                Xh = self._features(Xh, family.eval_unchecked(Xh, Vs)) @ self.C_.T
+                Xhat[s:s + rows, t] = Xh
+        Xhat = Xhat.reshape(n_p, n0, T, nx).transpose(0, 2, 1, 3)
+        return self._accumulate(cost, family, Vc, X0, Xhat, None, "plugin")
 
     def _evaluate_batch(self, cost, Vc, X0, KX0, family, action_cost):
         """Composed recursion for all ``(policy, x0)`` pairs of a chunk as one batch of columns.

@@ -81,7 +81,7 @@ def _check_model(model, family):
 def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str = "kernel-sos",
                seed: int | None = 0, polish: str = "model", sos_options: dict | None = None,
                candidates=None, progress: bool = False, polish_evaluations: int = 512,
-               polish_iterations: int = 8, **kwargs) -> SynthesisResult:
+               polish_iterations: int = 8, evaluate_options: dict | None = None, **kwargs) -> SynthesisResult:
     """Synthesise an explicit feedback law ``u(. | v*)`` from a learned operator.
 
     Parameters
@@ -103,6 +103,8 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
         each one); each evaluates ``polish_evaluations / polish_iterations``
         points (rounded up to a power of two, at least enough for a quadratic fit).
     candidates : optional explicit candidate array (overrides the sampler).
+    evaluate_options : extra keyword arguments for ``model.evaluate`` (e.g.
+        ``{"formulation": "relift"}`` for an :class:`~kncontrol.InputStateKoopman`).
 
     Examples
     --------
@@ -142,8 +144,13 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
     else:
         V = family.check_params(candidates, "candidates")
 
+    if evaluate_options is not None and not isinstance(evaluate_options, dict):
+        raise TypeError(f"evaluate_options must be a dict of model.evaluate keywords; "
+                        f"got {type(evaluate_options).__name__}")
+    eval_kw = dict(evaluate_options or {})
+
     def predicted(Vq):
-        return model.evaluate(cost, Vq, X0, family=family).mean(axis=1)
+        return model.evaluate(cost, Vq, X0, family=family, **eval_kw).mean(axis=1)
 
     t1 = time.perf_counter()
     J = predicted(V)
@@ -188,6 +195,8 @@ def synthesize(model, family, cost, x0, n_candidates: int = 512, optimizer: str 
             "cost": {"horizon": cost.horizon, "discount": cost.discount, "Q": cost.Q.tolist(),
                      "R": cost.R.tolist(), "Qf": cost.Qf.tolist()},
             "n_candidates": int(len(V)), "n_x0": int(X0.shape[0])}
+    if eval_kw:
+        meta["evaluate_options"] = eval_kw
     controller = family.fixed(v_star, name=f"{family.name}-synthesised", metadata=meta)
     return SynthesisResult(params=v_star, predicted_cost=J_star, controller=controller, candidates=V,
                            candidate_costs=J, optimizer_result=opt_result, sos_params=z,

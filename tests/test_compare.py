@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from kncontrol.compare import KEYS, run_comparison
+from kncontrol.compare import DEFAULT_KEYS, KEYS, run_comparison
 
 TINY = ["--orbits", "2", "--steps", "5", "--m", "120", "--candidates", "32", "--no-figures"]
 FAST = "lqr,lqr_discrete,kn_synthesis_2,linear_mpc_osqp,nmpc_casadi"
@@ -27,12 +27,15 @@ def test_cli_smoke_every_strategy_and_schema(tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert res["orbits"] == 2 and res["steps"] == 5 and res["seed"] == 0
     keys = [s["key"] for s in res["strategies"]]
-    assert keys == KEYS
+    assert keys == DEFAULT_KEYS
     for s in res["strategies"]:
         assert set(s) >= {"key", "name", "cost", "cost_vs_lqr", "time_per_step_s", "failures", "params", "paper"}
         assert s["error"] is None, (s["key"], s["error"])
         assert s["cost"] > 0 and s["time_per_step_s"] > 0
     rows = {s["key"]: s for s in res["strategies"]}
+    assert set(KEYS) >= {"nmpc_do_mpc", "lqr", "koopman_mpc_radial", "koopman_mpc_linear_radial", "ol_synthesis_2",
+                         "ol_synthesis_3", "kn_synthesis_2", "kn_synthesis_3", "nmpc_casadi", "linear_mpc_osqp",
+                         "lqr_discrete"}                     # the fixed keys scripts read
     assert rows["lqr"]["cost_vs_lqr"] == pytest.approx(1.0)
     assert rows["lqr"]["paper"]["cost"] == 0.065 and rows["nmpc_casadi"]["paper"] is None
     assert len(rows["kn_synthesis_3"]["params"]) == 3 and rows["nmpc_do_mpc"]["params"] is None
@@ -158,7 +161,10 @@ def test_task_graph_dependencies():
     full = task_graph(KEYS)
     assert sum(1 for n in full if n[0] == "run") == len(KEYS)
     assert sorted(n[1] for n in full if n[0] == "learn") == sorted(
-        ["ol_radial", "ol_linear_radial", "ol_synthesis_2", "ol_synthesis_3", "kn_synthesis_2", "kn_synthesis_3"])
+        ["ol_radial", "ol_linear_radial", "ol_synthesis_2", "ol_synthesis_3", "kn_synthesis_2", "kn_synthesis_3",
+         "ol_synthesis_2_relift", "ol_synthesis_3_relift"])
+    assert full[("learn", "ol_synthesis_3_relift")] == (("learn", "ol_linear_radial"),)
+    assert full[("run", "koopman_mpc_radial_relift")] == (("learn", "ol_radial"),)
 
 
 def test_cache_rejects_an_empty_folder_name():
@@ -166,3 +172,17 @@ def test_cache_rejects_an_empty_folder_name():
 
     with pytest.raises(ValueError, match="cache folder must be a path; got ''"):
         ArtefactCache("")
+
+
+def test_extended_rows_relift_variants(tmp_path):
+    """``extended=True`` adds the relift variants of the open-loop rows, on the same learned models."""
+    res = run_comparison(orbits=2, steps=4, m=100, n_candidates=16, workers=1, figures=False, verbose=False,
+                         only=["lqr", "ol_synthesis_2", "ol_synthesis_2_relift", "koopman_mpc_radial",
+                               "koopman_mpc_radial_relift"], out=tmp_path)
+    for r in res.rows:
+        assert r["error"] is None and r["cost"] > 0, (r["key"], r["error"])
+    assert res.row("ol_synthesis_2_relift")["params"] != res.row("ol_synthesis_2")["params"]
+    assert "Lifted vs relift (cost / LQR, same learned models): `koopman_mpc_radial`" in \
+        (tmp_path / "table.md").read_text()
+    assert set(KEYS) - set(DEFAULT_KEYS) == {"koopman_mpc_radial_relift", "koopman_mpc_linear_radial_relift",
+                                             "ol_synthesis_2_relift", "ol_synthesis_3_relift"}

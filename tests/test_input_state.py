@@ -220,6 +220,35 @@ def test_evaluate_readings_coincide_only_for_laws_linear_in_the_state(model):
     assert np.abs(d3).max() > 1e-9
 
 
+
+def test_relift_evaluate_is_the_cost_of_the_composed_surrogate(model):
+    """``formulation="relift"``: x_{t+1} = F_hat(x_t, u(x_t | v)) with ``predict``, summed by hand;
+    and on the CSTR it differs from the lifted composition."""
+    fam = cstr.policy_family(3)
+    rng = np.random.default_rng(9)
+    V, X0 = rng.uniform(-1, 1, (3, 3)), rng.uniform(-0.25, 0.25, (4, 2))
+    cost = QuadraticCost.create(2, 1, Q=1.0, R=0.5, Qf=3.0, horizon=8, discount=0.9)
+    J = model.evaluate(cost, V, X0, family=fam, formulation="relift", batch_size=2)
+    ref = np.empty_like(J)
+    for p, v in enumerate(V):
+        for i, x0 in enumerate(X0):
+            xs, acts, x = [x0], [], x0
+            for _ in range(cost.horizon):
+                a = fam(x[None], v)[0]
+                acts.append(a)
+                x = model.predict(x, a)
+                xs.append(x)
+            ref[p, i] = cost.of_trajectory(np.array(xs), np.array(acts))
+    np.testing.assert_allclose(J, ref, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(model._evaluate_relift(cost, V, X0, fam, rows=5), J, rtol=1e-14, atol=0)
+    lifted = model.evaluate(cost, V, X0, family=fam)
+    assert np.abs(lifted - J).max() > 1e-6 * np.abs(J).max()
+    with pytest.raises(ValueError, match="formulation='relift' has no lifted coefficients.*action_cost='observable'"):
+        model.evaluate(cost, V, X0, family=fam, formulation="relift", action_cost="observable")
+    with pytest.raises(ValueError, match="formulation must be one of \\('lifted', 'relift'\\); got 'koopman'"):
+        model.evaluate(cost, V, X0, family=fam, formulation="koopman")
+
+
 # ------------------------------------------------------------ equilibrium datum
 def test_equilibrium_datum_for_radial_kernels(cstr_data):
     on = InputStateKoopman(state_kernel=RadialKernel(k=2), scales="sparsity", regularization=1e-8).fit(cstr_data)

@@ -58,6 +58,12 @@ def test_synthesis_bad_input(tank_setup):
         synthesize(model, f, cost, X0, optimizer="cma")
     with pytest.raises(TypeError, match="unexpected keyword"):
         synthesize(model, f, cost, X0, n_candiates=10)
+    with pytest.raises(TypeError, match="evaluate_options must be a dict of model.evaluate keywords; got str"):
+        synthesize(model, f, cost, X0, evaluate_options="relift")
+    with pytest.raises(ValueError, match="polish_iterations must be > 0; got 0"):
+        synthesize(model, f, cost, X0, polish_iterations=0)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'formulation'"):
+        synthesize(model, f, cost, X0, n_candidates=8, evaluate_options={"formulation": "relift"})
 
 
 def test_controller_json_casadi_and_compiled_c_agree(tmp_path):
