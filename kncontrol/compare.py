@@ -155,6 +155,7 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
     plant = cstr.plant()
     X0_syn = np.random.default_rng(settings.seed + 10_000).uniform(-0.25, 0.25, (settings.n_x0_synthesis, 2))
     cost = cstr_cost()
+    info: dict = {}
     cache = None
     if settings.cache:
         from .cache import ArtefactCache
@@ -195,6 +196,11 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
         data = sample_open_loop(plant, settings.m, method="uniform", seed=settings.seed + 7)
         kernel = RadialKernel(k=2) if task == "ol_radial" else LinearRadialKernel(k=2)
         out, hit = cached(data.data_hash(), lambda: InputStateKoopman(state_kernel=kernel).fit(data))
+        from .diagnostics import lifted_spectral_radius
+
+        # spurious growing modes of the lifted recursion (the plant's sampled linearisation: ~0.9)
+        info = {"lifted_spectral_radius": lifted_spectral_radius(out),
+                "plant_spectral_radius": float(np.abs(np.linalg.eigvals(plant.linearize().A)).max())}
     elif task.startswith("ol_synthesis_") and task.endswith("_relift"):
         model = (deps or {}).get("ol_linear_radial")
         if model is None:
@@ -228,7 +234,7 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
         out, hit = cached(model.data_hash_, compute)
     else:
         raise ValueError(f"unknown learning task {task!r}; expected one of {sorted(_LEARN_TASKS)}")
-    return {"task": task, "value": out, "seconds": time.perf_counter() - t0, "cached": hit}
+    return {"task": task, "value": out, "seconds": time.perf_counter() - t0, "cached": hit, "info": info}
 
 
 _LEARN_TASKS = ("kn_synthesis_2", "kn_synthesis_3", "ol_radial", "ol_linear_radial", "ol_synthesis_2",
@@ -361,7 +367,7 @@ def execute(settings: Settings, only_keys, X0: np.ndarray, log: Callable[[str], 
     Returns ``(artefacts, results)``.
     """
     graph = task_graph(only_keys)
-    art: dict = {"timings": {}}
+    art: dict = {"timings": {}, "info": {}}
     results: dict = {}
     done: set = set()
     if settings.dask:
@@ -416,8 +422,12 @@ def execute(settings: Settings, only_keys, X0: np.ndarray, log: Callable[[str], 
                     if kind == "learn":
                         art[name] = r["value"]
                         art["timings"][name] = r["seconds"]
+                        if r.get("info"):
+                            art["info"][name] = r["info"]
                         v = r["value"]
                         extra = f"v* = {np.round(v['params'], 4).tolist()} " if isinstance(v, dict) else ""
+                        if r.get("info", {}).get("lifted_spectral_radius") is not None:
+                            extra += f"lifted spectral radius at a = 0: {r['info']['lifted_spectral_radius']:.3f} "
                         src = ", from the cache" if r.get("cached") else ""
                         log(f"learned {name}: {extra}({r['seconds']:.1f} s{src})")
                     else:
@@ -672,6 +682,15 @@ def _differences(res: ComparisonResult) -> str:
                        f"(paper {_fmt_time(PAPER_TABLE[key][1])}): the MPC optimises over the horizon's actions "
                        "only, with exact sensitivities of the coefficient recursion, instead of carrying the "
                        "m x horizon coefficients as decision variables.")
+    info = res.artefacts.get("info", {})
+    rho = {k: info[k]["lifted_spectral_radius"] for k in ("ol_radial", "ol_linear_radial") if k in info}
+    if rho:
+        plant_rho = next(iter(info[k]["plant_spectral_radius"] for k in rho))
+        txt = ", ".join(f"{k.removeprefix('ol_').replace('_', '-')} {v:.3f}" for k, v in rho.items())
+        out.append(f"- Lifted recursion: the spectral radius of the propagator P diag(k_A(0)) of the learned "
+                   f"input-state models is {txt} in this run, against {plant_rho:.3f} for the plant's sampled "
+                   "linearisation. Above 1, the lifted multi-step predictions of the Koopman MPC and open-loop "
+                   "synthesis rows grow along spurious modes.")
     pairs = [(k, k + "_relift") for k in ("koopman_mpc_radial", "koopman_mpc_linear_radial", "ol_synthesis_2",
                                           "ol_synthesis_3")]
     pairs = [(a, b) for a, b in pairs if a in rows and b in rows]
@@ -714,6 +733,7 @@ def write_outputs(res: ComparisonResult, out, figures: bool, log_lines: list) ->
     write_json(out / "results.json", results)
     write_json(out / "run_log.json", {"settings": s.__dict__, "environment": environment(),
                                       "seconds": res.seconds, "learning_seconds": res.artefacts.get("timings"),
+                                      "learning_info": res.artefacts.get("info"),
                                       "log": log_lines})
     (out / "run.log").write_text("\n".join(log_lines) + "\n")
     if figures:
@@ -763,39 +783,78 @@ def _parse_sweep(text: str) -> list[int]:
 
 
 def sweep(seeds: list[int], out, **kwargs) -> dict:
-    """Run the comparison for each seed and aggregate the cost ratios to LQR."""
-    from scipy import stats
-
+    """Run the comparison for each seed and aggregate the cost ratios to LQR
+    (:func:`aggregate_sweep`); writes ``sweep.json`` and ``sweep.md`` and one folder per seed."""
     out = prepare_out(out)
     per_seed = {}
     for s in progress_bar(seeds, desc="seeds"):
         r = run_comparison(seed=s, out=out / f"seed-{s}", **kwargs)
         per_seed[s] = {row["key"]: row for row in r.rows}
+    agg = aggregate_sweep(per_seed)
+    write_json(out / "sweep.json", {"seeds": seeds, "strategies": agg})
+    text = sweep_markdown(agg)
+    (out / "sweep.md").write_text(text)
+    print(text)
+    return {"seeds": seeds, "strategies": agg}
+
+
+def aggregate_sweep(per_seed: dict) -> list:
+    """Per strategy over seeds: mean and standard deviation of the cost ratio to LQR with the
+    Student-t 95% interval of the mean, and the geometric mean ratio with its 95% interval
+    (Student t on the log ratios: always positive, and not dominated by one diverging seed).
+
+    ``per_seed`` maps ``seed -> {key: row}`` (rows as in ``results.json``).
+
+    Examples
+    --------
+    >>> agg = aggregate_sweep({0: {"a": {"cost": 1.0, "cost_vs_lqr": 1.0}},
+    ...                        1: {"a": {"cost": 4.0, "cost_vs_lqr": 4.0}}})
+    >>> agg[0]["cost_vs_lqr_mean"], agg[0]["cost_vs_lqr_geomean"]
+    (2.5, 2.0)
+    """
+    from scipy import stats
+
+    seeds = list(per_seed)
     keys = list(next(iter(per_seed.values())).keys())
     agg = []
     for k in keys:
-        ratios = np.array([per_seed[s][k]["cost_vs_lqr"] for s in seeds
-                           if per_seed[s][k].get("cost_vs_lqr") is not None], float)
-        costs = np.array([per_seed[s][k]["cost"] for s in seeds if per_seed[s][k].get("cost") is not None], float)
-        if ratios.size >= 2:
-            half = stats.t.ppf(0.975, ratios.size - 1) * ratios.std(ddof=1) / np.sqrt(ratios.size)
-        else:
-            half = float("nan")
-        agg.append({"key": k, "n": int(ratios.size), "cost_mean": float(costs.mean()) if costs.size else None,
-                    "cost_vs_lqr_mean": float(ratios.mean()) if ratios.size else None,
-                    "cost_vs_lqr_std": float(ratios.std(ddof=1)) if ratios.size >= 2 else None,
-                    "cost_vs_lqr_ci95": [float(ratios.mean() - half), float(ratios.mean() + half)]
-                    if ratios.size >= 2 else None})
-    write_json(out / "sweep.json", {"seeds": seeds, "strategies": agg})
-    lines = ["| key | n | mean cost | mean cost / LQR | std | 95% CI |", "|---|---|---|---|---|---|"]
+        rows = [per_seed[s][k] for s in seeds if k in per_seed[s]]
+        ratios = np.array([r["cost_vs_lqr"] for r in rows if r.get("cost_vs_lqr") is not None], float)
+        costs = np.array([r["cost"] for r in rows if r.get("cost") is not None], float)
+        n = ratios.size
+        entry = {"key": k, "n": int(n), "cost_mean": float(costs.mean()) if costs.size else None,
+                 "cost_vs_lqr_mean": float(ratios.mean()) if n else None,
+                 "cost_vs_lqr_std": None, "cost_vs_lqr_ci95": None,
+                 "cost_vs_lqr_geomean": float(np.exp(np.mean(np.log(ratios)))) if n and np.all(ratios > 0) else None,
+                 "cost_vs_lqr_geomean_ci95": None, "cost_vs_lqr_per_seed": ratios.tolist()}
+        if n >= 2:
+            t = stats.t.ppf(0.975, n - 1)
+            half = t * ratios.std(ddof=1) / np.sqrt(n)
+            entry["cost_vs_lqr_std"] = float(ratios.std(ddof=1))
+            entry["cost_vs_lqr_ci95"] = [float(ratios.mean() - half), float(ratios.mean() + half)]
+            if np.all(ratios > 0):
+                lr = np.log(ratios)
+                hl = t * lr.std(ddof=1) / np.sqrt(n)
+                entry["cost_vs_lqr_geomean_ci95"] = [float(np.exp(lr.mean() - hl)), float(np.exp(lr.mean() + hl))]
+        agg.append(entry)
+    return agg
+
+
+def sweep_markdown(agg: list) -> str:
+    """The table of :func:`aggregate_sweep` as Markdown."""
+    def ci(c):
+        return "—" if c is None else f"[{c[0]:.3f}, {c[1]:.3f}]"
+
+    lines = ["| key | n | mean cost | mean cost / LQR | std | 95% CI of the mean | geometric mean cost / LQR "
+             "| 95% CI (log scale) | max |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for a in agg:
-        ci = a["cost_vs_lqr_ci95"]
+        per = a.get("cost_vs_lqr_per_seed") or []
         lines.append(f"| `{a['key']}` | {a['n']} | {_fmt(a['cost_mean'])} | {_fmt(a['cost_vs_lqr_mean'], '.3f')} | "
-                     f"{_fmt(a['cost_vs_lqr_std'], '.3f')} | "
-                     f"{'—' if ci is None else f'[{ci[0]:.3f}, {ci[1]:.3f}]'} |")
-    (out / "sweep.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    return {"seeds": seeds, "strategies": agg}
+                     f"{_fmt(a['cost_vs_lqr_std'], '.3f')} | {ci(a['cost_vs_lqr_ci95'])} | "
+                     f"{_fmt(a.get('cost_vs_lqr_geomean'), '.3f')} | {ci(a.get('cost_vs_lqr_geomean_ci95'))} | "
+                     f"{_fmt(max(per) if per else None, '.3f')} |")
+    return "\n".join(lines) + "\n"
 
 
 class UsageError(ValueError):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["single_step_rmse", "sector_bound", "multistep_errors", "cost_prediction_errors",
-           "true_costs"]
+           "true_costs", "lifted_spectral_radius"]
 
 
 def single_step_rmse(model, test) -> float:
@@ -171,3 +171,47 @@ def cost_prediction_errors(model, plant, family, cost, V, X0) -> dict:
             "rmse": float(np.sqrt(np.mean(err ** 2))),
             "max_rel_error": float(np.max(np.abs(err) / np.maximum(np.abs(true), 1e-12))),
             "mean_cost_max_rel_error": float(np.max(np.abs(pred.mean(1) / true.mean(1) - 1)))}
+
+
+def lifted_spectral_radius(model, action=None) -> float:
+    r"""Spectral radius of an input–state model's lifted propagator at a constant action.
+
+    Under a constant action ``a`` the lifted recursion of
+    :class:`~kncontrol.InputStateKoopman` is linear, ``b_{t+1} = P diag(k_A(a)) b_t``,
+    so this is :math:`\rho(P \operatorname{diag} k_A(a))`. Compare it with the
+    spectral radius of the true plant's sampled linearisation: a value above 1
+    for a stable plant means spurious growing modes, along which the model's
+    multi-step lifted predictions (Koopman MPC with ``formulation="lifted"``,
+    open-loop synthesis) diverge from the truth even when its one-step
+    predictions are accurate.
+
+    Parameters
+    ----------
+    model : fitted InputStateKoopman
+    action : (n_actions,), optional — the constant action (default: zero).
+
+    Examples
+    --------
+    Against the eigenvalues of the matrix written out by hand:
+
+    >>> from kncontrol import InputStateKoopman, sample_open_loop
+    >>> from models import cstr
+    >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+    ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+    >>> ka = model.input_kernel_.gram(model.W_, np.array([[0.2]]))[:, 0]
+    >>> hand = np.abs(np.linalg.eigvals(model.P_ @ np.diag(ka))).max()
+    >>> bool(np.isclose(lifted_spectral_radius(model, [0.2]), hand, rtol=1e-10))
+    True
+    """
+    from ._validation import NotFittedError
+    from .input_state import InputStateKoopman
+
+    if not isinstance(model, InputStateKoopman):
+        raise TypeError(f"model must be an InputStateKoopman; got {type(model).__name__}")
+    if not hasattr(model, "P_"):
+        raise NotFittedError("the InputStateKoopman model is not fitted yet; call fit(snapshots) first")
+    a = np.zeros(model.n_inputs_) if action is None else np.asarray(action, dtype=float).ravel()
+    if a.shape != (model.n_inputs_,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be {model.n_inputs_} finite numbers; got {action!r}")
+    ka = model.input_kernel_.gram(model.W_, a[None, :])[:, 0]
+    return float(np.abs(np.linalg.eigvals(model.P_ * ka[None, :])).max())

@@ -21,6 +21,7 @@ def test_cli_smoke_every_strategy_and_schema(tmp_path):
     out = tmp_path / "cmp"
     r = run_cli("compare", "cstr", "--out", str(out), "--cache", str(tmp_path / "cache"), *TINY[:-1])
     assert "| Strategy |" in r.stdout
+    assert "Lifted recursion: the spectral radius of the propagator" in (out / "table.md").read_text()
     assert len(list((tmp_path / "cache").glob("*.pkl"))) == 6      # 2 KN laws, 2 models, 2 open-loop laws
     for f in ("table.md", "table.csv", "results.json", "run.log", "run_log.json", "orbits.png"):
         assert (out / f).exists(), f
@@ -186,3 +187,20 @@ def test_extended_rows_relift_variants(tmp_path):
         (tmp_path / "table.md").read_text()
     assert set(KEYS) - set(DEFAULT_KEYS) == {"koopman_mpc_radial_relift", "koopman_mpc_linear_radial_relift",
                                              "ol_synthesis_2_relift", "ol_synthesis_3_relift"}
+
+
+def test_sweep_aggregates_the_per_seed_tables(tmp_path):
+    from kncontrol.compare import sweep
+
+    res = sweep([0, 1, 2], tmp_path, orbits=2, steps=4, m=100, n_candidates=16, only=["lqr", "lqr_discrete"],
+                workers=1, figures=False, verbose=False)
+    ratios = [json.loads((tmp_path / f"seed-{s}" / "results.json").read_text())["strategies"][1]["cost_vs_lqr"]
+              for s in (0, 1, 2)]
+    d = {a["key"]: a for a in res["strategies"]}["lqr_discrete"]
+    assert d["n"] == 3 and d["cost_vs_lqr_per_seed"] == ratios
+    assert d["cost_vs_lqr_mean"] == pytest.approx(np.mean(ratios), rel=1e-14)
+    assert d["cost_vs_lqr_geomean"] == pytest.approx(np.exp(np.mean(np.log(ratios))), rel=1e-14)
+    lo, hi = d["cost_vs_lqr_geomean_ci95"]
+    assert 0 < lo < d["cost_vs_lqr_geomean"] < hi
+    assert json.loads((tmp_path / "sweep.json").read_text())["seeds"] == [0, 1, 2]
+    assert "95% CI (log scale)" in (tmp_path / "sweep.md").read_text()

@@ -336,3 +336,16 @@ def test_bad_input_gives_clear_errors(model, cstr_data):
         model.evaluate(cost, [[3.0, 0.0]], [x0], family=cstr.policy_family())
     with pytest.raises(ValueError, match="the cost is for 3 states"):
         model.evaluate(QuadraticCost.create(3, 1), [[0.0, 0.0]], [x0], family=cstr.policy_family())
+
+
+def test_lifted_spectral_radius_bad_input(model):
+    from kncontrol import KoopmanNemytskii
+    from kncontrol.diagnostics import lifted_spectral_radius
+
+    assert lifted_spectral_radius(model) == pytest.approx(lifted_spectral_radius(model, [0.0]), rel=1e-14)
+    with pytest.raises(TypeError, match="model must be an InputStateKoopman; got KoopmanNemytskii"):
+        lifted_spectral_radius(KoopmanNemytskii())
+    with pytest.raises(ValueError, match="action must be 1 finite numbers; got"):
+        lifted_spectral_radius(model, [0.0, 1.0])
+    with pytest.raises(ValueError, match="action must be 1 finite numbers"):
+        lifted_spectral_radius(model, [np.nan])
