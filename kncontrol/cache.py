@@ -3,9 +3,10 @@
 ``kncontrol compare cstr --cache DIR`` reuses fitted models and synthesised
 laws across runs: each artefact is stored under a key made of the task, the
 snapshot data's SHA-256 (:meth:`Snapshots.data_hash`), the settings that
-change the result and the kncontrol version. The data are regenerated on
-every run (it is cheap, and the seed fixes them), so a changed model, seed or
-``m`` gives a new key and never a stale hit.
+change the result, the kncontrol version and a fingerprint of the source code
+of ``kncontrol`` and ``models`` (:func:`code_fingerprint`). The data are
+regenerated on every run (it is cheap, and the seed fixes them), so changed
+data, settings or code give a new key, never a stale hit.
 
 Entries are pickles (they hold fitted estimators): only point ``--cache`` at
 a folder you own. Writes are atomic (temporary file, then rename); an entry
@@ -20,10 +21,34 @@ import pickle
 import warnings
 from pathlib import Path
 
-__all__ = ["ArtefactCache", "CACHE_FORMAT"]
+__all__ = ["ArtefactCache", "CACHE_FORMAT", "code_fingerprint"]
 
 # bump when the meaning of a cached artefact changes without a version change
 CACHE_FORMAT = 1
+
+
+_FINGERPRINT = None
+
+
+def code_fingerprint() -> str:
+    """SHA-256 (16 hex digits) of the ``.py`` sources of ``kncontrol`` and ``models``.
+
+    Part of every cache key: an edit to the learning code (a kernel default, a
+    synthesis budget, a plant) invalidates the cached artefacts it could change.
+    """
+    global _FINGERPRINT
+    if _FINGERPRINT is None:
+        import kncontrol
+        import models
+
+        h = hashlib.sha256()
+        for pkg in (kncontrol, models):
+            root = Path(pkg.__file__).parent
+            for f in sorted(root.rglob("*.py")):
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+        _FINGERPRINT = h.hexdigest()[:16]
+    return _FINGERPRINT
 
 
 class ArtefactCache:
@@ -46,14 +71,21 @@ class ArtefactCache:
         if folder is None or str(folder).strip() == "":
             raise ValueError(f"cache folder must be a path; got {folder!r}")
         self.folder = Path(folder)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"cache: expected a writable folder; got {str(folder)!r} "
+                             f"({type(exc).__name__}: {exc})") from None
+        if not os.access(self.folder, os.W_OK):
+            raise ValueError(f"cache: expected a writable folder; got {str(folder)!r} (not writable)")
 
     @staticmethod
     def key(task: str, data_hash: str, settings: dict) -> str:
-        """``task-<sha256 of (task, data hash, settings, version)>`` (24 hex digits)."""
+        """``task-<sha256 of (task, data hash, settings, version, code)>`` (24 hex digits)."""
         from . import __version__
 
         blob = json.dumps({"task": task, "data": data_hash, "settings": settings, "version": __version__,
-                           "format": CACHE_FORMAT}, sort_keys=True)
+                           "format": CACHE_FORMAT, "code": code_fingerprint()}, sort_keys=True)
         return f"{task}-{hashlib.sha256(blob.encode()).hexdigest()[:24]}"
 
     def _path(self, key: str) -> Path:
@@ -73,11 +105,15 @@ class ArtefactCache:
             return None
 
     def put(self, key: str, value) -> Path:
-        """Store ``value`` atomically; returns the entry's path."""
+        """Store ``value`` atomically (no partial entry is left on failure); returns the entry's path."""
         self.folder.mkdir(parents=True, exist_ok=True)
         path = self._path(key)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        with tmp.open("wb") as fh:
-            pickle.dump(value, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
+        try:
+            with tmp.open("wb") as fh:
+                pickle.dump(value, fh, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         return path

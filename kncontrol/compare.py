@@ -133,7 +133,13 @@ PRIORITY = [("learn", "ol_radial"), ("learn", "ol_linear_radial"), ("run", "koop
 
 
 def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict:
-    """One unit of learning (runs in a worker process when ``workers > 1``).
+    """One unit of learning (runs in a worker process when ``workers > 1``); see :func:`_learn`."""
+    with _blas_limit(settings):
+        return _learn(task, settings, deps)
+
+
+def _learn(task: str, settings: Settings, deps: dict | None = None) -> dict:
+    """One unit of learning.
 
     ``kn_synthesis_N``: KN model on the N-parameter family + synthesis;
     ``ol_radial`` / ``ol_linear_radial``: the input–state models;
@@ -150,7 +156,6 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
     from .studies.cstr_synthesis import cstr_cost
     from .synthesis import synthesize
 
-    _limit_blas(settings)
     t0 = time.perf_counter()
     plant = cstr.plant()
     X0_syn = np.random.default_rng(settings.seed + 10_000).uniform(-0.25, 0.25, (settings.n_x0_synthesis, 2))
@@ -174,7 +179,13 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
         if hit is not None:
             return hit, True
         value = compute()
-        cache.put(key, value)
+        try:
+            cache.put(key, value)
+        except Exception as exc:  # noqa: BLE001 - the cache is an optimisation: keep the result
+            import warnings
+
+            warnings.warn(f"could not store {task} in the cache {cache.folder} ({type(exc).__name__}: {exc})",
+                          RuntimeWarning, stacklevel=2)
         return value, False
 
     def synthesis_summary(res, model):
@@ -198,9 +209,13 @@ def _learn_task(task: str, settings: Settings, deps: dict | None = None) -> dict
         out, hit = cached(data.data_hash(), lambda: InputStateKoopman(state_kernel=kernel).fit(data))
         from .diagnostics import lifted_spectral_radius
 
-        # spurious growing modes of the lifted recursion (the plant's sampled linearisation: ~0.9)
-        info = {"lifted_spectral_radius": lifted_spectral_radius(out),
-                "plant_spectral_radius": float(np.abs(np.linalg.eigvals(plant.linearize().A)).max())}
+        # spurious growing modes of the lifted recursion (the plant's sampled linearisation: ~0.9);
+        # a diagnostic: if it fails, the model is still good
+        try:
+            info = {"lifted_spectral_radius": lifted_spectral_radius(out),
+                    "plant_spectral_radius": float(np.abs(np.linalg.eigvals(plant.linearize().A)).max())}
+        except Exception as exc:  # noqa: BLE001
+            info = {"lifted_spectral_radius": None, "diagnostic_error": f"{type(exc).__name__}: {exc}"}
     elif task.startswith("ol_synthesis_") and task.endswith("_relift"):
         model = (deps or {}).get("ol_linear_radial")
         if model is None:
@@ -247,16 +262,19 @@ def family_size(key: str) -> int:
 
 
 
-def _limit_blas(settings: Settings) -> None:
-    """One BLAS thread per worker process: two processes x two threads on two cores
-    oversubscribe the machine and slow dense algebra several-fold."""
+def _blas_limit(settings: Settings):
+    """One BLAS thread while a task runs in a pool (two processes x two threads on two cores
+    oversubscribe the machine and slow dense algebra several-fold); restored afterwards, so
+    an in-process run leaves the caller's BLAS alone."""
+    import contextlib
+
     if settings.workers > 1 or settings.dask:
         try:
             from threadpoolctl import threadpool_limits
-
-            threadpool_limits(1)
         except ImportError:  # pragma: no cover - threadpoolctl is a dependency
-            pass
+            return contextlib.nullcontext()
+        return threadpool_limits(1)
+    return contextlib.nullcontext()
 
 
 @dataclass
@@ -265,6 +283,7 @@ class _Failed:
 
     task: str
     error: str
+    traceback: str = ""
 
 
 def task_graph(only_keys) -> dict:
@@ -287,7 +306,10 @@ def task_graph(only_keys) -> dict:
 
 
 def _rank(node) -> int:
-    return PRIORITY.index(node) if node in PRIORITY else len(PRIORITY) + KEYS.index(node[1])
+    """Scheduling rank: :data:`PRIORITY`, then the table order, then anything else."""
+    if node in PRIORITY:
+        return PRIORITY.index(node)
+    return len(PRIORITY) + (KEYS.index(node[1]) if node[1] in KEYS else len(KEYS))
 
 
 class _LocalPool:
@@ -298,10 +320,19 @@ class _LocalPool:
         from concurrent.futures import ProcessPoolExecutor
 
         self.capacity = workers
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        self._new = lambda: ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        self._pool = self._new()
 
     def submit(self, fn, *args):
-        return self._pool.submit(fn, *args)
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return self._pool.submit(fn, *args)
+        except BrokenProcessPool:
+            # a worker died (its tasks are already failed rows): a fresh pool for the rest
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new()
+            return self._pool.submit(fn, *args)
 
     def wait_any(self, futures):
         from concurrent.futures import FIRST_COMPLETED, wait
@@ -379,61 +410,63 @@ def execute(settings: Settings, only_keys, X0: np.ndarray, log: Callable[[str], 
     waiting = sorted(graph, key=_rank)
     running: dict = {}
     bar = progress_bar(total=len(graph), desc="compare", unit="task")
+
+    def fail(node, msg: str, tb: str = ""):
+        kind, name = node
+        if kind == "learn":
+            art[name] = _Failed(name, msg, tb)
+            log(f"learning {name} FAILED: {msg}")
+        else:
+            results[name] = {"key": name, "error": msg, "traceback": tb}
+            log(_status(results[name]))
+        done.add(node)
+        bar.update()
+
+    def start(node):
+        kind, name = node
+        inputs = {d[1]: art[d[1]] for d in graph[node]}
+        failed = [v for v in inputs.values() if isinstance(v, _Failed)]
+        if failed:
+            return fail(node, f"learning {failed[0].task} failed: {failed[0].error}")
+        fn, args = ((_learn_task, (name, settings, inputs)) if kind == "learn"
+                    else (_worker, ((name, inputs, settings, X0),)))
+        try:
+            running[pool.submit(fn, *args)] = node
+        except Exception as exc:  # noqa: BLE001 - e.g. a pool broken by a crashed worker
+            fail(node, f"could not start: {type(exc).__name__}: {exc}", traceback.format_exc())
+
     try:
         while waiting or running:
             for node in [n for n in waiting if all(d in done for d in graph[n])]:
                 if len(running) >= pool.capacity:
                     break
                 waiting.remove(node)
-                kind, name = node
-                failed = [art[d[1]] for d in graph[node] if isinstance(art.get(d[1]), _Failed)]
-                if kind == "run" and failed:
-                    results[name] = {"key": name, "error": f"learning {failed[0].task} failed: {failed[0].error}"}
-                    done.add(node)
-                    log(_status(results[name]))
-                    bar.update()
-                    continue
-                if kind == "learn":
-                    deps = {d[1]: art[d[1]] for d in graph[node]}
-                    if any(isinstance(v, _Failed) for v in deps.values()):
-                        art[name] = _Failed(name, "a learning task it needs failed")
-                        done.add(node)
-                        bar.update()
-                        continue
-                    running[pool.submit(_learn_task, name, settings, deps)] = node
-                else:
-                    needs = {d[1]: art[d[1]] for d in graph[node]}
-                    running[pool.submit(_worker, (name, needs, settings, X0))] = node
+                start(node)
             if not running:
                 continue
             for fut in pool.wait_any(list(running)):
-                kind, name = running.pop(fut)
+                node = running.pop(fut)
+                kind, name = node
                 try:
                     r = fut.result()
                 except Exception as exc:  # noqa: BLE001 - a failed task is a table row, not a crash
-                    msg = f"{type(exc).__name__}: {exc}"
-                    if kind == "learn":
-                        art[name] = _Failed(name, msg)
-                        log(f"learning {name} FAILED: {msg}")
-                    else:
-                        results[name] = {"key": name, "error": msg, "traceback": traceback.format_exc()}
-                        log(_status(results[name]))
+                    fail(node, f"{type(exc).__name__}: {exc}", traceback.format_exc())
+                    continue
+                if kind == "learn":
+                    art[name] = r["value"]
+                    art["timings"][name] = r["seconds"]
+                    if r.get("info"):
+                        art["info"][name] = r["info"]
+                    v = r["value"]
+                    extra = f"v* = {np.round(v['params'], 4).tolist()} " if isinstance(v, dict) else ""
+                    if r.get("info", {}).get("lifted_spectral_radius") is not None:
+                        extra += f"lifted spectral radius at a = 0: {r['info']['lifted_spectral_radius']:.3f} "
+                    src = ", from the cache" if r.get("cached") else ""
+                    log(f"learned {name}: {extra}({r['seconds']:.1f} s{src})")
                 else:
-                    if kind == "learn":
-                        art[name] = r["value"]
-                        art["timings"][name] = r["seconds"]
-                        if r.get("info"):
-                            art["info"][name] = r["info"]
-                        v = r["value"]
-                        extra = f"v* = {np.round(v['params'], 4).tolist()} " if isinstance(v, dict) else ""
-                        if r.get("info", {}).get("lifted_spectral_radius") is not None:
-                            extra += f"lifted spectral radius at a = 0: {r['info']['lifted_spectral_radius']:.3f} "
-                        src = ", from the cache" if r.get("cached") else ""
-                        log(f"learned {name}: {extra}({r['seconds']:.1f} s{src})")
-                    else:
-                        results[name] = r
-                        log(_status(r))
-                done.add((kind, name))
+                    results[name] = r
+                    log(_status(r))
+                done.add(node)
                 bar.update()
     finally:
         bar.close()
@@ -505,8 +538,8 @@ def run_orbits(key: str, art: dict, settings: Settings, X0: np.ndarray, controll
 
 def _worker(args):
     key, art, settings, X0 = args
-    _limit_blas(settings)
-    return run_orbits(key, art, settings, X0)
+    with _blas_limit(settings):
+        return run_orbits(key, art, settings, X0)
 
 
 def default_workers() -> int:
@@ -533,6 +566,15 @@ def run_comparison(orbits: int = 12, steps: int = 50, seed: int = 0, m: int = 10
         only_keys = tuple(KEYS if extended else DEFAULT_KEYS)
     else:
         only_keys = tuple(only)
+        if not only_keys:
+            raise ValueError(f"only: expected at least one strategy key of {KEYS}; got an empty list")
+        if extended:
+            raise ValueError("extended=True adds the relift rows to the default table; with only=, list the "
+                             f"rows you want instead; got only={list(only_keys)}")
+    if cache is not None:
+        from .cache import ArtefactCache
+
+        ArtefactCache(cache)          # a bad folder fails here, not after minutes of learning
     bad = sorted(set(only_keys) - set(KEYS))
     if bad:
         raise ValueError(f"only: unknown strategy key(s) {bad}; expected a subset of {KEYS}")
@@ -821,8 +863,11 @@ def aggregate_sweep(per_seed: dict) -> list:
         rows = [per_seed[s][k] for s in seeds if k in per_seed[s]]
         ratios = np.array([r["cost_vs_lqr"] for r in rows if r.get("cost_vs_lqr") is not None], float)
         costs = np.array([r["cost"] for r in rows if r.get("cost") is not None], float)
+        # a seed whose cost is not finite (a diverged orbit) or missing (a failed row) is counted, not averaged
+        dropped = len(seeds) - int(np.isfinite(ratios).sum())
+        ratios, costs = ratios[np.isfinite(ratios)], costs[np.isfinite(costs)]
         n = ratios.size
-        entry = {"key": k, "n": int(n), "cost_mean": float(costs.mean()) if costs.size else None,
+        entry = {"key": k, "n": int(n), "n_dropped": dropped, "cost_mean": float(costs.mean()) if costs.size else None,
                  "cost_vs_lqr_mean": float(ratios.mean()) if n else None,
                  "cost_vs_lqr_std": None, "cost_vs_lqr_ci95": None,
                  "cost_vs_lqr_geomean": float(np.exp(np.mean(np.log(ratios)))) if n and np.all(ratios > 0) else None,
@@ -845,12 +890,12 @@ def sweep_markdown(agg: list) -> str:
     def ci(c):
         return "—" if c is None else f"[{c[0]:.3f}, {c[1]:.3f}]"
 
-    lines = ["| key | n | mean cost | mean cost / LQR | std | 95% CI of the mean | geometric mean cost / LQR "
-             "| 95% CI (log scale) | max |",
+    lines = ["| key | n (dropped) | mean cost | mean cost / LQR | std | 95% CI of the mean "
+             "| geometric mean cost / LQR | 95% CI (log scale) | max |",
              "|---|---|---|---|---|---|---|---|---|"]
     for a in agg:
         per = a.get("cost_vs_lqr_per_seed") or []
-        lines.append(f"| `{a['key']}` | {a['n']} | {_fmt(a['cost_mean'])} | {_fmt(a['cost_vs_lqr_mean'], '.3f')} | "
+        lines.append(f"| `{a['key']}` | {a['n']} ({a.get('n_dropped', 0)}) | {_fmt(a['cost_mean'])} | {_fmt(a['cost_vs_lqr_mean'], '.3f')} | "
                      f"{_fmt(a['cost_vs_lqr_std'], '.3f')} | {ci(a['cost_vs_lqr_ci95'])} | "
                      f"{_fmt(a.get('cost_vs_lqr_geomean'), '.3f')} | {ci(a.get('cost_vs_lqr_geomean_ci95'))} | "
                      f"{_fmt(max(per) if per else None, '.3f')} |")
@@ -868,6 +913,9 @@ def run_from_cli(args) -> int:
         bad = sorted(set(only) - set(KEYS))
         if bad or not only:
             raise UsageError(f"--only: unknown strategy key(s) {bad}; expected a comma-separated subset of {KEYS}")
+    if only and args.extended:
+        raise UsageError("--extended adds the relift rows to the default table; with --only, list the rows "
+                         "you want instead")
     if args.sweep:
         try:
             _parse_sweep(args.sweep)

@@ -84,6 +84,8 @@ def test_cli_bad_arguments_give_usage_errors():
     assert r.returncode == 2 and "unknown strategy key(s) ['warp_drive']" in r.stderr
     r = run_cli("compare", "cstr", "--sweep", "seeds=5", check=False)
     assert r.returncode == 2 and "--sweep must look like seeds=A:B" in r.stderr
+    r = run_cli("compare", "cstr", "--only", "lqr", "--extended", check=False)
+    assert r.returncode == 2 and "--extended adds the relift rows" in r.stderr
     r = run_cli("frobnicate", check=False)
     assert r.returncode == 2
 
@@ -204,3 +206,56 @@ def test_sweep_aggregates_the_per_seed_tables(tmp_path):
     assert 0 < lo < d["cost_vs_lqr_geomean"] < hi
     assert json.loads((tmp_path / "sweep.json").read_text())["seeds"] == [0, 1, 2]
     assert "95% CI (log scale)" in (tmp_path / "sweep.md").read_text()
+
+
+def test_failed_dependency_names_the_learning_task(monkeypatch):
+    """ol_linear_radial fails: every row that needs it (directly, or through open-loop synthesis) is a failed
+    row naming it; the others run."""
+    import kncontrol.compare as cmp
+
+    real = cmp._learn_task
+
+    def flaky(task, settings, deps=None):
+        if task == "ol_linear_radial":
+            raise MemoryError("no room for the Gram matrix")
+        return real(task, settings, deps)
+
+    monkeypatch.setattr(cmp, "_learn_task", flaky)
+    res = run_comparison(orbits=2, steps=4, m=100, n_candidates=16, workers=1, figures=False, verbose=False,
+                         only=["lqr", "ol_synthesis_2", "koopman_mpc_linear_radial", "koopman_mpc_radial"])
+    for key in ("ol_synthesis_2", "koopman_mpc_linear_radial"):
+        assert res.row(key)["cost"] is None
+        assert "learning ol_linear_radial failed: MemoryError: no room for the Gram matrix" in res.row(key)["error"]
+    assert res.row("koopman_mpc_radial")["cost"] > 0 and res.row("lqr")["cost"] > 0
+
+
+def test_in_process_run_leaves_the_callers_blas_threads_alone():
+    from threadpoolctl import threadpool_info
+
+    before = [p["num_threads"] for p in threadpool_info()]
+    run_comparison(orbits=1, steps=2, only=["lqr"], workers=2, figures=False, verbose=False)
+    assert [p["num_threads"] for p in threadpool_info()] == before
+
+
+def test_bad_only_and_cache_arguments(tmp_path):
+    with pytest.raises(ValueError, match="only: expected at least one strategy key"):
+        run_comparison(only=[], figures=False, verbose=False)
+    with pytest.raises(ValueError, match="extended=True adds the relift rows"):
+        run_comparison(only=["lqr"], extended=True, figures=False, verbose=False)
+    a_file = tmp_path / "not-a-folder"
+    a_file.write_text("x")
+    with pytest.raises(ValueError, match="cache: expected a writable folder; got '.*not-a-folder'"):
+        run_comparison(only=["lqr"], cache=a_file, figures=False, verbose=False)
+
+
+def test_cache_key_changes_with_settings_and_put_leaves_nothing_half_written(tmp_path):
+    from kncontrol.cache import ArtefactCache
+
+    c = ArtefactCache(tmp_path)
+    k1 = c.key("kn_synthesis_2", "abc", {"m": 1000, "n_candidates": 512})
+    assert k1 != c.key("kn_synthesis_2", "abc", {"m": 1000, "n_candidates": 256})
+    assert k1 != c.key("kn_synthesis_2", "abd", {"m": 1000, "n_candidates": 512})
+    assert k1 == c.key("kn_synthesis_2", "abc", {"n_candidates": 512, "m": 1000})
+    with pytest.raises(Exception):
+        c.put(k1, lambda: None)                  # not picklable
+    assert list(tmp_path.iterdir()) == []
