@@ -273,6 +273,10 @@ def _blas_limit(settings: Settings):
             from threadpoolctl import threadpool_limits
         except ImportError:  # pragma: no cover - threadpoolctl is a dependency
             return contextlib.nullcontext()
+        # threadpoolctl limits only the BLAS libraries loaded so far: load scipy's (its own
+        # OpenBLAS, used by the Cholesky factorisations) before a fresh worker's first task
+        import scipy.linalg  # noqa: F401
+
         return threadpool_limits(1)
     return contextlib.nullcontext()
 

@@ -259,3 +259,16 @@ def test_cache_key_changes_with_settings_and_put_leaves_nothing_half_written(tmp
     with pytest.raises(Exception):
         c.put(k1, lambda: None)                  # not picklable
     assert list(tmp_path.iterdir()) == []
+
+
+def test_pool_tasks_run_every_blas_library_single_threaded():
+    """In a fresh worker, the one-thread limit must cover scipy's BLAS too (it is loaded by the task itself):
+    otherwise the fits run on two threads, oversubscribe the cores and round differently."""
+    code = ("from kncontrol.compare import _blas_limit, Settings\n"
+            "from threadpoolctl import threadpool_info\n"
+            "with _blas_limit(Settings(workers=2)):\n"
+            "    import scipy.linalg\n"
+            "    print(sorted({p['num_threads'] for p in threadpool_info() if p['user_api'] == 'blas'}))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                       env={**__import__("os").environ, "OPENBLAS_NUM_THREADS": "2"})
+    assert r.stdout.strip() == "[1]", r.stdout
