@@ -216,34 +216,20 @@ def _learn(task: str, settings: Settings, deps: dict | None = None) -> dict:
                     "plant_spectral_radius": float(np.abs(np.linalg.eigvals(plant.linearize().A)).max())}
         except Exception as exc:  # noqa: BLE001
             info = {"lifted_spectral_radius": None, "diagnostic_error": f"{type(exc).__name__}: {exc}"}
-    elif task.startswith("ol_synthesis_") and task.endswith("_relift"):
-        model = (deps or {}).get("ol_linear_radial")
-        if model is None:
-            raise ValueError(f"{task} needs the fitted ol_linear_radial model in deps")
-        fam = cstr.policy_family(family_size(task))
-
-        def compute():
-            # the lifted rows' budget: the two rows differ only in the composition
-            budget = settings.n_candidates_open_loop
-            res = synthesize(model, fam, cost, X0_syn, n_candidates=budget, seed=settings.seed,
-                             polish_evaluations=budget, polish_iterations=4,
-                             evaluate_options={"formulation": "relift"})
-            return synthesis_summary(res, model)
-
-        out, hit = cached(model.data_hash_, compute)
     elif task.startswith("ol_synthesis_"):
         model = (deps or {}).get("ol_linear_radial")
         if model is None:
             raise ValueError(f"{task} needs the fitted ol_linear_radial model in deps")
-        n = family_size(task)
-        fam = cstr.policy_family(n)
+        fam = cstr.policy_family(family_size(task))
+        # the lifted composition costs ~100x a KN evaluation (2 m^2 flops per policy, state and
+        # step): a smaller candidate set and a 4-iteration polish; the relift rows get the same
+        # budget, so that the two differ only in the composition
+        options = {"formulation": "relift"} if task.endswith("_relift") else None
 
         def compute():
-            # the composed open-loop evaluation costs ~100x a KN one (2 m^2 flops per policy,
-            # state and step): a smaller candidate set and a 4-iteration polish
             budget = settings.n_candidates_open_loop
             res = synthesize(model, fam, cost, X0_syn, n_candidates=budget, seed=settings.seed,
-                             polish_evaluations=budget, polish_iterations=4)
+                             polish_evaluations=budget, polish_iterations=4, evaluate_options=options)
             return synthesis_summary(res, model)
 
         out, hit = cached(model.data_hash_, compute)
@@ -266,19 +252,9 @@ def _blas_limit(settings: Settings):
     """One BLAS thread while a task runs in a pool (two processes x two threads on two cores
     oversubscribe the machine and slow dense algebra several-fold); restored afterwards, so
     an in-process run leaves the caller's BLAS alone."""
-    import contextlib
+    from ._blas import blas_threads
 
-    if settings.workers > 1 or settings.dask:
-        try:
-            from threadpoolctl import threadpool_limits
-        except ImportError:  # pragma: no cover - threadpoolctl is a dependency
-            return contextlib.nullcontext()
-        # threadpoolctl limits only the BLAS libraries loaded so far: load scipy's (its own
-        # OpenBLAS, used by the Cholesky factorisations) before a fresh worker's first task
-        import scipy.linalg  # noqa: F401
-
-        return threadpool_limits(1)
-    return contextlib.nullcontext()
+    return blas_threads(1 if settings.workers > 1 or settings.dask else None)
 
 
 @dataclass

@@ -34,9 +34,10 @@ import argparse
 import json
 import os
 import sys
-import time
 
 import numpy as np
+
+from comparisons.benchmarks import median_time
 
 
 def _problem(n: int, seed: int = 0):
@@ -57,15 +58,6 @@ def _laplacian(bandwidth: float):
     def kernel(A, B):
         return np.exp(-cdist(A, B) / bandwidth)
     return kernel
-
-
-def _median_time(fn, repeats: int):
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), out
 
 
 def run(sizes=(100, 250, 500, 1000), repeats: int = 3, lam: float = 1e-2, eps: float = 1e-1,
@@ -96,9 +88,9 @@ def run(sizes=(100, 250, 500, 1000), repeats: int = 3, lam: float = 1e-2, eps: f
             return newton_sos.solve(problem, max_iter=500, method="partial_piv_lu")
 
         ours()                                    # warm-up (imports, BLAS threads)
-        time_s, res = _median_time(ours, repeats)
-        ns_time, ns_res = _median_time(theirs, repeats)
-        tight_time, tight = _median_time(lambda: ours(None), repeats)
+        time_s, res = median_time(ours, repeats)
+        ns_time, ns_res = median_time(theirs, repeats)
+        tight_time, tight = median_time(lambda: ours(None), repeats)
         rows.append({
             "n": n,
             "time_s": time_s,

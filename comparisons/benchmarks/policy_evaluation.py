@@ -25,9 +25,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import numpy as np
+
+from comparisons.benchmarks import median_time
 
 
 def dense_reference(model, cost, V, X0, family):
@@ -54,22 +55,13 @@ def dense_reference(model, cost, V, X0, family):
     return out
 
 
-def timed(fn, repeats):
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), out
-
-
 def measure(name, model, rank_model, cost, V, X0, family, repeats, n_ref):
     model.evaluate(cost, V[:8], X0)                          # warm caches
     rank_model.evaluate(cost, V[:8], X0)
-    t_full, J = timed(lambda: model.evaluate(cost, V, X0), repeats)
-    t_rank, Jr = timed(lambda: rank_model.evaluate(cost, V, X0), repeats)
+    t_full, J = median_time(lambda: model.evaluate(cost, V, X0), repeats)
+    t_rank, Jr = median_time(lambda: rank_model.evaluate(cost, V, X0), repeats)
     idx = np.linspace(0, len(V) - 1, n_ref).astype(int)
-    t_ref, Jd = timed(lambda: dense_reference(model, cost, V[idx], X0, family), max(1, repeats - 1))
+    t_ref, Jd = median_time(lambda: dense_reference(model, cost, V[idx], X0, family), max(1, repeats - 1))
     per_full, per_rank, per_ref = t_full / len(V), t_rank / len(V), t_ref / n_ref
     return {
         "model": name, "n_policies": len(V), "n_x0": len(X0), "horizon": cost.horizon, "m": model.n_samples_,

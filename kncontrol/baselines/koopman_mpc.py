@@ -59,13 +59,13 @@ See ``docs/koopman_mpc.md`` for measured times.
 """
 from __future__ import annotations
 
-import contextlib
 import time
 import warnings
 
 import numpy as np
 import scipy.linalg as sla
 
+from .._blas import blas_threads
 from .._validation import NotFittedError, SolverError
 from ._mpc_common import MPCController, SolveOutcome, validate_options
 
@@ -76,27 +76,6 @@ _SOLVERS = ("sqp", "ipopt")
 _HESSIANS = ("gauss-newton", "exact")
 _GUESSES = ("lqr", "zero")
 _ALLOWED = {"sqp": ("line_search",), "ipopt": ("ipopt_options", "hessian_approximation")}
-
-
-# ------------------------------------------------------------------ BLAS threads
-_THREADPOOL = None
-
-
-def _blas_threads(n):
-    """Context limiting BLAS threads to ``n`` (``None``: unchanged, or if threadpoolctl is missing)."""
-    global _THREADPOOL
-    if n is None:
-        return contextlib.nullcontext()
-    if _THREADPOOL is None:
-        try:
-            from threadpoolctl import ThreadpoolController
-        except ImportError:  # pragma: no cover - optional
-            _THREADPOOL = False
-        else:
-            _THREADPOOL = ThreadpoolController()
-    if _THREADPOOL is False:  # pragma: no cover - optional
-        return contextlib.nullcontext()
-    return _THREADPOOL.limit(limits=int(n), user_api="blas")
 
 
 # ------------------------------------------------------------------ box QP
@@ -739,7 +718,7 @@ class KoopmanMPC(MPCController):
             return SolveOutcome(actions=U, states=X, success=bool(st.get("success", False)),
                                 status=str(st.get("return_status", "")), iterations=int(st.get("iter_count", 0)),
                                 objective=J, solver_time_s=time.perf_counter() - t0)
-        with _blas_threads(self.blas_threads):
+        with blas_threads(self.blas_threads):
             check = self.line_search is True or (self.line_search == "auto" and cold)
             U, tr, info = self._impl.solve(x, U0, max_iter=self.cold_max_iter if cold else None, check_last=check)
         if info["success"]:
