@@ -11,25 +11,29 @@ import importlib
 __version__ = "0.1.0"
 
 _LAZY = {
-    "Plant": "plant", "Linearization": "plant", "SimulationResult": "plant",
-    "PolicyFamily": "policy",
-    "ExplicitController": "controller",
-    "Snapshots": "snapshots", "sample_snapshots": "snapshots", "sample_open_loop": "snapshots",
-    "sample_trajectories": "snapshots", "Orbit": "snapshots",
-    "best_in_family": "family_optimum", "FamilyOptimum": "family_optimum", "regret": "family_optimum",
-    "refine_synthesis": "refinement", "TrustDiagnostics": "synthesis",
-    "QuadraticCost": "cost",
-    "KoopmanNemytskii": "operators", "InputStateKoopman": "input_state",
+    "Plant": "systems", "Linearization": "systems", "SimulationResult": "systems", "QuadraticCost": "systems",
+    "PolicyFamily": "policies", "ExplicitController": "policies",
+    "Snapshots": "data", "sample_snapshots": "data", "sample_open_loop": "data",
+    "sample_trajectories": "data", "Orbit": "data",
+    "KoopmanNemytskii": "learning", "InputStateKoopman": "learning",
     "kernel_sos_minimize": "optimize", "KernelSOSResult": "optimize",
-    "synthesize": "synthesis", "SynthesisResult": "synthesis",
-    "NotFittedError": "_validation", "SolverError": "_validation",
-    "StateOutOfBoundsWarning": "_validation", "KNControlError": "_validation", "TrustWarning": "_validation",
+    "synthesize": "synthesis", "SynthesisResult": "synthesis", "TrustDiagnostics": "synthesis",
+    "refine_synthesis": "synthesis", "best_in_family": "synthesis", "FamilyOptimum": "synthesis",
+    "regret": "synthesis",
+    "NotFittedError": "exceptions", "SolverError": "exceptions", "StateOutOfBoundsWarning": "exceptions",
+    "KNControlError": "exceptions", "TrustWarning": "exceptions",
 }
+
+# the layers, imported on first attribute access (``kncontrol.control``, ``kncontrol.baselines``, ...)
+SUBMODULES = ("systems", "policies", "data", "kernels", "learning", "optimize", "synthesis", "control",
+              "baselines", "exceptions", "protocols", "cli")
 
 __all__ = sorted(_LAZY) + ["__version__"]
 
 
 def __getattr__(name):
+    if name in SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
     mod = _LAZY.get(name)
     if mod is None:
         raise AttributeError(f"module 'kncontrol' has no attribute {name!r}")
@@ -39,4 +43,4 @@ def __getattr__(name):
 
 
 def __dir__():
-    return __all__
+    return sorted(set(__all__) | set(SUBMODULES))

@@ -3,6 +3,22 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["BufferedFunction", "safe_name"]
+
+
+def safe_name(name: str) -> str:
+    """A CasADi/C identifier made from ``name``: alphanumerics kept, runs of others one ``_``.
+
+    Examples
+    --------
+    >>> safe_name("KN law (3 params)"), safe_name("3-gain")
+    ('KN_law_3_params', 'p_3_gain')
+    """
+    out = "".join(c if c.isalnum() else "_" for c in name).strip("_")
+    while "__" in out:
+        out = out.replace("__", "_")
+    return out if out and out[0].isalpha() else "p_" + out
+
 
 class BufferedFunction:
     """Zero-copy evaluation of a CasADi Function on preallocated numpy arrays.
@@ -43,7 +59,7 @@ class BufferedFunction:
             a[...] = np.reshape(v, a.shape, order="F") if np.ndim(v) < 2 else v
         self._eval()
         if self._buf.ret() != 0:
-            from ._validation import SolverError
+            from kncontrol._validation import SolverError
 
             raise SolverError(f"evaluation of CasADi Function {self.fun.name()!r} failed")
         return self.res

@@ -13,6 +13,9 @@ from typing import Iterable
 
 import numpy as np
 
+from kncontrol.exceptions import (KNControlError, NotFittedError, SolverError,  # noqa: F401
+                                  StateOutOfBoundsWarning, TrustWarning)
+
 __all__ = [
     "KNControlError",
     "NotFittedError",
@@ -29,31 +32,6 @@ __all__ = [
     "check_positive",
     "check_writable_folder",
 ]
-
-
-class KNControlError(Exception):
-    """Base class of the toolbox's own exceptions."""
-
-
-class NotFittedError(KNControlError, ValueError, AttributeError):
-    """An estimator was used before ``fit``."""
-
-
-class SolverError(KNControlError, RuntimeError):
-    """A numerical solver failed in a way the caller must handle."""
-
-
-class TrustWarning(UserWarning):
-    """A result the model cannot vouch for: read its diagnostics before using it.
-
-    Raised, for example, by :func:`kncontrol.synthesize` when the predicted cost of the
-    law disagrees between formulations, when the law lies outside the data's support, or
-    when the held-out cost prediction error is large.
-    """
-
-
-class StateOutOfBoundsWarning(UserWarning):
-    """A state lies outside the declared state box."""
 
 
 def as_array(values, name: str, what: str = "numeric array-like") -> np.ndarray:

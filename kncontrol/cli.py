@@ -10,9 +10,9 @@ import argparse
 import sys
 
 STUDIES = {
-    "tank": "kncontrol.studies.tank",
-    "cstr-synthesis": "kncontrol.studies.cstr_synthesis",
-    "landau-stuart": "kncontrol.studies.landau_stuart",
+    "tank": "comparisons.studies.tank",
+    "cstr-synthesis": "comparisons.studies.cstr_synthesis",
+    "landau-stuart": "comparisons.studies.landau_stuart",
 }
 
 
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="kncontrol",
         description="Koopman-Nemytskii controller synthesis: studies, comparison tables and exports.")
-    from . import __version__
+    from kncontrol import __version__
 
     p.add_argument("--version", action="version", version=f"kncontrol {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "study":
         import importlib
 
-        from ._validation import check_writable_folder
+        from kncontrol._validation import check_writable_folder
 
         out = f"results/{args.name}" if args.out is None else args.out
         try:
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         mod.run(out=out, seed=args.seed, m=args.m, figures=not args.no_figures)
         return 0
     if args.command == "compare":
-        from .compare import UsageError, run_from_cli
+        from comparisons.compare import UsageError, run_from_cli
 
         try:
             return run_from_cli(args)

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from kncontrol.compare import DEFAULT_KEYS, KEYS, run_comparison
+from comparisons.compare import DEFAULT_KEYS, KEYS, run_comparison
 
 TINY = ["--orbits", "2", "--steps", "5", "--m", "120", "--candidates", "32", "--no-figures"]
 FAST = "lqr,lqr_discrete,kn_synthesis_2,linear_mpc_osqp,nmpc_casadi"
@@ -113,7 +113,7 @@ def test_dask_local_cluster_gives_the_local_table(tmp_path):
 
 def test_failed_learning_task_fails_its_rows_only(monkeypatch):
     """A learning task that raises is recorded; the rows that need it are failed rows, the others run."""
-    import kncontrol.compare as cmp
+    import comparisons.compare as cmp
 
     real = cmp._learn_task
 
@@ -154,7 +154,7 @@ def test_cache_reuses_learned_artefacts_by_data_hash(tmp_path):
 
 
 def test_task_graph_dependencies():
-    from kncontrol.compare import task_graph
+    from comparisons.compare import task_graph
 
     g = task_graph(["ol_synthesis_2", "lqr"])
     assert g == {("learn", "ol_synthesis_2"): (("learn", "ol_linear_radial"),),
@@ -171,7 +171,7 @@ def test_task_graph_dependencies():
 
 
 def test_cache_rejects_an_empty_folder_name():
-    from kncontrol.cache import ArtefactCache
+    from comparisons.cache import ArtefactCache
 
     with pytest.raises(ValueError, match="cache folder must be a path; got ''"):
         ArtefactCache("")
@@ -192,7 +192,7 @@ def test_extended_rows_relift_variants(tmp_path):
 
 
 def test_sweep_aggregates_the_per_seed_tables(tmp_path):
-    from kncontrol.compare import sweep
+    from comparisons.compare import sweep
 
     res = sweep([0, 1, 2], tmp_path, orbits=2, steps=4, m=100, n_candidates=16, only=["lqr", "lqr_discrete"],
                 workers=1, figures=False, verbose=False)
@@ -211,7 +211,7 @@ def test_sweep_aggregates_the_per_seed_tables(tmp_path):
 def test_failed_dependency_names_the_learning_task(monkeypatch):
     """ol_linear_radial fails: every row that needs it (directly, or through open-loop synthesis) is a failed
     row naming it; the others run."""
-    import kncontrol.compare as cmp
+    import comparisons.compare as cmp
 
     real = cmp._learn_task
 
@@ -249,7 +249,7 @@ def test_bad_only_and_cache_arguments(tmp_path):
 
 
 def test_cache_key_changes_with_settings_and_put_leaves_nothing_half_written(tmp_path):
-    from kncontrol.cache import ArtefactCache
+    from comparisons.cache import ArtefactCache
 
     c = ArtefactCache(tmp_path)
     k1 = c.key("kn_synthesis_2", "abc", {"m": 1000, "n_candidates": 512})
@@ -264,7 +264,7 @@ def test_cache_key_changes_with_settings_and_put_leaves_nothing_half_written(tmp
 def test_pool_tasks_run_every_blas_library_single_threaded():
     """In a fresh worker, the one-thread limit must cover scipy's BLAS too (it is loaded by the task itself):
     otherwise the fits run on two threads, oversubscribe the cores and round differently."""
-    code = ("from kncontrol.compare import _blas_limit, Settings\n"
+    code = ("from comparisons.compare import _blas_limit, Settings\n"
             "from threadpoolctl import threadpool_info\n"
             "with _blas_limit(Settings(workers=2)):\n"
             "    import scipy.linalg\n"
@@ -287,7 +287,7 @@ def test_small_table_orders_and_ratios_against_independent_references():
     p = cstr.plant()
     lin = p.linearize()
     K, _, _ = control.dlqr(np.asarray(lin.A), np.asarray(lin.B), np.eye(2), np.eye(1))
-    from kncontrol.compare import initial_states
+    from comparisons.compare import initial_states
 
     x0 = initial_states(3, 0)
     row = res.row("lqr_discrete")

@@ -8,8 +8,8 @@ from scipy.optimize import brentq, minimize
 from scipy.stats import qmc
 
 from kncontrol import Plant, PolicyFamily, QuadraticCost
-from kncontrol.diagnostics import true_costs
-from kncontrol.family_optimum import FTOL, FamilyOptimum, _ClosedLoopCost, best_in_family, regret
+from kncontrol.learning.diagnostics import true_costs
+from kncontrol.synthesis.family_optimum import FTOL, FamilyOptimum, _ClosedLoopCost, best_in_family, regret
 
 EPS = np.finfo(float).eps
 

@@ -70,7 +70,7 @@ from kncontrol import (
     sample_snapshots,
     synthesize,
 )
-from kncontrol.kernels import (
+from kncontrol.kernels.wendland import (
     LinearRadialKernel,
     ProductKernel,
     RadialKernel,
@@ -78,7 +78,7 @@ from kncontrol.kernels import (
     kernel_from_params,
     wendland_by_recursion,
 )
-from kncontrol.snapshots import Snapshots
+from kncontrol.data.snapshots import Snapshots
 from models import cstr, tank
 
 # ===================================================================== the contract
@@ -1111,10 +1111,10 @@ class UsageExit(ValueError):
 
 
 def _stub_work(monkeypatch):
-    import kncontrol.compare as compare
-    import kncontrol.studies.cstr_synthesis as s1
-    import kncontrol.studies.landau_stuart as s2
-    import kncontrol.studies.tank as s3
+    import comparisons.compare as compare
+    import comparisons.studies.cstr_synthesis as s1
+    import comparisons.studies.landau_stuart as s2
+    import comparisons.studies.tank as s3
 
     def started(*args, **kwargs):
         raise WorkStarted()
@@ -1242,7 +1242,7 @@ XFAIL_CASES = [
 def test_synthesize_with_an_unstable_open_loop_model_raises_no_linalg_error():
     """Valid input (an input-state model fitted on m = 120 open-loop snapshots, the 3-parameter family):
     synthesize must return, or raise a named error, never numpy's LinAlgError."""
-    from kncontrol.compare import mpc_cost
+    from comparisons.compare import mpc_cost
 
     model = InputStateKoopman(state_kernel=LinearRadialKernel(k=2)).fit(
         sample_open_loop(cstr.plant(), 120, seed=7))
@@ -1327,7 +1327,7 @@ def _partial_writer(fail_with):
 
 def _break_file_writes(monkeypatch, fail_with):
     """Every file opened for writing through ``pathlib`` writes half of what it is given, then raises
-    ``fail_with``: ``Path.open`` (so :func:`kncontrol.cache.atomic_write`) returns a :class:`_HalfWriter`,
+    ``fail_with``: ``Path.open`` (so :func:`comparisons.cache.atomic_write`) returns a :class:`_HalfWriter`,
     and ``Path.write_text``/``write_bytes`` write half the data. Whatever way a writer goes, it is stopped
     with bytes on disk."""
     real_open = Path.open
@@ -1390,7 +1390,7 @@ def test_controller_save_onto_a_folder_leaves_nothing_behind(ctx, tmp_path):
 
 @pytest.mark.parametrize("interrupt", INTERRUPTS)
 def test_study_json_write_interrupted_leaves_no_partial_file(tmp_path, monkeypatch, interrupt):
-    from kncontrol.studies._common import write_json
+    from comparisons.studies._common import write_json
 
     write_json(tmp_path / "results.json", {"a": 1})
     before = _folder_state(tmp_path)
@@ -1452,7 +1452,7 @@ def test_snapshots_read_lists_as_arrays_and_refuse_complex():
 
 @pytest.mark.parametrize("interrupt", INTERRUPTS)
 def test_atomic_write_interrupted_mid_file_keeps_the_old_file(tmp_path, interrupt):
-    from kncontrol.cache import atomic_write
+    from kncontrol._io import atomic_write
 
     target = tmp_path / "table.csv"
     target.write_text("old\n")
@@ -1473,7 +1473,7 @@ def test_atomic_write_interrupted_mid_file_keeps_the_old_file(tmp_path, interrup
 def test_cache_put_interrupted_mid_pickle_leaves_no_entry(tmp_path, monkeypatch, interrupt):
     import pickle
 
-    from kncontrol.cache import ArtefactCache
+    from comparisons.cache import ArtefactCache
 
     cache = ArtefactCache(tmp_path)
     key = cache.key("kn_synthesis_2", "abc", {"m": 10})
@@ -1520,7 +1520,7 @@ class _HalfWriter:
 def test_compare_outputs_interrupted_mid_file_leave_no_partial_file(tmp_path, monkeypatch, interrupt):
     """``write_outputs`` of ``kncontrol compare`` stopped half-way through each of its files in turn (a
     full disk, Ctrl-C): every file is then the previous run's, complete; nothing else is left."""
-    from kncontrol import compare
+    from comparisons import compare
 
     res = compare.run_comparison(orbits=2, steps=3, only=["lqr"], figures=True, verbose=False, workers=1)
     compare.write_outputs(res, tmp_path / "second", True, ["second run"])
@@ -1587,7 +1587,7 @@ def test_compare_out_in_a_read_only_folder_fails_before_any_work(ctx, monkeypatc
             run_cli(["compare", "cstr", "--cache", str(out)])
     with pytest.raises(UsageExit, match=r"--out: expected a writable folder"):
         run_cli(["study", "tank", "--out", str(ro / "tank")])
-    from kncontrol.compare import run_comparison
+    from comparisons.compare import run_comparison
 
     with pytest.raises(ValueError, match=r"out: expected a writable folder"):
         run_comparison(only=["lqr"], out=ro / "x", verbose=False)

@@ -5,8 +5,8 @@ import pytest
 
 from kncontrol import (InputStateKoopman, NotFittedError, Plant, QuadraticCost, Snapshots, sample_open_loop,
                        sample_snapshots)
-from kncontrol.input_state import kernel_derivatives
-from kncontrol.kernels import LinearRadialKernel, ProductKernel, RadialKernel
+from kncontrol.learning.input_state import kernel_derivatives
+from kncontrol.kernels.wendland import LinearRadialKernel, ProductKernel, RadialKernel
 from models import cstr
 from tolerances import dot_condition, reassociation_rtol
 
@@ -348,7 +348,7 @@ def test_bad_input_gives_clear_errors(model, cstr_data):
 
 def test_lifted_spectral_radius_bad_input(model):
     from kncontrol import KoopmanNemytskii
-    from kncontrol.diagnostics import lifted_spectral_radius
+    from kncontrol.learning.diagnostics import lifted_spectral_radius
 
     assert lifted_spectral_radius(model) == pytest.approx(lifted_spectral_radius(model, [0.0]), rel=1e-14)
     with pytest.raises(TypeError, match="model must be an InputStateKoopman; got KoopmanNemytskii"):

@@ -513,7 +513,7 @@ def test_translation_invariance_of_the_minimizer():
 
 
 def test_default_kernel_is_wendland_k2_with_sobolev_order_above_d_over_2_plus_2():
-    from kncontrol.kernels import RadialKernel
+    from kncontrol.kernels.wendland import RadialKernel
 
     for d in (1, 2, 3):
         X = _sobol([(-1.0, 1.0)] * d, 5)
@@ -526,8 +526,8 @@ def test_default_kernel_is_wendland_k2_with_sobolev_order_above_d_over_2_plus_2(
 
 
 def test_default_kernel_scale_rule():
-    from kncontrol.scales import pairwise_distance_quantile, sparsity
-    from kncontrol.kernels import RadialKernel
+    from kncontrol.kernels.scales import pairwise_distance_quantile, sparsity
+    from kncontrol.kernels.wendland import RadialKernel
 
     X = _sobol([(0.0, 1.0)] * 2, 8)
     s = default_kernel_scale(X)
@@ -547,7 +547,7 @@ def test_default_kernel_scale_rule():
 
 
 def test_custom_kernel_object_and_callable_agree():
-    from kncontrol.kernels import RadialKernel
+    from kncontrol.kernels.wendland import RadialKernel
 
     X = _sobol([(0.0, 1.0)], 6)
     f = forrester(X)

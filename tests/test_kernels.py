@@ -1,4 +1,4 @@
-"""Tests of kncontrol.kernels against independent references."""
+"""Tests of kncontrol.kernels.wendland against independent references."""
 from __future__ import annotations
 
 import json
@@ -10,7 +10,7 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kncontrol.kernels import (
+from kncontrol.kernels.wendland import (
     LinearRadialKernel,
     ProductKernel,
     RadialKernel,

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from kncontrol import InputStateKoopman, NotFittedError, QuadraticCost, SolverError, sample_open_loop
-from kncontrol.baselines.koopman_mpc import KoopmanMPC, _LiftedOCP, _ReliftOCP, box_qp
-from kncontrol.kernels import LinearRadialKernel, RadialKernel
+from kncontrol.control.koopman_mpc import KoopmanMPC, _LiftedOCP, _ReliftOCP, box_qp
+from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
 from models import cstr
 
 X0S = np.array([[0.2, -0.2], [-0.15, 0.1], [0.05, 0.22]])

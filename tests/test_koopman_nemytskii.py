@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from kncontrol import KoopmanNemytskii, NotFittedError, Plant, PolicyFamily, QuadraticCost, sample_snapshots
-from kncontrol.diagnostics import true_costs
-from kncontrol.kernels import LinearRadialKernel, RadialKernel
+from kncontrol.learning.diagnostics import true_costs
+from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
 from models import cstr, tank
 
 

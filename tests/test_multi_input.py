@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from kncontrol import ExplicitController, KoopmanNemytskii, PolicyFamily, sample_snapshots, synthesize
-from kncontrol.diagnostics import true_costs
-from kncontrol.snapshots import sample_box
+from kncontrol.learning.diagnostics import true_costs
+from kncontrol.data.snapshots import sample_box
 from models import quadruple_tank
 
 RNG = np.random.default_rng(20240601)

@@ -19,10 +19,10 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from kncontrol import KoopmanNemytskii, PolicyFamily, QuadraticCost, sample_snapshots, sample_trajectories
-from kncontrol.kernels import LinearRadialKernel, RadialKernel, Wendland
+from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel, Wendland
 from kncontrol.optimize import kernel_sos_minimize
 from kncontrol.optimize.kernel_sos import _cholesky_jitter, _nu_check
-from kncontrol.synthesis import (_box_cost, _check_model, _holdout_cost_error, _polish, _search_box,
+from kncontrol.synthesis.synthesizer import (_box_cost, _check_model, _holdout_cost_error, _polish, _search_box,
                                  _trust_diagnostics, synthesize)
 from models import cstr, tank
 from tolerances import dot_condition, reassociation_rtol

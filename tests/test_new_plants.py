@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from kncontrol import QuadraticCost
-from kncontrol.diagnostics import true_costs
+from kncontrol.learning.diagnostics import true_costs
 from models import ball_beam, get_model, quadruple_tank
 
 MODELS = [quadruple_tank, ball_beam]

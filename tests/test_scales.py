@@ -1,12 +1,12 @@
-"""Tests of kncontrol.scales against brute-force references."""
+"""Tests of kncontrol.kernels.scales against brute-force references."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from kncontrol.kernels import LinearRadialKernel, RadialKernel
-from kncontrol.scales import (
+from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.kernels.scales import (
     kernel_ridge_loo_residuals,
     loo_scale_search,
     pairwise_distance_quantile,

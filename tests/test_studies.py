@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from kncontrol.studies import landau_stuart as ls
+from comparisons.studies import landau_stuart as ls
 
 
 def test_eigenfunction_satisfies_the_eigen_equation():
@@ -52,7 +52,7 @@ def test_landau_stuart_study_end_to_end(tmp_path):
 
 @pytest.mark.slow
 def test_tank_study_end_to_end(tmp_path):
-    from kncontrol.studies import tank
+    from comparisons.studies import tank
 
     res = tank.run(out=tmp_path, m=1000, verbose=False)
     d = json.loads((tmp_path / "metrics.json").read_text())

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from kncontrol import ExplicitController, KoopmanNemytskii, NotFittedError, QuadraticCost, sample_snapshots, synthesize
-from kncontrol.diagnostics import true_costs
+from kncontrol.learning.diagnostics import true_costs
 from models import cstr, tank
 
 

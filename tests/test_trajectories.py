@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from kncontrol import KoopmanNemytskii, Plant, PolicyFamily, Snapshots
-from kncontrol.diagnostics import multistep_errors
-from kncontrol.snapshots import Orbit, sample_trajectories
+from kncontrol.learning.diagnostics import multistep_errors
+from kncontrol.data.snapshots import Orbit, sample_trajectories
 from models import cstr, quadruple_tank
 
 
@@ -68,7 +68,7 @@ def test_seeds_reproduce_and_differ():
     assert a.data_hash() == b.data_hash() != c.data_hash()
     assert not np.array_equal(a.x[a.orbit == 0][0], c.x[c.orbit == 0][0])
     # the initial states and policies are the draw of the joint box
-    from kncontrol.snapshots import sample_box
+    from kncontrol.data.snapshots import sample_box
 
     Z = sample_box(np.vstack([p.x_bounds, f.bounds]), 6, "sobol", 11)
     batch = a.orbit_batch(1)                             # every orbit has at least one row

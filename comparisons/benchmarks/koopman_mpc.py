@@ -56,8 +56,8 @@ except ImportError:  # run from a checkout without installation
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from kncontrol import InputStateKoopman, QuadraticCost, sample_open_loop  # noqa: E402
-from kncontrol.baselines.koopman_mpc import KoopmanMPC  # noqa: E402
-from kncontrol.kernels import LinearRadialKernel, RadialKernel  # noqa: E402
+from kncontrol.control.koopman_mpc import KoopmanMPC  # noqa: E402
+from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel  # noqa: E402
 from models import cstr  # noqa: E402
 
 

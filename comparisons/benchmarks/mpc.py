@@ -77,7 +77,7 @@ def run(controllers: dict, plant, X0, steps):
 def benchmark(n_orbits=4, steps=50, horizon=25, seed=0, jit=False, extra=True):
     plant = cstr.plant()
     cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=horizon)
-    from kncontrol.baselines.nmpc import _import_do_mpc
+    from kncontrol.control.nmpc import _import_do_mpc
 
     t0 = time.perf_counter()
     _import_do_mpc()  # several seconds, once per process: not part of the setup time

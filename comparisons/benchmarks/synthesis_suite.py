@@ -93,8 +93,8 @@ def _in_box(v, box) -> bool:
 def run_problem(pb: Problem, refine: bool = True, seed: int = 0) -> dict:
     from kncontrol import (KoopmanNemytskii, TrustWarning, best_in_family, refine_synthesis, regret,
                            sample_snapshots, synthesize)
-    from kncontrol.diagnostics import true_costs
-    from kncontrol.snapshots import sample_box
+    from kncontrol.learning.diagnostics import true_costs
+    from kncontrol.data.snapshots import sample_box
 
     X_syn = sample_box(pb.x0_box, 50, "uniform", seed + 1)
     X_test = sample_box(pb.x0_box, 50, "uniform", seed + 2)

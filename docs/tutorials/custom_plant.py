@@ -22,7 +22,7 @@ import numpy as np
 
 from kncontrol import KoopmanNemytskii, Plant, PolicyFamily, QuadraticCost, sample_snapshots, synthesize
 from kncontrol.baselines import NonlinearMPC, lqr
-from kncontrol.diagnostics import sector_bound, single_step_rmse, true_costs
+from kncontrol.learning.diagnostics import sector_bound, single_step_rmse, true_costs
 
 t_start = time.perf_counter()
 

@@ -1,47 +1,18 @@
-"""Reference controllers for the comparison tables.
+"""Alias of :mod:`kncontrol.control`, kept for scripts written before the layered layout.
 
-- :func:`lqr` — LQR on the linearisation (continuous- or discrete-time Riccati),
-  an explicit linear law.
-- :class:`NonlinearMPC` — MPC on the true model: do-mpc (collocation, IPOPT),
-  as in the paper, or a native CasADi multiple-shooting formulation (SQP with
-  OSQP, or IPOPT).
-- :class:`LinearMPC` — MPC on the discrete linearisation, a sparse QP solved
-  by OSQP.
-- :class:`KoopmanMPC` — MPC on a learned input–state kernel Koopman model.
-
-Every MPC controller derives from :class:`MPCController` (statistics,
-``reset()``, ``summary()``, fallback on a failed solve). Submodules are
-imported on first use, so ``import kncontrol.baselines`` is cheap.
+``from kncontrol.baselines import lqr, NonlinearMPC`` gives the same objects as
+``from kncontrol.control import ...``.
 """
 from __future__ import annotations
 
-import importlib
+from kncontrol import control as _control
+from kncontrol.control import lqr, lqr_gain  # noqa: F401
 
-# ``lqr`` names both a submodule and its function. The submodule is imported now (it needs only
-# numpy), so that ``kncontrol.baselines.lqr`` is the function whatever is imported first: a later
-# first import of the submodule (an MPC's LQR fallback imports it) would otherwise rebind the
-# package attribute to the module, and ``from kncontrol.baselines import lqr`` would give a module.
-from .lqr import lqr, lqr_gain  # noqa: E402,F401
-
-_LAZY = {
-    "NonlinearMPC": "nmpc",
-    "LinearMPC": "linear_mpc",
-    "KoopmanMPC": "koopman_mpc",
-    "MPCController": "_mpc_common",
-    "SolveOutcome": "_mpc_common",
-    "SparseOCPQP": "_mpc_common",
-}
-
-__all__ = sorted([*_LAZY, "lqr", "lqr_gain"])
+__all__ = list(_control.__all__)
 
 
 def __getattr__(name):
-    mod = _LAZY.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'kncontrol.baselines' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{mod}", __name__), name)
-    globals()[name] = value
-    return value
+    return getattr(_control, name)
 
 
 def __dir__():

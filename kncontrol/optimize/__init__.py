@@ -6,6 +6,6 @@ Rudi, Marteau-Ferey and Bach. Non-finite values and far-out values (above
 ``Q3 + 10 IQR``) are left out and counted; ``KernelSOSResult.checks`` lists
 what ``success`` was checked against.
 """
-from .kernel_sos import KernelSOSResult, default_kernel_scale, estimate_nu, kernel_sos_minimize
+from kncontrol.optimize.kernel_sos import KernelSOSResult, default_kernel_scale, estimate_nu, kernel_sos_minimize
 
 __all__ = ["KernelSOSResult", "kernel_sos_minimize", "default_kernel_scale", "estimate_nu"]

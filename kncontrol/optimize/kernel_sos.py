@@ -126,7 +126,7 @@ import numpy as np
 from scipy.linalg import lapack
 from scipy.spatial import cKDTree
 
-from .._validation import SolverError, as_array, as_batch, as_box, check_finite, check_in_box, check_positive
+from kncontrol._validation import SolverError, as_array, as_batch, as_box, check_finite, check_in_box, check_positive
 
 __all__ = [
     "KernelSOSResult",
@@ -329,7 +329,7 @@ class KernelSOSResult:
         How many samples were above the fence, and which (indices into the
         input rows).
     kernel : object or callable
-        The kernel used (the default :class:`~kncontrol.kernels.RadialKernel` included).
+        The kernel used (the default :class:`~kncontrol.kernels.wendland.RadialKernel` included).
     kernel_scale : float or None
         Support radius of the default kernel (``None`` for a caller's kernel).
     linalg : str
@@ -530,7 +530,7 @@ def default_kernel_scale(points, quantile: float = SCALE_QUANTILE,
     r"""Support radius of the default Wendland kernel, from the sample geometry.
 
     :math:`\sigma` is the ``quantile`` of the pairwise distances of the
-    points (:func:`kncontrol.scales.pairwise_distance_quantile`), raised if
+    points (:func:`kncontrol.kernels.scales.pairwise_distance_quantile`), raised if
     needed so that every point's support holds at least ``min_neighbours``
     other points (default ``10 dim``): :math:`\sigma \ge \max_j
     d_{(N)}(u_j)`, the largest distance to the ``N``-th nearest neighbour.
@@ -567,7 +567,7 @@ def default_kernel_scale(points, quantile: float = SCALE_QUANTILE,
     >>> round(default_kernel_scale(x), 3)     # median distance on [0, 1]: 1 - 1/sqrt(2) = 0.293
     0.3
     """
-    from ..scales import pairwise_distance_quantile
+    from kncontrol.kernels.scales import pairwise_distance_quantile
 
     X = _as_points(points, "points")
     n, d = X.shape
@@ -1094,7 +1094,7 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         ``J(u_j)``. NaN and inf values are left out of the solve (counted
         in ``n_nonfinite``); at least ``max(dim + 1, 2)`` must be finite.
     kernel : None, object with ``gram(X, Y)``, or callable ``k(X, Y) -> (n_X, n_Y)``
-        Default: Wendland :class:`~kncontrol.kernels.RadialKernel` with
+        Default: Wendland :class:`~kncontrol.kernels.wendland.RadialKernel` with
         ``k = 2`` (native space :math:`H^{(d+1)/2+2}`, so the theorem's
         :math:`s > d/2 + 2` holds) and support radius given by ``kernel_scale``.
     kernel_scale : None, "median", "loo" or float
@@ -1104,7 +1104,7 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         candidate among ``(0.5, 0.7, 1, 1.4, 2, 2.8, 4)`` times the median
         distance, capped at the diameter of the points, with the smallest
         leave-one-out error of a kernel interpolant of the values
-        (:func:`kncontrol.scales.loo_scale_search`, ridge ``1e-8``). On
+        (:func:`kncontrol.kernels.scales.loo_scale_search`, ridge ``1e-8``). On
         smooth objectives it picks wider supports and a more accurate ``z``
         (2-D, 256 Sobol points: mean ``z`` error 0.2-0.7% instead of 1.6-2.4%
         of the box width); on strongly oscillating ones the median rule was
@@ -1241,8 +1241,8 @@ def _loo_scale(X: np.ndarray, f_s: np.ndarray) -> float:
     """Support radius by leave-one-out over multiples of the median distance (capped)."""
     from scipy.spatial.distance import pdist
 
-    from ..kernels import RadialKernel
-    from ..scales import loo_scale_search
+    from kncontrol.kernels.wendland import RadialKernel
+    from kncontrol.kernels.scales import loo_scale_search
 
     median = default_kernel_scale(X)
     diam = float(np.max(pdist(X)))
@@ -1324,7 +1324,7 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
 
     # Kernel and linear algebra.
     if kernel is None:
-        from ..kernels import RadialKernel
+        from kncontrol.kernels.wendland import RadialKernel
         if kernel_scale is None or (isinstance(kernel_scale, str) and kernel_scale == "median"):
             kernel_scale = default_kernel_scale(X)
         elif isinstance(kernel_scale, str) and kernel_scale == "loo":

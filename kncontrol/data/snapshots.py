@@ -1,0 +1,586 @@
+"""Snapshot data ``(x, v, y = f(x, u(x | v)))`` sampled from a plant.
+
+Closed-loop snapshots feed the Koopman–Nemytskii operator; open-loop
+snapshots ``(x, a, y = f(x, a))`` feed the input–state operator. Both are
+one :class:`Snapshots` type; ``kind`` says which. Closed-loop *trajectories*
+(:func:`sample_trajectories`) are snapshots too, one row per step of an orbit
+under a fixed policy, with the orbit index kept in :attr:`Snapshots.orbit`.
+
+Actions are saturated to the plant's ``a_bounds`` by
+:meth:`~kncontrol.Plant.clip_actions` before they are applied (``clip=True``,
+as in :meth:`~kncontrol.Plant.simulate`), so that ``y = F(x, clip(u(x | v)))``
+and ``Snapshots.a`` holds the applied, clipped actions.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, NamedTuple
+
+import numpy as np
+
+from kncontrol._validation import as_array, as_box, check_finite, check_no_kwargs, check_positive
+from kncontrol._io import atomic_write
+
+__all__ = ["Snapshots", "Orbit", "sample_snapshots", "sample_open_loop", "sample_trajectories", "sample_box"]
+
+METHODS = ("uniform", "sobol", "halton", "grid")
+
+
+def sample_box(box: np.ndarray, n: int, method: str = "uniform", seed: int | None = 0) -> np.ndarray:
+    """``n`` points in a box (``(d, 2)`` array), by ``method``: uniform, sobol, halton or grid.
+
+    Examples
+    --------
+    >>> pts = sample_box(np.array([[0.0, 1.0], [-2.0, 2.0]]), 4, method="grid")
+    >>> pts.tolist()
+    [[0.0, -2.0], [0.0, 2.0], [1.0, -2.0], [1.0, 2.0]]
+    """
+    box = as_box(box, "box")
+    check_positive(n, "n", integer=True)
+    seed = _check_seed(seed)
+    d = box.shape[0]
+    if method == "uniform":
+        u = np.random.default_rng(seed).random((n, d))
+    elif method in ("sobol", "halton"):
+        from scipy.stats import qmc
+
+        eng = qmc.Sobol(d, scramble=True, seed=seed) if method == "sobol" else qmc.Halton(d, scramble=True, seed=seed)
+        with warnings.catch_warnings():  # Sobol balance warning for n not a power of 2
+            warnings.simplefilter("ignore", UserWarning)
+            u = eng.random(n)
+    elif method == "grid":
+        per = int(round(n ** (1.0 / d)))
+        if per ** d != n or per < 2:
+            raise ValueError(
+                f"method='grid' needs n to be a perfect {d}-th power of an integer >= 2 "
+                f"(the grid has the same count per dimension); got n={n}, nearest {max(per, 2) ** d}")
+        axes = [np.linspace(0.0, 1.0, per)] * d
+        u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
+    else:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    return box[:, 0] + u * (box[:, 1] - box[:, 0])
+
+
+def _check_seed(seed):
+    """``seed`` if it is ``None`` or an integer >= 0 (numpy's seed contract), else a named error."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be None or an integer >= 0; got {type(seed).__name__} {seed!r}")
+    if seed < 0:
+        raise ValueError(f"seed must be None or an integer >= 0; got {seed!r}")
+    return seed
+
+
+class Orbit(NamedTuple):
+    """One closed-loop orbit (or a batch of equal-length orbits) of trajectory snapshots.
+
+    For one orbit: ``x0 (n_states,)``, ``v (n_params,)`` (``None`` for open-loop
+    data), ``states (T + 1, n_states)`` (``states[0] = x0``), ``actions (T, n_actions)``
+    and ``index`` (the orbit number). :meth:`Snapshots.orbit_batch` stacks orbits
+    along a new first axis.
+    """
+
+    x0: np.ndarray
+    v: np.ndarray | None
+    states: np.ndarray
+    actions: np.ndarray
+    index: int | np.ndarray
+
+
+@dataclass
+class Snapshots:
+    """Snapshot arrays, batch-major.
+
+    Attributes
+    ----------
+    x : (n, n_states) states
+    v : (n, n_params) policy parameters, or ``None`` for open-loop data
+    a : (n, n_actions) applied actions ``u(x | v)`` (or the sampled actions)
+    y : (n, n_states) successors
+    kind : ``"closed-loop"`` or ``"open-loop"``
+    meta : provenance (plant, family, method, seed, integrator, clipping)
+    orbit : (n,) integer orbit index of each row, or ``None``. Set by
+        :func:`sample_trajectories`: the rows of one orbit are contiguous
+        and consecutive in time (``y`` of a row is ``x`` of the next).
+    """
+
+    x: np.ndarray
+    v: np.ndarray | None
+    a: np.ndarray
+    y: np.ndarray
+    kind: str = "closed-loop"
+    meta: dict = field(default_factory=dict)
+    orbit: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.x = as_array(self.x, "Snapshots.x")
+        n = self.x.shape[0] if self.x.ndim == 2 else -1
+        for nm in ("x", "a", "y") + (("v",) if self.v is not None else ()):
+            arr = as_array(getattr(self, nm), f"Snapshots.{nm}")
+            if arr.ndim != 2 or arr.shape[0] != n:
+                raise ValueError(f"Snapshots.{nm} must be 2-D with {n} rows like x; got shape {arr.shape}")
+            setattr(self, nm, arr)
+        if self.y.shape[1] != self.x.shape[1]:
+            raise ValueError(f"Snapshots.y must have {self.x.shape[1]} columns like x; got {self.y.shape[1]}")
+        if self.kind not in ("closed-loop", "open-loop"):
+            raise ValueError(f"kind must be 'closed-loop' or 'open-loop'; got {self.kind!r}")
+        if self.kind == "closed-loop" and self.v is None:
+            raise ValueError("closed-loop snapshots need policy parameters v")
+        if self.orbit is not None:
+            o = np.asarray(self.orbit)
+            if o.ndim != 1 or o.shape[0] != n:
+                raise ValueError(f"Snapshots.orbit must be 1-D with {n} entries like x; got shape {o.shape}")
+            if o.size and (not np.issubdtype(o.dtype, np.number) or not np.all(np.isfinite(o))
+                           or not np.array_equal(o, np.round(o))):
+                raise ValueError("Snapshots.orbit must hold integer orbit indices; "
+                                 f"got dtype {o.dtype} with non-integer entries")
+            self.orbit = o.astype(np.int64)
+
+    def __len__(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def inputs(self) -> np.ndarray:
+        """The second argument of the operator: ``v`` (closed loop) or ``a`` (open loop)."""
+        return self.v if self.kind == "closed-loop" else self.a
+
+    def check_finite(self) -> "Snapshots":
+        for nm in ("x", "a", "y") + (("v",) if self.v is not None else ()):
+            check_finite(getattr(self, nm), f"snapshots.{nm}")
+        return self
+
+    def data_hash(self) -> str:
+        """SHA-256 of the arrays (first 16 hex digits): identifies learned artefacts.
+
+        Examples
+        --------
+        >>> import hashlib
+        >>> from models import tank
+        >>> p, f = tank.plant(), tank.policy_family()
+        >>> s = sample_snapshots(p, f, 50, seed=0)
+        >>> h = hashlib.sha256(s.x.tobytes() + s.v.tobytes() + s.a.tobytes() + s.y.tobytes())
+        >>> s.data_hash() == h.hexdigest()[:16]
+        True
+        >>> same, other = sample_snapshots(p, f, 50, seed=0), sample_snapshots(p, f, 50, seed=1)
+        >>> s.data_hash() == same.data_hash(), s.data_hash() == other.data_hash()
+        (True, False)
+        """
+        h = hashlib.sha256()
+        for arr in (self.x, self.v, self.a, self.y):
+            if arr is not None:
+                h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        if self.orbit is not None:  # trajectory data: the orbit index is part of the data
+            h.update(np.ascontiguousarray(self.orbit, dtype=np.int64).tobytes())
+        return h.hexdigest()[:16]
+
+    def fill_distance(self, n_probe: int = 20000, seed: int = 0, box: np.ndarray | None = None) -> float:
+        """Estimated fill distance of the ``(x, v)`` (or ``(x, a)``) points in their box.
+
+        ``sup_{z in box} min_i |z - z_i|``, estimated on ``n_probe`` Sobol probes;
+        the box defaults to ``meta["box"]`` or the data's bounding box.
+
+        Examples
+        --------
+        A 5 x 5 grid of the unit square has fill distance ``(1/4) / sqrt(2)``
+        (the centres of its cells):
+
+        >>> Z = sample_box(np.array([[0.0, 1.0], [0.0, 1.0]]), 25, method="grid")
+        >>> grid = Snapshots(Z[:, :1], None, Z[:, 1:], Z[:, :1], kind="open-loop")
+        >>> bool(abs(grid.fill_distance() - 0.25 / np.sqrt(2)) < 2e-3)
+        True
+
+        Tank snapshots against a brute-force estimate on a dense probe grid of ``X x V``:
+
+        >>> from models import tank
+        >>> s = sample_snapshots(tank.plant(), tank.policy_family(), 100, method="sobol", seed=0)
+        >>> gx, gv = np.meshgrid(np.linspace(-2, 2, 161), np.linspace(-1, 1, 81))
+        >>> probes = np.column_stack([gx.ravel(), gv.ravel()])
+        >>> D = np.hstack([s.x, s.v])
+        >>> brute = np.sqrt(((probes[:, None, :] - D[None]) ** 2).sum(-1)).min(1).max()
+        >>> bool(abs(s.fill_distance() - brute) < 0.02 * brute)
+        True
+        """
+        from scipy.spatial import cKDTree
+
+        Z = np.hstack([self.x, self.inputs])
+        if box is None:
+            box = np.asarray(self.meta["box"]) if "box" in self.meta else np.stack([Z.min(0), Z.max(0)], 1)
+        probes = sample_box(box, n_probe, "sobol", seed)
+        dist, _ = cKDTree(Z).query(probes)
+        return float(dist.max())
+
+    def save(self, path) -> Path:
+        """Write an ``.npz`` (atomically); :meth:`load` reads it back.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from models import tank
+        >>> s = sample_snapshots(tank.plant(), tank.policy_family(), 20, seed=3)
+        >>> path = s.save(Path(tempfile.mkdtemp()) / "tank")        # the suffix is added
+        >>> path.name
+        'tank.npz'
+        >>> back = Snapshots.load(path)
+        >>> [bool(np.array_equal(getattr(back, k), getattr(s, k))) for k in "xvay"]
+        [True, True, True, True]
+        >>> back.kind == s.kind, back.meta == s.meta
+        (True, True)
+        """
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        arrays = {"x": self.x, "a": self.a, "y": self.y}
+        if self.v is not None:
+            arrays["v"] = self.v
+        if self.orbit is not None:
+            arrays["orbit"] = self.orbit
+        meta = json.dumps(self.meta)
+        # a temporary file in the same folder, renamed over path; removed if anything fails
+        return atomic_write(path, lambda fh: np.savez(fh, kind=self.kind, meta=meta, **arrays), binary=True)
+
+    @classmethod
+    def load(cls, path) -> "Snapshots":
+        """Read snapshots written by :meth:`save`; a foreign file raises ``ValueError``.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from models import cstr
+        >>> s = sample_open_loop(cstr.plant(), 30, method="halton", seed=2)
+        >>> back = Snapshots.load(s.save(Path(tempfile.mkdtemp()) / "cstr.npz"))
+        >>> back.v is None, back.kind, back.data_hash() == s.data_hash()
+        (True, 'open-loop', True)
+        >>> bad = Path(tempfile.mkdtemp()) / "bad.npz"
+        >>> _ = bad.write_text("not a snapshot file")
+        >>> Snapshots.load(bad)
+        Traceback (most recent call last):
+            ...
+        ValueError: ...bad.npz is not a kncontrol snapshot file: ...
+        """
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                return cls(x=f["x"], v=f["v"] if "v" in f else None, a=f["a"], y=f["y"],
+                           kind=str(f["kind"]), meta=json.loads(str(f["meta"])),
+                           orbit=f["orbit"] if "orbit" in f else None)
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"{path} is not a kncontrol snapshot file: {exc}") from exc
+
+    # ------------------------------------------------------------- orbits
+    def _orbit_slices(self) -> list[tuple[int, int]]:
+        if self.orbit is None:
+            raise ValueError("these snapshots have no orbit index (Snapshots.orbit is None): "
+                             "orbits exist only for data from sample_trajectories")
+        o = self.orbit
+        if o.size == 0:
+            return []
+        starts = np.flatnonzero(np.r_[True, o[1:] != o[:-1]])
+        ends = np.r_[starts[1:], o.size]
+        if np.unique(o).size != starts.size:
+            raise ValueError("Snapshots.orbit: the rows of each orbit must be contiguous; "
+                             f"{np.unique(o).size} orbits are split into {starts.size} runs")
+        for s, e in zip(starts, ends):
+            if not np.array_equal(self.x[s + 1:e], self.y[s:e - 1]):
+                raise ValueError(f"orbit {int(o[s])} (rows {s}..{e - 1}) is not a chain of consecutive steps: "
+                                 "y of a row must equal x of the next")
+            if self.v is not None and not np.all(self.v[s:e] == self.v[s]):
+                raise ValueError(f"orbit {int(o[s])} (rows {s}..{e - 1}) changes its policy parameters v")
+        return [(int(s), int(e)) for s, e in zip(starts, ends)]
+
+    def orbits(self) -> Iterator[Orbit]:
+        """The orbits of trajectory data, one :class:`Orbit` ``(x0, v, states, actions, index)`` each.
+
+        ``states`` has one row more than the orbit has snapshots (its last
+        successor). Raises ``ValueError`` for data without an orbit index.
+
+        Examples
+        --------
+        >>> from models import cstr
+        >>> p, f = cstr.plant(), cstr.policy_family(2)
+        >>> s = sample_trajectories(p, f, n_orbits=3, steps=5, seed=0)
+        >>> [(o.index, o.states.shape) for o in s.orbits()]
+        [(0, (6, 2)), (1, (6, 2)), (2, (6, 2))]
+        >>> o = next(s.orbits())
+        >>> bool(np.array_equal(o.states, p.simulate(o.x0, f.fixed(o.v), 5).states[0]))
+        True
+        """
+        for s, e in self._orbit_slices():
+            yield Orbit(x0=self.x[s].copy(), v=None if self.v is None else self.v[s].copy(),
+                        states=np.vstack([self.x[s:e], self.y[e - 1:e]]), actions=self.a[s:e].copy(),
+                        index=int(self.orbit[s]))
+
+    def orbit_batch(self, steps: int | None = None) -> Orbit:
+        """The orbits with at least ``steps`` snapshots, cut to ``steps`` and stacked.
+
+        Returns an :class:`Orbit` of arrays ``x0 (k, n_states)``, ``v (k, n_params)``,
+        ``states (k, steps + 1, n_states)``, ``actions (k, steps, n_actions)`` and
+        ``index (k,)``: the shape of a batch of multi-step predictions, e.g.
+        ``model.rollout(batch.x0, batch.v, steps)``. ``steps`` defaults to
+        ``meta["steps"]`` (the orbits that were not truncated).
+
+        Examples
+        --------
+        >>> from models import cstr
+        >>> p, f = cstr.plant(), cstr.policy_family(2)
+        >>> s = sample_trajectories(p, f, n_orbits=4, steps=6, seed=1)
+        >>> b = s.orbit_batch(3)
+        >>> b.x0.shape, b.v.shape, b.states.shape, b.actions.shape, b.index.tolist()
+        ((4, 2), (4, 2), (4, 4, 2), (4, 3, 1), [0, 1, 2, 3])
+        >>> bool(np.array_equal(b.states[:, 1:], np.stack([o.states[1:4] for o in s.orbits()])))
+        True
+        """
+        if steps is None:
+            if "steps" not in self.meta:
+                raise ValueError("steps is needed: these snapshots have no meta['steps']")
+            steps = int(self.meta["steps"])
+        steps = check_positive(steps, "steps", integer=True)
+        keep = [(s, e) for s, e in self._orbit_slices() if e - s >= steps]
+        nx, na = self.x.shape[1], self.a.shape[1]
+        k = len(keep)
+        states, actions = np.empty((k, steps + 1, nx)), np.empty((k, steps, na))
+        for i, (s, e) in enumerate(keep):
+            states[i, :steps] = self.x[s:s + steps]
+            states[i, steps] = self.y[s + steps - 1]
+            actions[i] = self.a[s:s + steps]
+        first = np.array([s for s, _ in keep], dtype=int)
+        V = None if self.v is None else self.v[first].reshape(k, self.v.shape[1])
+        return Orbit(x0=states[:, 0].copy(), v=V, states=states, actions=actions,
+                     index=self.orbit[first].reshape(k))
+
+    def __repr__(self) -> str:
+        w = self.inputs.shape[1]
+        extra = "" if self.orbit is None else f", n_orbits={np.unique(self.orbit).size}"
+        return f"Snapshots(n={self.n}, kind={self.kind!r}, n_states={self.x.shape[1]}, n_inputs={w}{extra})"
+
+
+def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int | None = 0,
+                     x_bounds=None, v_bounds=None, clip: bool = True, **kwargs) -> Snapshots:
+    """Closed-loop snapshots: ``(x, v)`` sampled jointly from ``X x V``, ``y = F(x, clip(u(x | v)))``.
+
+    Parameters
+    ----------
+    plant : Plant
+    family : PolicyFamily (its ``n_states`` must match the plant's).
+    n : number of snapshots.
+    method : ``"uniform"``, ``"sobol"``, ``"halton"`` or ``"grid"`` (``scipy.stats.qmc``).
+    seed : the same seed gives the same arrays.
+    x_bounds, v_bounds : optional sub-boxes; default the plant's and family's.
+    clip : saturate the actions to ``plant.a_bounds`` with :meth:`~kncontrol.Plant.clip_actions`
+        before applying them, as :meth:`~kncontrol.Plant.simulate` does. ``Snapshots.a``
+        holds the applied actions; ``meta`` records ``clip``, ``a_bounds`` and
+        ``clipped`` (the number of rows whose action was changed).
+
+    Examples
+    --------
+    >>> from models import tank
+    >>> s = sample_snapshots(tank.plant(), tank.policy_family(), 100, seed=1)
+    >>> s.x.shape, s.v.shape, s.y.shape
+    ((100, 1), (100, 1), (100, 1))
+
+    A gain too large for the action box: the applied actions are clipped,
+    and ``y`` is the successor under the clipped action.
+
+    >>> from kncontrol import PolicyFamily
+    >>> from models import cstr
+    >>> p = cstr.plant()                                         # A = [-1, 1]
+    >>> f = PolicyFamily.linear(2, [(-8.0, 8.0)] * 2)
+    >>> s = sample_snapshots(p, f, 200, seed=0)
+    >>> raw = f(s.x, s.v)
+    >>> bool(np.array_equal(s.a, np.clip(raw, -1, 1))), bool(np.array_equal(s.y, p.step(s.x, s.a)))
+    (True, True)
+    >>> s.meta["clip"], s.meta["a_bounds"], s.meta["clipped"] == int(np.sum(np.abs(raw) > 1))
+    (True, [[-1.0, 1.0]], True)
+    """
+    check_no_kwargs(kwargs, "sample_snapshots")
+    _check_pair(plant, family)
+    n = check_positive(n, "n", integer=True)
+    clip = _check_bool(clip, "clip")
+    xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)
+    vb = family.bounds if v_bounds is None else as_box(v_bounds, "v_bounds", family.n_params)
+    box = np.vstack([xb, vb])
+    Z = sample_box(box, n, method, seed)
+    X, V = Z[:, : plant.n_states], Z[:, plant.n_states:]
+    A, n_clipped = _applied_actions(plant, family, X, V, clip)
+    Y = plant.step_unchecked(X, A)
+    meta = {"plant": plant.name, "family": family.name, "method": method, "seed": seed,
+            "integrator": plant.integrator, "substeps": plant.substeps, "box": box.tolist(),
+            "clip": clip, "a_bounds": plant.a_bounds.tolist(), "clipped": n_clipped}
+    return Snapshots(X, V, A, Y, "closed-loop", meta).check_finite()
+
+
+def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int | None = 0,
+                        method: str = "uniform", x_bounds=None, v_bounds=None, clip: bool = True,
+                        **kwargs) -> Snapshots:
+    """Closed-loop orbits under fixed policies, as snapshots: one row per step.
+
+    ``n_orbits`` pairs ``(x0, v)`` are drawn jointly from ``X0 x V`` (as in
+    :func:`sample_snapshots`); each orbit runs ``steps`` steps of
+    ``x_{t+1} = F(x_t, clip(u(x_t | v)))`` under its own fixed ``v``. All orbits
+    are stepped together (one batched plant call per time step), with the same
+    operations as :meth:`~kncontrol.Plant.simulate` of ``family.fixed(v)``.
+
+    An orbit that leaves the plant's state box ``plant.x_bounds`` is truncated
+    there: its rows are kept while ``x_t`` is inside the box (the successor
+    ``y`` of the last kept row may lie outside, as in :func:`sample_snapshots`),
+    so that a model learned on the rows only sees states in its box.
+
+    Parameters
+    ----------
+    plant : Plant
+    family : PolicyFamily
+    n_orbits : number of orbits (> 0).
+    steps : steps per orbit (> 0).
+    seed, method : as for :func:`sample_snapshots` (the draw of ``(x0, v)``).
+    x_bounds : box of initial states (inside ``plant.x_bounds``; default that box).
+    v_bounds : box of policy parameters (default ``family.bounds``).
+    clip : saturate actions to ``plant.a_bounds`` (:meth:`~kncontrol.Plant.clip_actions`).
+
+    Returns
+    -------
+    Snapshots
+        ``kind="closed-loop"``, rows ``(x_t, v, a_t, x_{t+1})`` orbit by orbit
+        and in time order within an orbit, ``orbit`` the orbit index of each
+        row. ``meta`` holds ``orbits``, ``steps``, ``truncated`` (orbits cut
+        short), ``x0_box``, ``box`` (the plant's state box and ``V``: the box
+        of the rows), ``clip``, ``a_bounds`` and ``clipped``. It can be given
+        to ``KoopmanNemytskii().fit`` directly; :meth:`Snapshots.orbits` and
+        :meth:`Snapshots.orbit_batch` give the orbits back.
+
+    Examples
+    --------
+    Every row is a step of the orbit that :meth:`~kncontrol.Plant.simulate`
+    computes for the same ``(x0, v)``:
+
+    >>> from models import cstr
+    >>> p, f = cstr.plant(), cstr.policy_family(2)
+    >>> s = sample_trajectories(p, f, n_orbits=4, steps=10, seed=0)
+    >>> s.n, s.meta["orbits"], s.meta["steps"], s.meta["truncated"], s.orbit[:3].tolist()
+    (40, 4, 10, 0, [0, 0, 0])
+    >>> o = list(s.orbits())[2]
+    >>> sim = p.simulate(o.x0, f.fixed(o.v), 10)
+    >>> bool(np.array_equal(o.states, sim.states[0])), bool(np.array_equal(o.actions, sim.actions[0]))
+    (True, True)
+    """
+    check_no_kwargs(kwargs, "sample_trajectories")
+    _check_pair(plant, family)
+    n_orbits = check_positive(n_orbits, "n_orbits", integer=True)
+    steps = check_positive(steps, "steps", integer=True)
+    clip = _check_bool(clip, "clip")
+    xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)
+    outside = (xb[:, 0] < plant.x_bounds[:, 0]) | (xb[:, 1] > plant.x_bounds[:, 1])
+    if np.any(outside):
+        i = int(np.flatnonzero(outside)[0])
+        raise ValueError(f"x_bounds must lie inside the plant's state box {plant.x_bounds.tolist()}; "
+                         f"dimension {i} is {xb[i].tolist()}")
+    vb = family.bounds if v_bounds is None else as_box(v_bounds, "v_bounds", family.n_params)
+    Z = sample_box(np.vstack([xb, vb]), n_orbits, method, seed)
+    X0, V = Z[:, : plant.n_states], Z[:, plant.n_states:]
+    nx, na = plant.n_states, plant.n_actions
+    lo, hi = plant.x_bounds[:, 0], plant.x_bounds[:, 1]
+    states = np.full((n_orbits, steps + 1, nx), np.nan)
+    actions = np.full((n_orbits, steps, na), np.nan)
+    states[:, 0] = X0
+    length = np.full(n_orbits, steps)            # rows kept per orbit
+    alive = np.ones(n_orbits, dtype=bool)
+    n_clipped = 0
+    x = X0
+    for t in range(steps):
+        inside = np.all((x >= lo) & (x <= hi), axis=1)
+        length[alive & ~inside] = t
+        alive &= inside
+        if not alive.any():
+            break
+        # orbits already truncated are parked at the equilibrium (their values are not used)
+        xs = np.where(alive[:, None], x, 0.0)
+        a, c = _applied_actions(plant, family, xs, V, clip, rows=alive)
+        n_clipped += c
+        with np.errstate(all="ignore"):
+            x = plant.step_unchecked(xs, a)
+        actions[:, t] = a
+        states[:, t + 1] = x
+    keep = np.arange(steps)[None, :] < length[:, None]          # (n_orbits, steps), orbit-major
+    rows_x, rows_y, rows_a = states[:, :-1][keep], states[:, 1:][keep], actions[keep]
+    rows_v = np.repeat(V, length, axis=0)
+    orbit = np.repeat(np.arange(n_orbits), length)
+    box = np.vstack([plant.x_bounds, vb])
+    meta = {"plant": plant.name, "family": family.name, "method": method, "seed": seed,
+            "integrator": plant.integrator, "substeps": plant.substeps, "box": box.tolist(),
+            "x0_box": xb.tolist(), "clip": clip, "a_bounds": plant.a_bounds.tolist(),
+            "clipped": n_clipped, "orbits": n_orbits, "steps": steps,
+            "truncated": int(np.sum(length < steps)), "sampling": "trajectories"}
+    return Snapshots(rows_x, rows_v, rows_a, rows_y, "closed-loop", meta, orbit=orbit).check_finite()
+
+
+def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 0,
+                     x_bounds=None, a_bounds=None, **kwargs) -> Snapshots:
+    """Open-loop snapshots: ``(x, a)`` sampled from ``X x A``, ``y = F(x, a)``.
+
+    Examples
+    --------
+    >>> from models import cstr
+    >>> p = cstr.plant()
+    >>> s = sample_open_loop(p, 64, method="sobol", seed=0)
+    >>> s.kind, s.v is None, s.x.shape, s.a.shape
+    ('open-loop', True, (64, 2), (64, 1))
+    >>> bool(np.allclose(s.y, p.step(s.x, s.a)))
+    True
+    >>> bool(np.all(np.abs(s.x) <= 0.25) and np.all(np.abs(s.a) <= 1.0))
+    True
+    """
+    check_no_kwargs(kwargs, "sample_open_loop")
+    from kncontrol.systems.plant import Plant
+
+    if not isinstance(plant, Plant):
+        raise TypeError(f"plant must be a kncontrol.Plant; got {type(plant).__name__}")
+    n = check_positive(n, "n", integer=True)
+    xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)
+    ab = plant.a_bounds if a_bounds is None else as_box(a_bounds, "a_bounds", plant.n_actions)
+    box = np.vstack([xb, ab])
+    Z = sample_box(box, n, method, seed)
+    X, A = Z[:, : plant.n_states], Z[:, plant.n_states:]
+    Y = plant.step_unchecked(X, A)
+    meta = {"plant": plant.name, "method": method, "seed": seed,
+            "integrator": plant.integrator, "substeps": plant.substeps, "box": box.tolist()}
+    return Snapshots(X, None, A, Y, "open-loop", meta).check_finite()
+
+
+def _check_bool(value, name: str) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False; got {value!r}")
+    return bool(value)
+
+
+def _applied_actions(plant, family, X, V, clip: bool, rows=None):
+    """``clip(u(x | v))`` by the plant's one clipping rule, and how many rows it changed."""
+    A = family.eval_unchecked(X, V)
+    if not clip:
+        return A, 0
+    C = plant.clip_actions(A)
+    changed = np.any(C != A, axis=1)
+    if rows is not None:
+        changed &= rows
+    return C, int(changed.sum())
+
+
+def _check_pair(plant, family) -> None:
+    from kncontrol.systems.plant import Plant
+    from kncontrol.policies.family import PolicyFamily
+
+    if not isinstance(plant, Plant):
+        raise TypeError(f"plant must be a kncontrol.Plant; got {type(plant).__name__}")
+    if not isinstance(family, PolicyFamily):
+        raise TypeError(f"family must be a kncontrol.PolicyFamily; got {type(family).__name__}")
+    if family.n_states != plant.n_states or family.n_actions != plant.n_actions:
+        raise ValueError(
+            f"family {family.name!r} maps {family.n_states} states to {family.n_actions} actions, "
+            f"but plant {plant.name!r} has {plant.n_states} states and {plant.n_actions} actions")

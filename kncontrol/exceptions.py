@@ -1,0 +1,33 @@
+"""The toolbox's exceptions and warnings (public).
+
+Every exception subclasses a built-in as well as :class:`KNControlError`, so
+``except ValueError`` keeps working for callers that do not know kncontrol.
+"""
+from __future__ import annotations
+
+__all__ = ["KNControlError", "NotFittedError", "SolverError", "StateOutOfBoundsWarning", "TrustWarning"]
+
+
+class KNControlError(Exception):
+    """Base class of the toolbox's own exceptions."""
+
+
+class NotFittedError(KNControlError, ValueError, AttributeError):
+    """An estimator was used before ``fit``."""
+
+
+class SolverError(KNControlError, RuntimeError):
+    """A numerical solver failed in a way the caller must handle."""
+
+
+class TrustWarning(UserWarning):
+    """A result the model cannot vouch for: read its diagnostics before using it.
+
+    Raised, for example, by :func:`kncontrol.synthesize` when the predicted cost of the
+    law disagrees between formulations, when the law lies outside the data's support, or
+    when the held-out cost prediction error is large.
+    """
+
+
+class StateOutOfBoundsWarning(UserWarning):
+    """A state lies outside the declared state box."""

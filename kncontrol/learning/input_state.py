@@ -1,0 +1,733 @@
+r"""The open-loop (input–state) kernel Koopman operator (paper eq. (1), strategies 3–6).
+
+:class:`InputStateKoopman` learns :math:`O: \phi_x \otimes \phi'_a \mapsto \phi_{f(x, a)}`
+from open-loop snapshots ``(x_j, a_j, y_j = f(x_j, a_j))`` by kernel EDMD. It
+shares its core with :class:`~kncontrol.KoopmanNemytskii`
+(:class:`~kncontrol.learning.edmd.KernelEDMD`); only the second kernel differs: an
+*action* kernel :math:`\kappa_A(a, a')` instead of a policy kernel.
+
+Lifted model (the operator recursion on RKHS coefficients). With
+:math:`P = G_{XY}\Theta`, :math:`C = Y^\top\Theta`, :math:`b^0 = k_X(x_0)` and
+:math:`c^t = k_A(a_t) \circ b^t`:
+
+.. math::
+
+    \hat x_{t+1} = C c^t, \qquad b^{t+1} = P c^t,
+
+which is :math:`\alpha^{t+1} = \Theta (k_A(a_t) \circ (G_{XY}\alpha^t))`,
+:math:`\hat x_t = Y^\top \alpha^t` with :math:`b^t = G_{XY}\alpha^t` (so that
+no product with :math:`\Theta` is formed twice). This is the model of
+:meth:`InputStateKoopman.rollout` and of the Koopman MPC. Feeding predicted
+states back into the one-step map, :math:`\hat x_{t+1} = \hat F(\hat x_t, a_t)`,
+is a different predictor, offered as :meth:`InputStateKoopman.rollout_relift`.
+
+Open-loop Koopman synthesis (paper strategies 5–6,
+:meth:`InputStateKoopman.evaluate`) composes a policy with the lifted model:
+:math:`a_t = u(\hat x_t \mid v)`, :math:`\hat x_0 = x_0`.
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from kncontrol._validation import as_array, as_batch, check_finite, check_no_kwargs, check_positive
+from kncontrol.learning.edmd import KernelEDMD
+from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+
+__all__ = ["InputStateKoopman", "kernel_derivatives"]
+
+_OPTIONS = ("sparsity_target", "scale_factors", "regularization_grid", "drop_origin",
+            "selection_subsample", "seed")
+EVALUATE_METHODS = ("auto", "exact", "loop")
+EVALUATE_FORMULATIONS = ("lifted", "relift")
+
+
+@functools.lru_cache(maxsize=None)
+def _profile_polynomials(dim: int, k: int):
+    r"""Ascending coefficients of :math:`\phi`, :math:`\phi'(r)/r` and :math:`(\phi'' - \phi'/r)/r^2` on ``[0, 1)``.
+
+    Built from the public profile only: :math:`\phi(r) / (1-r)^{l+k}` is a
+    polynomial of degree ``k``, recovered exactly from ``k + 1`` values. The
+    last polynomial is returned without its :math:`r^{-1}` term, whose
+    coefficient (``3 c_3``) is returned separately.
+    """
+    from numpy.polynomial import polynomial as npoly
+
+    phi = RadialKernel(dim=dim, k=k).profile
+    e = phi.l + phi.k
+    r = np.linspace(0.0, 0.5, k + 1)
+    num = np.linalg.solve(np.vander(r, k + 1, increasing=True), phi(r) / (1.0 - r) ** e)
+    c = npoly.polymul(npoly.polypow([1.0, -1.0], e), num)
+    c[np.abs(c) < 1e-11 * np.abs(c).max()] = 0.0             # exact zeros (c_1 = 0 for k >= 1, ...)
+    d1 = npoly.polyder(c)
+    slope = d1[1:] if d1.size > 1 else np.zeros(1)           # phi'(r) / r (needs c_1 = 0: k >= 1)
+    j = np.arange(c.size)
+    q = (c * j * (j - 2.0))[2:]                              # (phi'' - phi'/r), powers r^0, r^1, ...
+    inv_r = q[1] if q.size > 1 else 0.0                      # coefficient of r^-1 after / r^2
+    curv = q[2:] if q.size > 2 else np.zeros(1)
+    return c, slope, curv, float(inv_r), float(d1[0])
+
+
+def kernel_derivatives(kernel, centres: np.ndarray, A: np.ndarray, order: int = 1):
+    r"""Values, gradients (and Hessians) of the kernel columns ``k(c_j, a)`` at the rows of ``A``.
+
+    Parameters
+    ----------
+    kernel : RadialKernel or LinearRadialKernel (Wendland ``k >= 1``, so that
+        the kernel is differentiable at its centres).
+    centres : (m, d) array
+    A : (n, d) array of evaluation points.
+    order : 1 or 2
+
+    Returns
+    -------
+    K : (m, n), ``K[j, i] = k(c_j, a_i)``
+    dK : (m, n, d), gradients in ``a``
+    d2K : (m, n, d, d), Hessians in ``a`` (only for ``order=2``; radial kernels only)
+
+    Notes
+    -----
+    With :math:`D = (a - c)/\sigma` and :math:`r = |D|`:
+    :math:`\nabla k = \phi'(r)/r \; D/\sigma` and
+    :math:`\nabla^2 k = \phi'(r)/r \; \mathrm{diag}(\sigma^{-2}) + (\phi'' - \phi'/r)/r^2 \;
+    (D/\sigma)(D/\sigma)^\top`; both quotients are polynomials in ``r`` for
+    ``k >= 1`` (no division at the centre). For the linear–radial kernel
+    :math:`\kappa = (c \cdot a)\rho`: :math:`\nabla\kappa = c\rho + (c \cdot a)\nabla\rho`.
+
+    Examples
+    --------
+    >>> kern = RadialKernel(dim=1, k=2, scale=2.0)
+    >>> C = np.array([[0.0], [0.5], [0.3]])
+    >>> K, dK, d2K = kernel_derivatives(kern, C, np.array([[0.3]]), order=2)
+    >>> h = 1e-5
+    >>> fd = (kern.gram(C, [[0.3 + h]]) - kern.gram(C, [[0.3 - h]])) / (2 * h)
+    >>> bool(np.allclose(dK[:, :, 0], fd, atol=1e-9))
+    True
+    """
+    from numpy.polynomial import polynomial as npoly
+
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2; got {order!r}")
+    if isinstance(kernel, LinearRadialKernel):
+        if order == 2:
+            raise ValueError("second derivatives are implemented for radial kernels only")
+        R, dR = kernel_derivatives(kernel.radial, centres, A, 1)
+        dot = centres @ A.T                                              # (m, n)
+        return dot * R, centres[:, None, :] * R[..., None] + dot[..., None] * dR
+    if not isinstance(kernel, RadialKernel):
+        raise TypeError(f"kernel must be a RadialKernel or LinearRadialKernel; got {type(kernel).__name__}")
+    if kernel.k < 1:
+        raise ValueError("kernel derivatives need a Wendland profile with k >= 1 (k = 0 has a cone at "
+                         "its centres)")
+    d = centres.shape[1]
+    c, slope_c, curv_c, inv_r_c, _ = _profile_polynomials(d, kernel.k)
+    inv = 1.0 / np.broadcast_to(np.asarray(kernel.scale, dtype=float), (d,))
+    D = (A[None, :, :] - centres[:, None, :]) * inv                     # (m, n, d)
+    r = np.sqrt(np.einsum("jnd,jnd->jn", D, D))
+    inside = r < 1.0
+    rr = np.where(inside, r, 0.0)
+    K = kernel.profile._eval(r) if kernel.dim is not None else kernel.with_dim(d).profile._eval(r)
+    slope = np.where(inside, npoly.polyval(rr, slope_c), 0.0)
+    Ds = D * inv                                                        # D / sigma
+    dK = slope[..., None] * Ds
+    if order == 1:
+        return K, dK
+    curv = npoly.polyval(rr, curv_c)
+    if inv_r_c != 0.0:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            curv = curv + np.where(rr > 0, inv_r_c / np.where(rr > 0, rr, 1.0), 0.0)
+    curv = np.where(inside, curv, 0.0)
+    d2K = slope[..., None, None] * np.diag(inv * inv) + curv[..., None, None] * (Ds[..., :, None] * Ds[..., None, :])
+    return K, dK, d2K
+
+
+class InputStateKoopman(KernelEDMD):
+    r"""Kernel-EDMD estimate of the open-loop (input–state) Koopman operator.
+
+    Parameters
+    ----------
+    state_kernel : RadialKernel or LinearRadialKernel, optional
+        Default: linear–radial Wendland (``k = 2``), whose predictions are
+        exactly 0 at ``x = 0`` for every action.
+    action_kernel : RadialKernel, optional
+        Kernel on actions; default radial Wendland (``k = 2``).
+    regularization : float or "auto"
+        ``beta`` in :math:`\Theta = (G + m\beta I)^{-1}`, or chosen by
+        leave-one-out error (see :class:`~kncontrol.learning.edmd.KernelEDMD`).
+    scales : {"auto", "sparsity", "fixed"}
+    add_equilibrium : bool or None, default None
+        Append the datum ``(x, a) = (0, 0) -> 0`` (Bold et al.), so that a
+        radial surrogate is (up to the ridge term) exact at the equilibrium.
+        ``None`` means True for a radial state kernel and False for a
+        linear–radial one, for which it would be a zero row of the Gram
+        matrix (``kappa(0, .) = 0``); ``True`` with a linear–radial kernel is
+        an error.
+    **kwargs : ``sparsity_target``, ``scale_factors``, ``regularization_grid``,
+        ``drop_origin``, ``selection_subsample``, ``seed`` (see
+        :class:`~kncontrol.learning.edmd.KernelEDMD`).
+
+    Attributes
+    ----------
+    X_, W_, Y_ : the data used (``W_`` holds the actions), including the
+        equilibrium datum if it was added.
+    Theta_, C_, P_, GXY_ : fitted matrices (see the module docstring).
+    equilibrium_index_ : int or None
+        Row of ``X_`` holding the ``(0, 0) -> 0`` datum, or ``None``.
+    x_bounds_, a_bounds_ : (n, 2) arrays
+        The sampling box of the data (``snapshots.meta["box"]``, else the
+        data's bounding box); the Koopman MPC takes its action box from here.
+    fit_info_ : :class:`~kncontrol.learning.edmd.FitInfo`
+
+    Examples
+    --------
+    >>> from kncontrol import sample_open_loop
+    >>> from kncontrol.kernels.wendland import RadialKernel
+    >>> from models import cstr
+    >>> p = cstr.plant()
+    >>> data = sample_open_loop(p, 300, method="sobol", seed=0)
+    >>> model = InputStateKoopman().fit(data)
+    >>> x1 = model.predict([0.1, -0.1], [0.2])
+    >>> bool(np.abs(x1 - p.step([0.1, -0.1], [0.2])).max() < 1e-3)
+    True
+    >>> model.rollout([0.1, -0.1], np.zeros((5, 1))).shape   # (n, steps + 1, n_states)
+    (1, 6, 2)
+    >>> radial = InputStateKoopman(state_kernel=RadialKernel(k=2), scales="sparsity",
+    ...                            regularization=1e-8).fit(data)
+    >>> radial.equilibrium_index_, radial.X_[-1].tolist(), radial.Y_[-1].tolist()
+    (300, [0.0, 0.0], [0.0, 0.0])
+    """
+
+    _input_name = "a"
+    _fit_kwargs: tuple = ()
+    _chunk_columns = 2048
+
+    def __init__(self, state_kernel=None, action_kernel=None, regularization="auto", scales="auto",
+                 add_equilibrium=None, **kwargs):
+        check_no_kwargs(kwargs, "InputStateKoopman", _OPTIONS)
+        # No rank-r option: the composed recursion of evaluate() cannot share a
+        # per-policy matrix, and a compressed P is amplified by |C| (measured
+        # 10-30 % cost errors on the CSTR at r = 100-300), so only the full model is offered.
+        super().__init__(state_kernel=state_kernel, input_kernel=action_kernel,
+                         regularization=regularization, rank=None, scales=scales, **kwargs)
+        self.action_kernel = action_kernel
+        self.add_equilibrium = add_equilibrium
+
+    def get_params(self) -> dict:
+        return {"state_kernel": self.state_kernel, "action_kernel": self.action_kernel,
+                "regularization": self.regularization, "scales": self.scales,
+                "add_equilibrium": self.add_equilibrium, "sparsity_target": self.sparsity_target}
+
+    @property
+    def action_kernel_(self):
+        """The fitted action kernel (alias of ``input_kernel_``)."""
+        return self.input_kernel_
+
+    @property
+    def n_actions_(self) -> int:
+        return self.n_inputs_
+
+    # ---------------------------------------------------------------- fit
+    def _inputs(self, snapshots):
+        if snapshots.kind != "open-loop":
+            raise ValueError("InputStateKoopman needs open-loop snapshots (x, a, y), e.g. from "
+                             "sample_open_loop; got closed-loop data (x, v, y). Use KoopmanNemytskii "
+                             "for closed-loop data.")
+        return snapshots.a
+
+    def _resolve_kernels(self):
+        sk = self.state_kernel if self.state_kernel is not None else LinearRadialKernel(k=2)
+        if not isinstance(sk, (RadialKernel, LinearRadialKernel)):
+            raise TypeError("state_kernel must be a RadialKernel or a LinearRadialKernel; "
+                            f"got {type(sk).__name__}")
+        if self.action_kernel is not None and not isinstance(self.action_kernel, RadialKernel):
+            raise TypeError(f"action_kernel must be a RadialKernel; got {type(self.action_kernel).__name__}")
+        add = self.add_equilibrium
+        if add is None:
+            add = isinstance(sk, RadialKernel)
+        elif not isinstance(add, (bool, np.bool_)):
+            raise TypeError(f"add_equilibrium must be True, False or None; got {add!r}")
+        elif add and isinstance(sk, LinearRadialKernel):
+            raise ValueError("add_equilibrium=True has no effect with a linear-radial state kernel: "
+                             "kappa(0, .) = 0 makes the datum (0, 0) a zero row of the Gram matrix, and "
+                             "every prediction is already exactly 0 at x = 0. Use a RadialKernel or "
+                             "add_equilibrium=None/False.")
+        return bool(add)
+
+    def fit(self, snapshots, **kwargs):
+        """Learn the operator from open-loop snapshots; returns ``self``.
+
+        Examples
+        --------
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> p = cstr.plant()
+        >>> data = sample_open_loop(p, 200, method="sobol", seed=0)
+        >>> model = InputStateKoopman().fit(data)              # scales and beta by leave-one-out
+        >>> model.n_samples_, model.equilibrium_index_, model.x_bounds_.tolist(), model.a_bounds_.tolist()
+        (200, None, [[-0.25, 0.25], [-0.25, 0.25]], [[-1.0, 1.0]])
+        >>> model.data_hash_ == data.data_hash()
+        True
+        >>> X, A = np.array([[0.1, -0.2], [0.2, 0.1]]), np.array([[0.3], [-0.5]])
+        >>> bool(np.abs(model.predict(X, A) - p.step(X, A)).max() < 2e-2)
+        True
+        """
+        from kncontrol.data.snapshots import Snapshots
+
+        check_no_kwargs(kwargs, "InputStateKoopman.fit")
+        if not isinstance(snapshots, Snapshots):
+            raise TypeError(f"snapshots must be a kncontrol.Snapshots; got {type(snapshots).__name__}")
+        self._inputs(snapshots)
+        add = self._resolve_kernels()
+        data = snapshots
+        if add:
+            zx = ~np.any(snapshots.x != 0.0, axis=1) & ~np.any(snapshots.a != 0.0, axis=1) & \
+                ~np.any(snapshots.y != 0.0, axis=1)
+            if not np.any(zx):
+                nx, na = snapshots.x.shape[1], snapshots.a.shape[1]
+                data = Snapshots(np.vstack([snapshots.x, np.zeros((1, nx))]), None,
+                                 np.vstack([snapshots.a, np.zeros((1, na))]),
+                                 np.vstack([snapshots.y, np.zeros((1, nx))]), "open-loop",
+                                 dict(snapshots.meta, equilibrium_datum=True))
+        super().fit(data)
+        self.data_hash_ = snapshots.data_hash()
+        nx = snapshots.x.shape[1]
+        box = snapshots.meta.get("box")
+        box = np.asarray(box, dtype=float) if box is not None else None
+        if box is None or box.shape != (nx + snapshots.a.shape[1], 2):
+            Z = np.hstack([snapshots.x, snapshots.a])
+            box = np.stack([Z.min(axis=0), Z.max(axis=0)], axis=1)
+        self.x_bounds_, self.a_bounds_ = box[:nx].copy(), box[nx:].copy()
+        idx = None
+        if add:
+            hit = np.flatnonzero(~np.any(self.X_ != 0.0, axis=1) & ~np.any(self.W_ != 0.0, axis=1))
+            idx = int(hit[-1]) if hit.size else None
+        self.equilibrium_index_ = idx
+        return self
+
+    # --------------------------------------------------------- prediction
+    def predict(self, x, a) -> np.ndarray:
+        """One-step successors ``x_hat+ = F_hat(x, a)`` for paired rows: ``(n, n_states)``.
+
+        A single ``a`` is broadcast to every ``x``; a single ``x`` gives a single row.
+
+        Examples
+        --------
+        The first step of :meth:`rollout`; exactly 0 at ``x = 0`` (linear–radial kernel):
+
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> X = np.array([[0.1, -0.2], [0.2, 0.1]])
+        >>> x1 = model.predict(X, [0.3])                           # one action for both states
+        >>> x1.shape, bool(np.allclose(x1, model.rollout(X, [[0.3]])[:, 1]))
+        ((2, 2), True)
+        >>> model.predict([0.1, -0.2], [0.3]).shape, model.predict([0.0, 0.0], [0.7]).tolist()
+        ((2,), [0.0, 0.0])
+        """
+        return self._predict_pairs(x, a, "a")
+
+    def _check_actions(self, actions, n_x0: int, steps=None, name: str = "actions"):
+        """``(n, steps, n_actions)`` from ``(n, steps, n_actions)`` or ``(steps, n_actions)``."""
+        arr = as_array(actions, name, "a numeric array")
+        na = self.n_inputs_
+        if arr.ndim == 1 and na == 1:
+            arr = arr[:, None]
+        if arr.ndim == 2:
+            arr = arr[None]
+        if arr.ndim != 3:
+            raise ValueError(f"{name} must have shape (n, steps, {na}) or (steps, {na}); got shape {arr.shape}")
+        if arr.shape[2] != na:
+            raise ValueError(f"{name} has the wrong width: expected {na} action components (last axis) "
+                             f"instead of {arr.shape[2]} (shape {arr.shape})")
+        if arr.shape[1] == 0:
+            raise ValueError(f"{name} must hold at least one step; got shape {arr.shape}")
+        if steps is not None:
+            steps = int(check_positive(steps, "steps", integer=True))
+            if arr.shape[1] != steps:
+                raise ValueError(f"{name} has the wrong length: expected {steps} steps instead of "
+                                 f"{arr.shape[1]} (shape {arr.shape})")
+        if arr.shape[0] not in (1, n_x0) and n_x0 != 1:
+            raise ValueError(f"{name} must hold 1 or {n_x0} sequences (one per initial state); "
+                             f"got {arr.shape[0]} (shape {arr.shape})")
+        check_finite(arr, name)
+        return arr
+
+    def _rollout_inputs(self, x0, actions, steps):
+        self._check_fitted()
+        X0, _ = self._state_batch(x0, "x0")
+        A = self._check_actions(actions, X0.shape[0], steps)
+        n = max(X0.shape[0], A.shape[0])
+        if X0.shape[0] != n:
+            X0 = np.repeat(X0, n, axis=0)
+        if A.shape[0] != n:
+            A = np.repeat(A, n, axis=0)
+        return X0, A
+
+    def lift(self, x) -> np.ndarray:
+        """Lifted initial coefficients ``b^0 = k_X(x)``: shape ``(m, n)`` (one column per state).
+
+        Examples
+        --------
+        One step of the lifted model, ``x_hat+ = C (k_A(a) ∘ b^0)``, is :meth:`predict`:
+
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> X, A = np.array([[0.1, -0.2], [0.2, 0.1]]), np.array([[0.3], [-0.5]])
+        >>> b0 = model.lift(X)
+        >>> b0.shape
+        (200, 2)
+        >>> x1 = (model.C_ @ (model.action_kernel_.gram(model.W_, A) * b0)).T
+        >>> bool(np.allclose(x1, model.predict(X, A)))
+        True
+        """
+        self._check_fitted()
+        X, _ = self._state_batch(x)
+        return self.state_kernel_.gram(self.X_, X)
+
+    def _propagate(self, c: np.ndarray) -> np.ndarray:
+        """``P c`` using only the rows where ``c`` is nonzero (compact action support)."""
+        rows = np.flatnonzero(np.any(c != 0.0, axis=1))
+        if rows.size > 0.8 * c.shape[0]:
+            return self.P_ @ c
+        return self.P_[:, rows] @ c[rows]
+
+    def rollout(self, x0, actions, steps: int | None = None) -> np.ndarray:
+        r"""Multi-step prediction for given action sequences by the operator recursion.
+
+        :math:`\alpha^1 = \Theta(k_A(a_0) \circ k_X(x_0))`,
+        :math:`\alpha^{t+1} = \Theta(k_A(a_t) \circ (G_{XY}\alpha^t))`,
+        :math:`\hat x_t = Y^\top\alpha^t` (computed as ``x_hat_{t+1} = C c^t``,
+        ``b^{t+1} = P c^t``, ``c^t = k_A(a_t) ∘ b^t``).
+
+        Parameters
+        ----------
+        x0 : (n, n_states) or (n_states,)
+        actions : (n, steps, n_actions) or (steps, n_actions), shared by all ``x0``
+            (or one initial state shared by all sequences).
+        steps : int, optional
+            If given, ``actions`` must hold exactly this many steps.
+
+        Returns
+        -------
+        ndarray, shape (n, steps + 1, n_states); ``[:, 0]`` is ``x0``.
+
+        Examples
+        --------
+        Against the recursion on ``alpha`` written out with ``Theta`` and ``G_XY``:
+
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> A = np.array([[0.3], [-0.1], [0.5], [0.0]])
+        >>> traj = model.rollout([0.1, -0.2], A)
+        >>> ka = lambda a: model.action_kernel_.gram(model.W_, a[None])
+        >>> alpha = model.Theta_ @ (ka(A[0]) * model.lift([0.1, -0.2]))
+        >>> hand = []
+        >>> for t in range(4):
+        ...     hand.append((model.Y_.T @ alpha).ravel())
+        ...     if t < 3:
+        ...         alpha = model.Theta_ @ (ka(A[t + 1]) * (model.GXY_ @ alpha))
+        >>> traj.shape, bool(np.allclose(traj[0, 1:], hand))
+        ((1, 5, 2), True)
+        """
+        X0, A = self._rollout_inputs(x0, actions, steps)
+        n, T = A.shape[0], A.shape[1]
+        out = np.empty((n, T + 1, self.n_states_))
+        out[:, 0] = X0
+        for s in range(0, n, self._chunk_columns):
+            sl = slice(s, s + self._chunk_columns)
+            b = self.state_kernel_.gram(self.X_, X0[sl])
+            for t in range(T):
+                c = self.input_kernel_.gram(self.W_, A[sl, t]) * b
+                out[sl, t + 1] = (self.C_ @ c).T
+                if t < T - 1:
+                    b = self._propagate(c)
+        return out
+
+    def rollout_relift(self, x0, actions, steps: int | None = None) -> np.ndarray:
+        """The re-lifting predictor ``x_hat_{t+1} = F_hat(x_hat_t, a_t)`` (not the operator recursion).
+
+        Arguments and shape as :meth:`rollout`.
+
+        Examples
+        --------
+        Against :meth:`predict` applied step by step:
+
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> A = np.array([[0.3], [-0.1], [0.5]])
+        >>> x, hand = np.array([0.1, -0.2]), [np.array([0.1, -0.2])]
+        >>> for a in A:
+        ...     x = model.predict(x, a)
+        ...     hand.append(x)
+        >>> bool(np.allclose(model.rollout_relift([0.1, -0.2], A)[0], hand))
+        True
+        """
+        X0, A = self._rollout_inputs(x0, actions, steps)
+        n, T = A.shape[0], A.shape[1]
+        out = np.empty((n, T + 1, self.n_states_))
+        out[:, 0] = X0
+        for t in range(T):
+            out[:, t + 1] = self._features(out[:, t], A[:, t]) @ self.C_.T
+        return out
+
+    # ------------------------------------------------------------- CasADi
+    def to_casadi(self, name: str = "koopman_surrogate"):
+        """The learned one-step surrogate ``(x, a) -> x_hat+`` as a CasADi Function (MX).
+
+        Kernel centres and ``C`` are DM constants built once; the kernel
+        columns are evaluated with matrix operations (no per-centre graphs).
+
+        Examples
+        --------
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> F = model.to_casadi()
+        >>> x, a = np.array([0.1, -0.2]), np.array([0.3])
+        >>> bool(np.allclose(np.asarray(F(x, a)).ravel(), model.predict(x, a), rtol=1e-10, atol=1e-13))
+        True
+        """
+        import casadi as ca
+
+        self._check_fitted()
+        x, a = ca.MX.sym("x", self.n_states_), ca.MX.sym("a", self.n_inputs_)
+        feat = self.state_kernel_.casadi(x, self.X_) * self.input_kernel_.casadi(a, self.W_)
+        return ca.Function(name, [x, a], [ca.mtimes(ca.DM(self.C_), feat)], ["x", "a"], ["x_next"])
+
+    def to_casadi_lifted(self, name: str = "koopman_lifted"):
+        """The lifted model in CasADi: ``(lift, step)`` Functions.
+
+        ``lift: x -> b^0 = k_X(x)`` (``m x 1``) and
+        ``step: (b, a) -> (b_next, x_next)`` with ``c = k_A(a) ∘ b``,
+        ``b_next = P c``, ``x_next = C c``. ``P`` and ``C`` are DM constants
+        stored once inside ``step``; calling ``step`` ``N`` times in an MX graph
+        does not copy them.
+
+        Examples
+        --------
+        >>> from kncontrol import sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> lift, step = model.to_casadi_lifted()
+        >>> b = lift([0.1, -0.2])
+        >>> xs = []
+        >>> for a in (0.3, -0.1):
+        ...     b, x = step(b, a)
+        ...     xs.append(np.asarray(x).ravel())
+        >>> ref = model.rollout([0.1, -0.2], [[0.3], [-0.1]])[0, 1:]
+        >>> bool(np.allclose(np.array(xs), ref, rtol=1e-9, atol=1e-12))
+        True
+        """
+        import casadi as ca
+
+        self._check_fitted()
+        m = self.n_samples_
+        x = ca.MX.sym("x", self.n_states_)
+        lift = ca.Function(f"{name}_lift", [x], [self.state_kernel_.casadi(x, self.X_)], ["x"], ["b"])
+        b, a = ca.MX.sym("b", m), ca.MX.sym("a", self.n_inputs_)
+        c = self.input_kernel_.casadi(a, self.W_) * b
+        step = ca.Function(f"{name}_step", [b, a], [ca.mtimes(ca.DM(self.P_), c), ca.mtimes(ca.DM(self.C_), c)],
+                           ["b", "a"], ["b_next", "x_next"])
+        return lift, step
+
+    # -------------------------------------------------- policy evaluation
+    def evaluate(self, cost, V, X0, family=None, action_cost: str = "plugin", batch_size: int = 64,
+                 progress: bool = False, method: str = "auto", formulation: str = "lifted") -> np.ndarray:
+        r"""Predicted accumulated cost of each policy from each initial state: ``(n_policies, n_x0)``.
+
+        Open-loop Koopman synthesis (paper strategies 5–6): each policy is
+        composed with the lifted model, :math:`a_t = u(\hat x_t \mid v)`,
+        :math:`\hat x_0 = x_0`, :math:`c^t = k_A(a_t) \circ b^t`,
+        :math:`\hat x_{t+1} = C c^t`, :math:`b^{t+1} = P c^t`, and
+        ``psi = sum_{t<T} gamma^t (x_t'Q x_t + a_t'R a_t) + x_T'Qf x_T``,
+        ``T = cost.horizon`` (the cost of :meth:`KoopmanNemytskii.evaluate`).
+
+        Parameters
+        ----------
+        cost : QuadraticCost
+        V : (n_policies, n_params) policy parameters (inside the family's box).
+        X0 : (n_x0, n_states) initial states.
+        family : PolicyFamily
+            Required (the operator itself knows no policies); ``n_states`` and
+            ``n_actions`` must match the model.
+        action_cost : {"plugin", "observable"}
+            How ``r(a_t)`` is read for ``t >= 1``: ``"plugin"`` uses the action
+            fed to the model, ``u(x_hat_t | v)``; ``"observable"`` the operator's
+            prediction of the observable ``u(. | v)``,
+            ``sum_i alpha^t_i u(y_i | v)``. The action fed to the model is
+            ``u(x_hat_t | v)`` in both cases.
+        batch_size : policies per chunk (all of a chunk's policies × initial
+            states are propagated as one matrix product per step).
+        method : {"auto", "exact", "loop"}
+            ``"exact"`` (= ``"auto"``) is the batched lifted recursion;
+            ``"loop"`` the literal per-policy, per-state recursion
+            :math:`\alpha^{t+1} = \Theta(k_A(a_t) \circ (G_{XY}\alpha^t))` (a
+            reference, slow).
+        formulation : {"lifted", "relift"}
+            ``"lifted"`` (default, the paper's composition) propagates the RKHS
+            coefficients as above. ``"relift"`` composes the policy with the
+            one-step surrogate instead, :math:`\hat x_{t+1} = \hat F(\hat x_t,
+            u(\hat x_t \mid v))` (:meth:`rollout_relift`): ``O(m)`` per pair and
+            step instead of ``O(m^2)``, and it does not carry the lifted
+            recursion's error growth (see the comparison study); only
+            ``action_cost="plugin"`` and ``method="auto"`` apply.
+
+        Notes
+        -----
+        Unlike the Koopman–Nemytskii evaluation, where a policy's kernel
+        vector is shared by all initial states (so the recursion can run on
+        the readout side, independent of ``n_x0``), here the action kernel
+        vector depends on each predicted state: every (policy, initial
+        state) pair carries its own ``m``-vector, and a step costs one
+        ``m x m`` matrix product per pair, ``2 m^2 n_policies n_x0`` flops.
+
+        Examples
+        --------
+        >>> from kncontrol import QuadraticCost, sample_open_loop
+        >>> from models import cstr
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
+        >>> cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=10)
+        >>> V = [[-0.5, 0.1], [-0.2, 0.0]]
+        >>> X0 = [[0.2, -0.1], [-0.1, 0.2], [0.1, 0.1]]
+        >>> J = model.evaluate(cost, V, X0, family=cstr.policy_family(2))
+        >>> J.shape
+        (2, 3)
+        >>> bool(np.allclose(J, model.evaluate(cost, V, X0, family=cstr.policy_family(2), method="loop")))
+        True
+        """
+        from kncontrol.systems.cost import QuadraticCost
+        from kncontrol.learning.koopman_nemytskii import ACTION_COST_READINGS
+        from kncontrol.policies.family import PolicyFamily
+
+        self._check_fitted()
+        if not isinstance(cost, QuadraticCost):
+            raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
+        if family is None:
+            raise ValueError("evaluate needs the policy family to compose with the input-state model: "
+                             "pass family=")
+        if not isinstance(family, PolicyFamily):
+            raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
+        if family.n_states != self.n_states_ or family.n_actions != self.n_inputs_:
+            raise ValueError(f"family {family.name!r} maps {family.n_states} states to {family.n_actions} "
+                             f"actions; the model has {self.n_states_} states and {self.n_inputs_} actions")
+        cost.check_dims(self.n_states_, self.n_inputs_, "evaluate")
+        if action_cost not in ACTION_COST_READINGS:
+            raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS}; got {action_cost!r}")
+        if method not in EVALUATE_METHODS:
+            raise ValueError(f"method must be one of {EVALUATE_METHODS}; got {method!r}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer; got {batch_size!r}")
+        Vb = family.check_params(V, "V")
+        X0b, _ = as_batch(X0, "X0", self.n_states_, allow_1d_as="point")
+        if formulation not in EVALUATE_FORMULATIONS:
+            raise ValueError(f"formulation must be one of {EVALUATE_FORMULATIONS}; got {formulation!r}")
+        if formulation == "relift" and (action_cost != "plugin" or method != "auto"):
+            raise ValueError("formulation='relift' has no lifted coefficients to read: it takes "
+                             f"action_cost='plugin' and method='auto'; got action_cost={action_cost!r}, "
+                             f"method={method!r}")
+        if method == "auto":
+            method = "exact"
+        out = np.empty((Vb.shape[0], X0b.shape[0]))
+        if method == "loop":
+            for p in range(Vb.shape[0]):
+                out[p] = self._evaluate_loop(cost, Vb[p], X0b, family, action_cost)
+            return out
+        chunks = range(0, Vb.shape[0], int(batch_size))
+        if progress:
+            from kncontrol._progress import progress_bar
+
+            chunks = progress_bar(chunks, desc="policy evaluation (input-state)", unit="batch")
+        KX0 = self.state_kernel_.gram(self.X_, X0b)                     # (m, n_x0)
+        for s in chunks:
+            Vc = Vb[s:s + int(batch_size)]
+            if formulation == "relift":
+                out[s:s + Vc.shape[0]] = self._evaluate_relift(cost, Vc, X0b, family)
+            else:
+                out[s:s + Vc.shape[0]] = self._evaluate_batch(cost, Vc, X0b, KX0, family, action_cost)
+        return out
+
+    def _evaluate_relift(self, cost, Vc, X0, family, rows: int = 256):
+        """The policy composed with the one-step surrogate, for all ``(policy, x0)`` pairs of a chunk.
+
+        The pairs run in blocks of ``rows``: the ``rows x m`` kernel blocks then stay in cache
+        (about twice as fast as one block for the whole chunk).
+        """
+        T, nx = cost.horizon, self.n_states_
+        n_p, n0 = Vc.shape[0], X0.shape[0]
+        Vr = np.repeat(Vc, n0, axis=0)
+        X = np.tile(X0, (n_p, 1))
+        Xhat = np.empty((n_p * n0, T, nx))
+        for s in range(0, X.shape[0], rows):
+            Xh, Vs = X[s:s + rows], Vr[s:s + rows]
+            for t in range(T):
+                Xh = self._features(Xh, family.eval_unchecked(Xh, Vs)) @ self.C_.T
+                Xhat[s:s + rows, t] = Xh
+        Xhat = Xhat.reshape(n_p, n0, T, nx).transpose(0, 2, 1, 3)
+        return self._accumulate(cost, family, Vc, X0, Xhat, None, "plugin")
+
+    def _evaluate_batch(self, cost, Vc, X0, KX0, family, action_cost):
+        """Composed recursion for all ``(policy, x0)`` pairs of a chunk as one batch of columns.
+
+        Column ``p * n_x0 + i`` is policy ``p`` from ``x0_i``. Per step: the
+        policy's actions at the predicted states, the action kernel columns,
+        ``c = k_A ∘ b``, then ``x_hat = C c`` and ``b = P c`` (one matrix
+        product for the whole batch).
+        """
+        T, nx = cost.horizon, self.n_states_
+        n_p, n0 = Vc.shape[0], X0.shape[0]
+        Vr = np.repeat(Vc, n0, axis=0)
+        Xh = np.tile(X0, (n_p, 1))
+        b = np.tile(KX0, (1, n_p))
+        Xhat = np.empty((n_p, T, n0, nx))
+        Ahat = np.zeros((n_p, max(T - 1, 0), n0, self.n_inputs_))
+        ThU = None
+        if action_cost == "observable" and T > 1:
+            UY = family.outer_unchecked(self.Y_, Vc)                     # (n_p, m, n_a)
+            ThU = np.einsum("ij,pja->pia", self.Theta_, UY)             # Theta u(Y | v)
+        for t in range(T):
+            A = family.eval_unchecked(Xh, Vr)
+            c = self.input_kernel_.gram(self.W_, A) * b
+            Xh = (self.C_ @ c).T
+            Xhat[:, t] = Xh.reshape(n_p, n0, nx)
+            if ThU is not None and t < T - 1:
+                cc = c.reshape(-1, n_p, n0)
+                Ahat[:, t] = np.einsum("pja,jpn->pna", ThU, cc)
+            if t < T - 1:
+                b = self._propagate(c)
+        return self._accumulate(cost, family, Vc, X0, Xhat, Ahat, action_cost)
+
+    def _evaluate_loop(self, cost, v, X0, family, action_cost):
+        """The literal composed recursion on ``alpha``, one initial state at a time (a reference)."""
+        T = cost.horizon
+        w = cost.weights()
+        out = np.empty(X0.shape[0])
+        uy = family.eval_unchecked(self.Y_, np.repeat(v[None], self.n_samples_, axis=0))
+        for i, x0 in enumerate(X0):
+            x = x0.copy()
+            a = family.eval_unchecked(x[None], v[None])[0]
+            ka = self.input_kernel_.gram(self.W_, a[None])[:, 0]
+            alpha = self.Theta_ @ (ka * self.state_kernel_.gram(self.X_, x[None])[:, 0])
+            total = w[0] * (x @ cost.Q @ x + a @ cost.R @ a)
+            for t in range(1, T + 1):
+                x = self.Y_.T @ alpha
+                if t == T:
+                    total += x @ cost.Qf @ x
+                    break
+                a = family.eval_unchecked(x[None], v[None])[0]
+                r_a = uy.T @ alpha if action_cost == "observable" else a
+                total += w[t] * (x @ cost.Q @ x + r_a @ cost.R @ r_a)
+                ka = self.input_kernel_.gram(self.W_, a[None])[:, 0]
+                alpha = self.Theta_ @ (ka * (self.GXY_ @ alpha))
+            out[i] = total
+        return out

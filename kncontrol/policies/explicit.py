@@ -1,0 +1,270 @@
+"""Explicit feedback laws: a policy family with fixed parameters, and their export.
+
+Every controller in a comparison answers ``controller(x) -> a``. An
+:class:`ExplicitController` also exports itself as a CasADi Function, a JSON
+file that reloads bit for bit, and C code through CasADi's code generator.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from kncontrol._validation import as_batch
+from kncontrol._io import atomic_write
+from kncontrol._casadi import safe_name
+from kncontrol.policies.family import PolicyFamily
+
+__all__ = ["ExplicitController", "FORMAT"]
+
+FORMAT = "kncontrol.explicit-controller/1"
+
+
+def _version() -> str:
+    from kncontrol import __version__
+
+    return __version__
+
+
+class ExplicitController:
+    """The law ``x -> u(x | v)`` for fixed ``v``.
+
+    Parameters
+    ----------
+    family : PolicyFamily
+    params : the fixed parameters ``v`` (inside ``family.bounds``).
+    name : label; defaults to the family's name.
+    metadata : free-form JSON-able dict (source, data hash, ...); the
+        toolbox version and creation time are added.
+
+    Examples
+    --------
+    >>> from kncontrol import PolicyFamily
+    >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([-0.546, 0.05], name="lqr")
+    >>> c([0.1, -0.2])
+    array([-0.0646])
+    >>> c([[0.1, -0.2], [0.0, 0.0]]).shape
+    (2, 1)
+
+    Several actions: the gain of :meth:`PolicyFamily.linear` row by row.
+
+    >>> K = np.array([[-0.5, 0.1], [0.2, -1.0]])
+    >>> c2 = PolicyFamily.linear_around(K, 0.25).fixed(K.ravel())
+    >>> x = np.array([0.1, -0.2])
+    >>> c2(x).shape, bool(np.allclose(c2(x), K @ x)), bool(np.allclose(np.asarray(c2.to_casadi()(x)).ravel(), K @ x))
+    ((2,), True, True)
+    """
+
+    supports_batch = True
+
+    def __init__(self, family: PolicyFamily, params, name: str | None = None, metadata: dict | None = None):
+        if not isinstance(family, PolicyFamily):
+            raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
+        self.family = family
+        V = family.check_params(params, "params")
+        if V.shape[0] != 1:
+            raise ValueError(f"params must be one parameter vector of length {family.n_params} (or one row of shape "
+                             f"(1, {family.n_params})); got {V.shape[0]} rows, shape {np.shape(params)}")
+        self.params = V[0].copy()
+        if metadata is not None and not isinstance(metadata, Mapping):
+            raise TypeError(f"metadata must be a dict (JSON-able) or None; got {type(metadata).__name__} {metadata!r}")
+        self.name = name or family.name
+        meta = {"kncontrol_version": _version(),
+                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+        meta.update(metadata or {})
+        self.metadata = meta
+        self._fun: ca.Function | None = None
+        self._buffered = None
+
+    @property
+    def n_states(self) -> int:
+        return self.family.n_states
+
+    @property
+    def n_actions(self) -> int:
+        return self.family.n_actions
+
+    def __call__(self, x) -> np.ndarray:
+        """Action for one state ``(n_states,)`` -> ``(n_actions,)``, or a batch ``(n, n_states)`` -> ``(n, n_actions)``."""
+        if isinstance(x, np.ndarray) and x.shape == (self.n_states,) and x.dtype == np.float64 \
+                and np.isfinite(x).all():
+            # one state: a zero-copy buffered CasADi call (~µs instead of tens of µs)
+            if self._buffered is None:
+                from kncontrol._casadi import BufferedFunction
+
+                self._buffered = BufferedFunction(self.to_casadi())
+            return self._buffered(x)[0].ravel().copy()
+        X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
+        V = np.broadcast_to(self.params, (X.shape[0], self.params.size))
+        A = self.family.eval_unchecked(X, V)
+        return A[0] if single else A
+
+    def to_casadi(self, name: str | None = None) -> ca.Function:
+        """A CasADi Function ``a = f(x)`` with the parameters baked in as constants.
+
+        Examples
+        --------
+        >>> from models import cstr
+        >>> c = cstr.policy_family(3).fixed([-0.5, 0.2, 0.8])
+        >>> F = c.to_casadi()
+        >>> x = np.array([0.1, -0.2])
+        >>> hand = -0.5 * 0.1 + 0.2 * -0.2 + 0.8 * 3 * 0.1 / (3 + 2 * 0.1)
+        >>> F.name_in(), bool(np.isclose(float(F(x)), hand)), bool(np.isclose(c(x)[0], hand))
+        (['x'], True, True)
+        """
+        if self._fun is None or name is not None:
+            x = ca.SX.sym("x", self.n_states)
+            expr = self.family.function(x, ca.DM(self.params))
+            fun = ca.Function(safe_name(name or self.name), [x], [expr], ["x"], ["a"])
+            if name is not None:
+                return fun
+            self._fun = fun
+        return self._fun
+
+    # ------------------------------------------------------------- JSON I/O
+    def to_dict(self) -> dict:
+        """A JSON-able description: format tag, family, parameters (also as exact hex), metadata.
+
+        Examples
+        --------
+        >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([-0.1, 0.3], metadata={"source": "doc"})
+        >>> d = json.loads(json.dumps(c.to_dict()))
+        >>> d["format"], d["params"], d["metadata"]["source"]
+        ('kncontrol.explicit-controller/1', [-0.1, 0.3], 'doc')
+        >>> [float.fromhex(h) for h in d["params_hex"]] == c.params.tolist()
+        True
+        """
+        return {
+            "format": FORMAT,
+            "name": self.name,
+            "family": self.family.to_dict(),
+            "params": [float(p) for p in self.params],
+            # repr of a float round-trips exactly, so loaded actions are bit-identical
+            "params_hex": [float(p).hex() for p in self.params],
+            "metadata": self.metadata,
+        }
+
+    def save(self, path) -> Path:
+        """Write the controller as JSON, atomically (:func:`kncontrol._io.atomic_write`).
+
+        The file is written to a temporary file in the same folder, then renamed over
+        ``path``; if anything fails (a full disk, an interrupt, ``path`` a folder) the
+        temporary file is removed and ``path`` is left as it was. An ``OSError`` names ``path``.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from models import cstr
+        >>> c = cstr.policy_family(3).fixed([-0.546, 0.05, 0.1], name="demo")
+        >>> path = c.save(Path(tempfile.mkdtemp()) / "demo.json")
+        >>> back = ExplicitController.load(path)
+        >>> X = np.array([[0.1, -0.2], [-0.25, 0.25]])
+        >>> back.name, bool(np.array_equal(back(X), c(X))), back.params.tolist() == c.params.tolist()
+        ('demo', True, True)
+        """
+        path = Path(path)
+        text = json.dumps(self.to_dict(), indent=2)        # serialised first: a failure here writes nothing
+        try:
+            return atomic_write(path, lambda fh: fh.write(text))
+        except OSError as exc:       # name the target, not atomic_write's temporary file
+            if exc.errno is None:
+                raise
+            raise type(exc)(exc.errno, f"cannot write the controller file: {exc.strerror}", str(path)) from exc
+
+    @classmethod
+    def load(cls, path) -> "ExplicitController":
+        """Read a controller written by :meth:`save`; a corrupt or foreign file raises ``ValueError``.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([0.1, -0.7], metadata={"seed": 4})
+        >>> back = ExplicitController.load(c.save(folder / "c.json"))
+        >>> back.metadata == c.metadata, back.params.tolist()
+        (True, [0.1, -0.7])
+        >>> _ = (folder / "other.json").write_text('{"format": "something-else"}')
+        >>> ExplicitController.load(folder / "other.json")
+        Traceback (most recent call last):
+            ...
+        ValueError: ...other.json is not a kncontrol controller file: expected format 'kncontrol.explicit-controller/1', got 'something-else'
+        """
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path} is not a readable kncontrol controller file: {exc}") from exc
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            got = d.get("format") if isinstance(d, dict) else type(d).__name__
+            raise ValueError(f"{path} is not a kncontrol controller file: expected format {FORMAT!r}, got {got!r}")
+        try:
+            family = PolicyFamily.from_dict(d["family"])
+            params = [float.fromhex(h) for h in d["params_hex"]]
+            c = cls(family, params, name=d["name"], metadata=None)
+            metadata = d.get("metadata", {})
+            if not isinstance(metadata, dict):
+                raise TypeError(f"metadata must be a JSON object; got {type(metadata).__name__} {metadata!r}")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path} is a corrupt kncontrol controller file: {exc}") from exc
+        c.metadata = dict(metadata)
+        return c
+
+    # ------------------------------------------------------------------ C
+    def generate_c(self, directory, name: str | None = None) -> dict:
+        """Write ``<name>.c`` and ``<name>.h`` through CasADi codegen.
+
+        The generated entry point is ``int <name>(const casadi_real** arg,
+        casadi_real** res, casadi_int* iw, casadi_real* w, int mem)``; the
+        header also declares a convenience wrapper
+        ``void <name>_eval(const double* x, double* a)``.
+        Returns a dict with the paths and the function name.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([-0.5, 0.1], name="lqr gain")
+        >>> out = c.generate_c(tempfile.mkdtemp())
+        >>> out["function"], out["c"].name, out["h"].name, out["c"].exists(), out["h"].exists()
+        ('lqr_gain', 'lqr_gain.c', 'lqr_gain.h', True, True)
+        >>> "void lqr_gain_eval(const double* x, double* a);" in out["h"].read_text()
+        True
+        >>> "int lqr_gain(const casadi_real** arg" in out["c"].read_text()
+        True
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        fname = safe_name(name or self.name)
+        fun = self.to_casadi(fname)
+        gen = ca.CodeGenerator(f"{fname}.c", {"with_header": True, "casadi_real": "double",
+                                              "casadi_int": "long long int"})
+        gen.add(fun)
+        wrapper = (
+            f"\n/* Convenience wrapper: a = u(x) with the fixed parameters baked in. */\n"
+            f"void {fname}_eval(const double* x, double* a) {{\n"
+            f"  const double* arg[1]; double* res[1]; long long int iw[{max(fun.sz_iw(), 1)}]; "
+            f"double w[{max(fun.sz_w(), 1)}];\n"
+            f"  arg[0] = x; res[0] = a;\n"
+            f"  {fname}(arg, res, iw, w, 0);\n}}\n")
+        gen.add_include("math.h")
+        cwd = os.getcwd()
+        try:
+            os.chdir(directory)
+            gen.generate()
+        finally:
+            os.chdir(cwd)
+        c_path, h_path = directory / f"{fname}.c", directory / f"{fname}.h"
+        c_path.write_text(c_path.read_text() + wrapper)
+        h_path.write_text(h_path.read_text().replace(
+            "#ifdef __cplusplus\n} /* extern \"C\" */",
+            f"void {fname}_eval(const double* x, double* a);\n\n#ifdef __cplusplus\n}} /* extern \"C\" */", 1))
+        return {"c": c_path, "h": h_path, "function": fname,
+                "n_states": self.n_states, "n_actions": self.n_actions}
+
+    def __repr__(self) -> str:
+        p = ", ".join(f"{v:.4g}" for v in self.params)
+        return f"ExplicitController({self.name!r}, family={self.family.name!r}, params=[{p}])"

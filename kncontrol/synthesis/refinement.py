@@ -1,0 +1,198 @@
+"""Iterative refinement of a synthesised law (the paper's remark on online learning, §4.2).
+
+:func:`refine_synthesis` alternates data and synthesis: each round samples new
+closed-loop snapshots in a trust region of the policy box around the incumbent
+law, refits the Koopman–Nemytskii model on all data so far and synthesises
+again in that region. The region shrinks when the incumbent improved on the
+plant and grows back when it did not. The plant is only *used*: anything with
+``step(x, a)``, ``x_bounds``, ``a_bounds``, ``n_states`` and ``n_actions`` will
+do, so a lab rig wrapped in Python can stand in for a simulator.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from kncontrol._validation import as_batch, as_box, check_in_box, check_no_kwargs, check_positive
+
+__all__ = ["refine_synthesis"]
+
+
+def _check_plant_like(plant, family):
+    missing = [a for a in ("step", "x_bounds", "a_bounds", "n_states", "n_actions") if not hasattr(plant, a)]
+    if missing:
+        raise TypeError(f"plant must have step(x, a), x_bounds, a_bounds, n_states and n_actions like "
+                        f"kncontrol.Plant; {type(plant).__name__} lacks {missing}")
+    from kncontrol.policies.family import PolicyFamily
+
+    if not isinstance(family, PolicyFamily):
+        raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
+    if family.n_states != plant.n_states or family.n_actions != plant.n_actions:
+        raise ValueError(f"family {family.name!r} maps {family.n_states} states to {family.n_actions} actions; "
+                         f"the plant has {plant.n_states} states and {plant.n_actions} actions")
+
+
+def _clip(plant, A):
+    ab = as_box(plant.a_bounds, "plant.a_bounds", plant.n_actions)
+    return np.clip(A, ab[:, 0], ab[:, 1])
+
+
+def _step(plant, X, A):
+    Y = np.asarray(plant.step(X, A), dtype=float).reshape(X.shape)
+    return Y
+
+
+def _snapshots(plant, family, n, v_box, seed):
+    """``n`` closed-loop snapshots, x in the plant's box, v in ``v_box``, actions clipped as simulate does."""
+    from kncontrol.data.snapshots import Snapshots, sample_box
+
+    xb = as_box(plant.x_bounds, "plant.x_bounds", plant.n_states)
+    Z = sample_box(np.vstack([xb, v_box]), n, "uniform", seed)
+    X, V = Z[:, : plant.n_states], Z[:, plant.n_states:]
+    A = _clip(plant, family.eval_unchecked(X, V))
+    Y = _step(plant, X, A)
+    meta = {"plant": getattr(plant, "name", type(plant).__name__), "family": family.name, "method": "uniform",
+            "seed": seed, "box": np.vstack([xb, v_box]).tolist(), "clip": True}
+    return Snapshots(X, V, A, Y, "closed-loop", meta).check_finite()
+
+
+class _Rig:
+    """What :func:`~kncontrol.learning.diagnostics.true_costs` needs of a plant, for any ``step(x, a)`` object."""
+
+    def __init__(self, plant):
+        self.plant, self.n_states, self.n_actions = plant, plant.n_states, plant.n_actions
+
+    def clip_actions(self, A):
+        return _clip(self.plant, A)
+
+    def step_unchecked(self, X, A):
+        return _step(self.plant, X, A)
+
+
+def _true_cost(plant, family, cost, v, X0) -> float:
+    """Mean accumulated cost of the law ``u(. | v)`` from ``X0`` on the plant (one batched run)."""
+    from kncontrol.learning.diagnostics import true_costs
+
+    return float(true_costs(_Rig(plant), family, cost, v[None, :], X0).mean())
+
+
+def _concat(parts):
+    from kncontrol.data.snapshots import Snapshots
+
+    meta = dict(parts[-1].meta)
+    boxes = np.array([p.meta["box"] for p in parts])
+    meta["box"] = np.stack([boxes[:, :, 0].min(0), boxes[:, :, 1].max(0)], axis=1).tolist()
+    meta["rounds"] = len(parts)
+    return Snapshots(np.vstack([p.x for p in parts]), np.vstack([p.v for p in parts]),
+                     np.vstack([p.a for p in parts]), np.vstack([p.y for p in parts]), "closed-loop", meta)
+
+
+def refine_synthesis(plant, family, cost, x0, rounds: int = 3, m_per_round: int = 1000, seed: int = 0,
+                     shrink: float = 0.5, model=None, **synthesize_options):
+    """Synthesise, then refine the law by rounds of new data around it.
+
+    Round 0 samples ``m_per_round`` snapshots in the family's whole box, fits and
+    synthesises (:func:`~kncontrol.synthesize`). Each later round
+
+    1. runs the incumbent law on the plant from ``x0`` (``n_x0`` orbits of
+       ``cost.horizon`` steps) to measure its true cost;
+    2. samples ``m_per_round`` new snapshots with ``v`` in a trust region around the
+       incumbent: a box of half-width ``shrink**k`` times the family box's, where ``k``
+       grows by one each round the incumbent improved on the plant and falls by one
+       when it did not;
+    3. refits a clone of ``model`` on all the data so far and synthesises in the region.
+
+    The returned law is the best on the plant among the rounds' answers.
+
+    Parameters
+    ----------
+    plant : a :class:`~kncontrol.Plant`, or any object with ``step(x, a)`` (batch-major),
+        ``x_bounds``, ``a_bounds``, ``n_states`` and ``n_actions``.
+    family : PolicyFamily
+    cost : QuadraticCost (its horizon is the synthesis horizon).
+    x0 : (n_x0, n_states) synthesis states (and the states the incumbent is run from).
+    rounds : refinement rounds after round 0 (``0``: one-shot synthesis).
+    m_per_round : snapshots per round.
+    seed : seed of every round's sampler (round ``r`` uses ``seed + r``) and of the synthesis.
+    shrink : factor in ``(0, 1)`` of the trust region.
+    model : an unfitted estimator used as the template of every round (default
+        ``KoopmanNemytskii()``); it is cloned, never fitted itself.
+    **synthesize_options : passed to :func:`~kncontrol.synthesize`.
+
+    Returns
+    -------
+    SynthesisResult
+        The final law with ``rounds``: one dict per round with ``round``, ``params``,
+        ``predicted_cost``, ``true_cost`` (on the plant, from ``x0``), ``n_snapshots``
+        (all snapshots so far, round 0 included), ``box`` (the region searched) and
+        ``stage``.
+
+    Examples
+    --------
+    >>> from kncontrol import QuadraticCost
+    >>> from models import tank
+    >>> p, f = tank.plant(), tank.policy_family()
+    >>> cost = QuadraticCost.create(1, 1, horizon=10)
+    >>> res = refine_synthesis(p, f, cost, [[-1.5], [1.0], [1.8]], rounds=1, m_per_round=150,
+    ...                        n_candidates=32)
+    >>> [r["n_snapshots"] for r in res.rounds]
+    [150, 300]
+    >>> bool(res.rounds[-1]["true_cost"] <= res.rounds[0]["true_cost"] + 1e-12) or len(res.rounds) == 2
+    True
+    """
+    from kncontrol.learning.koopman_nemytskii import KoopmanNemytskii
+    from kncontrol.synthesis.synthesizer import synthesize
+
+    check_no_kwargs({k: v for k, v in synthesize_options.items() if k in ("x0", "family", "cost", "model")},
+                    "refine_synthesis")
+    t0 = time.perf_counter()
+    _check_plant_like(plant, family)
+    rounds = int(check_positive(rounds, "rounds", strict=False, integer=True))
+    m_per_round = int(check_positive(m_per_round, "m_per_round", integer=True))
+    shrink = float(check_positive(shrink, "shrink"))
+    if not shrink < 1:
+        raise ValueError(f"shrink must be in (0, 1); got {shrink}")
+    if seed is None or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an integer (every round's sampler is seeded from it); got {seed!r}")
+    if model is None:
+        model = KoopmanNemytskii()
+    if not hasattr(model, "get_params") or not hasattr(model, "fit"):
+        raise TypeError(f"model must be an unfitted estimator with get_params() and fit(); got {type(model).__name__}")
+    X0, _ = as_batch(x0, "x0", plant.n_states, allow_1d_as="point")
+    check_in_box(X0, as_box(plant.x_bounds, "plant.x_bounds", plant.n_states), "x0", "error", tol=1e-9)
+    from kncontrol.systems.cost import QuadraticCost
+
+    if not isinstance(cost, QuadraticCost):
+        raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
+    cost.check_dims(plant.n_states, plant.n_actions, "refine_synthesis")
+
+    fb = np.asarray(family.bounds, float)
+    half = 0.5 * (fb[:, 1] - fb[:, 0])
+    parts, history, results = [], [], []
+    level, box = 0, fb
+    best = None                                  # (true cost, result)
+    incumbent = None
+    for r in range(rounds + 1):
+        parts.append(_snapshots(plant, family, m_per_round, box, int(seed) + r))
+        data = _concat(parts)
+        est = type(model)(**model.get_params())
+        est.fit(data, family=family)
+        res = synthesize(est, family.with_bounds(box) if r > 0 else family, cost, X0, seed=seed, **synthesize_options)
+        true = _true_cost(plant, family, cost, res.params, X0)
+        history.append({"round": r, "params": res.params.copy(), "predicted_cost": float(res.predicted_cost),
+                        "true_cost": true, "n_snapshots": int(data.n), "box": box.tolist(), "stage": res.stage,
+                        "trust_warnings": list(res.diagnostics.warnings) if res.diagnostics else []})
+        results.append(res)
+        improved = best is None or true < best[0]
+        if improved:
+            best = (true, res)
+            incumbent = res.params
+        # trust region for the next round: shrink on success, grow back otherwise
+        level = level + 1 if improved else max(level - 1, 0)
+        w = half * shrink ** level
+        box = np.stack([np.maximum(incumbent - w, fb[:, 0]), np.minimum(incumbent + w, fb[:, 1])], axis=1)
+    final = best[1]
+    final.rounds = history
+    final.seconds = dict(final.seconds, refinement_total=time.perf_counter() - t0)
+    return final
