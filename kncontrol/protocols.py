@@ -1,0 +1,207 @@
+"""The roles every part of kncontrol plays: :class:`Controller` and :class:`PredictionModel`.
+
+These protocols sit in the bottom layer, beside the shared helpers, because
+:meth:`kncontrol.Plant.simulate`, :class:`kncontrol.ExplicitController`, every
+MPC and the comparison engine use them. They are ``runtime_checkable``:
+``isinstance(obj, Controller)`` checks that the members exist (not their
+signatures), so no code needs ``hasattr`` probing.
+
+- :class:`Controller`: anything that acts, ``controller(x) -> a`` — explicit
+  laws, LQR, every MPC and Koopman MPC. Its solve statistics live in a
+  :class:`ControllerStats` on the side.
+- :class:`PredictionModel`: anything an MPC can predict with — the true
+  :class:`~kncontrol.Plant` or a learned
+  :class:`~kncontrol.InputStateKoopman` — with box bounds, ``step(x, a)`` and
+  ``linearize()``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ["Controller", "ControllerStats", "PredictionModel"]
+
+
+@dataclass
+class ControllerStats:
+    """What a controller did: steps, failed solves, fallbacks, timings and iterations.
+
+    Every controller keeps one as ``controller.stats`` and appends one record per
+    call through :meth:`record`; ``reset()`` clears it. It also behaves as the
+    sequence of its per-step records (``len(stats)``, ``stats[-1]``, iteration),
+    each a dict with at least ``step``, ``success``, ``time_s``, ``iterations``
+    and ``fallback``.
+
+    Examples
+    --------
+    >>> s = ControllerStats()
+    >>> _ = s.record(time_s=2e-3, iterations=4)
+    >>> _ = s.record(time_s=4e-3, iterations=9, success=False, fallback="shift", status="max_iter")
+    >>> s.steps, s.failures, s.fallbacks, s.iterations, round(s.median_time_s, 6)
+    (2, 1, 1, 13, 0.003)
+    >>> print(s)
+    2 steps, 1 failed solve, 1 fallback (shift: 1); time per step median 3 ms, max 4 ms; 13 iterations
+    """
+
+    records: list[dict] = field(default_factory=list)
+
+    def record(self, *, time_s: float, iterations: int = 0, success: bool = True,
+               fallback: str | None = None, status: str = "", **extra: Any) -> dict:
+        """Append the record of one call and return it."""
+        rec = {"step": len(self.records), "success": bool(success), "status": str(status),
+               "iterations": int(iterations), "time_s": float(time_s), "fallback": fallback, **extra}
+        self.records.append(rec)
+        return rec
+
+    def clear(self) -> None:
+        """Forget every record (what ``controller.reset()`` calls)."""
+        self.records.clear()
+
+    # the sequence of records -------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __iter__(self):
+        return iter(self.records)
+
+    def __getitem__(self, i):
+        return self.records[i]
+
+    def __bool__(self) -> bool:      # an empty record list is still a stats object
+        return True
+
+    # aggregates ----------------------------------------------------------------------------
+    @property
+    def steps(self) -> int:
+        """Number of calls recorded."""
+        return len(self.records)
+
+    @property
+    def failures(self) -> int:
+        """Calls whose solve failed (the action came from a fallback)."""
+        return sum(1 for r in self.records if not r["success"])
+
+    @property
+    def fallbacks(self) -> int:
+        """Calls answered by a fallback (shifted plan, LQR or zero action)."""
+        return sum(1 for r in self.records if r.get("fallback"))
+
+    @property
+    def iterations(self) -> int:
+        """Total solver iterations over all calls."""
+        return int(sum(r["iterations"] for r in self.records))
+
+    @property
+    def times_s(self) -> np.ndarray:
+        """Wall-clock seconds of each call."""
+        return np.array([r["time_s"] for r in self.records], dtype=float)
+
+    @property
+    def median_time_s(self) -> float:
+        """Median seconds per call (``nan`` before the first call)."""
+        return float(np.median(self.times_s)) if self.records else math.nan
+
+    @property
+    def max_time_s(self) -> float:
+        """Longest call in seconds (``nan`` before the first call)."""
+        return float(np.max(self.times_s)) if self.records else math.nan
+
+    def fallback_counts(self) -> dict:
+        """How often each fallback answered: ``{"shift": 3, "lqr": 1}``."""
+        out: dict = {}
+        for r in self.records:
+            if r.get("fallback"):
+                out[r["fallback"]] = out.get(r["fallback"], 0) + 1
+        return out
+
+    def to_dict(self) -> dict:
+        """The aggregates as plain numbers (JSON-ready)."""
+        return {"steps": self.steps, "failures": self.failures, "fallbacks": self.fallbacks,
+                "fallback_counts": self.fallback_counts(), "iterations": self.iterations,
+                "median_time_s": None if not self.records else self.median_time_s,
+                "max_time_s": None if not self.records else self.max_time_s}
+
+    def __str__(self) -> str:
+        if not self.records:
+            return "0 steps"
+
+        def ms(t):
+            return f"{t * 1e3:.3g} ms"
+
+        def plural(n, word):
+            return f"{n} {word}" + ("" if n == 1 else "s")
+
+        fb = self.fallback_counts()
+        fb_text = f" ({', '.join(f'{k}: {v}' for k, v in sorted(fb.items()))})" if fb else ""
+        return (f"{plural(self.steps, 'step')}, {plural(self.failures, 'failed solve')}, "
+                f"{plural(self.fallbacks, 'fallback')}{fb_text}; time per step median "
+                f"{ms(self.median_time_s)}, max {ms(self.max_time_s)}; {plural(self.iterations, 'iteration')}")
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """Anything that acts on a plant: ``controller(x) -> a``.
+
+    Attributes
+    ----------
+    n_states, n_actions : int
+        Sizes of the state it reads and the action it returns.
+    name : str
+        A short label (used in tables and logs).
+    supports_batch : bool
+        Whether ``controller(X)`` with ``X`` of shape ``(n, n_states)`` returns
+        ``(n, n_actions)`` in one call. Otherwise callers loop over states.
+    stats : ControllerStats
+        Solve statistics of the calls since the last ``reset()``.
+
+    Methods
+    -------
+    __call__(x)
+        The action at state ``x`` (shape ``(n_states,)`` -> ``(n_actions,)``).
+    reset()
+        Forget warm starts, plans and statistics: the next call behaves as the first.
+    """
+
+    n_states: int
+    n_actions: int
+    name: str
+    supports_batch: bool
+    stats: ControllerStats
+
+    def __call__(self, x) -> np.ndarray: ...
+
+    def reset(self) -> None: ...
+
+
+@runtime_checkable
+class PredictionModel(Protocol):
+    """Anything an MPC can predict with: the true plant or a learned surrogate.
+
+    Attributes
+    ----------
+    n_states, n_actions : int
+    x_bounds, a_bounds : ndarray, shape ``(n, 2)``
+        Box bounds of states and actions (``[low, high]`` rows).
+    dt : float
+        Sampling time.
+
+    Methods
+    -------
+    step(x, a)
+        The successor state ``f(x, a)``.
+    linearize()
+        A :class:`~kncontrol.Linearization` at the model's equilibrium.
+    """
+
+    n_states: int
+    n_actions: int
+    x_bounds: np.ndarray
+    a_bounds: np.ndarray
+    dt: float
+
+    def step(self, x, a) -> np.ndarray: ...
+
+    def linearize(self): ...
