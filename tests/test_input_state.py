@@ -253,7 +253,7 @@ def test_relift_evaluate_is_the_cost_of_the_composed_surrogate(model):
     assert np.abs(lifted - J).max() > 1e-6 * np.abs(J).max()
     with pytest.raises(ValueError, match="formulation='relift' has no lifted coefficients.*action_cost='observable'"):
         model.evaluate(cost, V, X0, family=fam, formulation="relift", action_cost="observable")
-    with pytest.raises(ValueError, match="formulation must be one of \\('lifted', 'relift'\\); got 'koopman'"):
+    with pytest.raises(ValueError, match="formulation must be one of \\('auto', 'lifted', 'relift'\\); got 'koopman'"):
         model.evaluate(cost, V, X0, family=fam, formulation="koopman")
 
 
@@ -337,7 +337,7 @@ def test_bad_input_gives_clear_errors(model, cstr_data):
     with pytest.raises(ValueError, match="needs the policy family"):
         model.evaluate(cost, [[0.0, 0.0]], [x0])
     with pytest.raises(ValueError, match="method must be"):
-        model.evaluate(cost, [[0.0, 0.0]], [x0], family=cstr.policy_family(), method="dense")
+        model.evaluate(cost, [[0.0, 0.0]], [x0], family=cstr.policy_family(), method="fast")
     with pytest.raises(ValueError, match="action_cost must be"):
         model.evaluate(cost, [[0.0, 0.0]], [x0], family=cstr.policy_family(), action_cost="kernel")
     with pytest.raises(ValueError, match="outside the box"):

@@ -18,7 +18,7 @@ import json
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 
@@ -107,6 +107,10 @@ class Snapshots:
     orbit : (n,) integer orbit index of each row, or ``None``. Set by
         :func:`sample_trajectories`: the rows of one orbit are contiguous
         and consecutive in time (``y`` of a row is ``x`` of the next).
+    family : PolicyFamily or None
+        The family the closed-loop data were sampled with (set by the samplers), so
+        that ``KoopmanNemytskii().fit(snapshots)`` remembers it. Saved and loaded
+        with the arrays; not part of :meth:`data_hash`.
     """
 
     x: np.ndarray
@@ -116,6 +120,7 @@ class Snapshots:
     kind: str = "closed-loop"
     meta: dict = field(default_factory=dict)
     orbit: np.ndarray | None = None
+    family: Any = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         self.x = as_array(self.x, "Snapshots.x")
@@ -233,8 +238,8 @@ class Snapshots:
         >>> back = Snapshots.load(path)
         >>> [bool(np.array_equal(getattr(back, k), getattr(s, k))) for k in "xvay"]
         [True, True, True, True]
-        >>> back.kind == s.kind, back.meta == s.meta
-        (True, True)
+        >>> back.kind == s.kind, back.meta == s.meta, back.family.to_dict() == s.family.to_dict()
+        (True, True, True)
         """
         path = Path(path)
         if path.suffix != ".npz":
@@ -244,6 +249,8 @@ class Snapshots:
             arrays["v"] = self.v
         if self.orbit is not None:
             arrays["orbit"] = self.orbit
+        if self.family is not None:
+            arrays["family"] = json.dumps(self.family.to_dict())
         meta = json.dumps(self.meta)
         # a temporary file in the same folder, renamed over path; removed if anything fails
         return atomic_write(path, lambda fh: np.savez(fh, kind=self.kind, meta=meta, **arrays), binary=True)
@@ -270,9 +277,14 @@ class Snapshots:
         """
         try:
             with np.load(path, allow_pickle=False) as f:
+                family = None
+                if "family" in f:
+                    from kncontrol.policies.family import PolicyFamily
+
+                    family = PolicyFamily.from_dict(json.loads(str(f["family"])))
                 return cls(x=f["x"], v=f["v"] if "v" in f else None, a=f["a"], y=f["y"],
                            kind=str(f["kind"]), meta=json.loads(str(f["meta"])),
-                           orbit=f["orbit"] if "orbit" in f else None)
+                           orbit=f["orbit"] if "orbit" in f else None, family=family)
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"{path} is not a kncontrol snapshot file: {exc}") from exc
 
@@ -415,7 +427,7 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
     meta = {"plant": plant.name, "family": family.name, "method": method, "seed": seed,
             "integrator": plant.integrator, "substeps": plant.substeps, "box": box.tolist(),
             "clip": clip, "a_bounds": plant.a_bounds.tolist(), "clipped": n_clipped}
-    return Snapshots(X, V, A, Y, "closed-loop", meta).check_finite()
+    return Snapshots(X, V, A, Y, "closed-loop", meta, family=family).check_finite()
 
 
 def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int | None = 0,
@@ -518,7 +530,8 @@ def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int |
             "x0_box": xb.tolist(), "clip": clip, "a_bounds": plant.a_bounds.tolist(),
             "clipped": n_clipped, "orbits": n_orbits, "steps": steps,
             "truncated": int(np.sum(length < steps)), "sampling": "trajectories"}
-    return Snapshots(rows_x, rows_v, rows_a, rows_y, "closed-loop", meta, orbit=orbit).check_finite()
+    return Snapshots(rows_x, rows_v, rows_a, rows_y, "closed-loop", meta, orbit=orbit,
+                     family=family).check_finite()
 
 
 def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 0,

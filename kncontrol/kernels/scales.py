@@ -22,6 +22,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.spatial.distance import pdist
 
+from kncontrol._linalg import NotPositiveDefiniteError, cholesky_with_jitter
 from kncontrol._validation import as_batch, check_finite, check_positive
 
 __all__ = [
@@ -211,21 +212,13 @@ def sparsity(G, *, off_diagonal: bool = False) -> float:
 def _factor(A: np.ndarray, name: str = "G + ridge I"):
     """Cholesky factor of a symmetric matrix, adding jitter if it is not numerically PD."""
     try:
-        return sla.cho_factor(A, lower=True, check_finite=False)
-    except sla.LinAlgError:
-        pass
-    base = max(float(np.mean(np.abs(np.diag(A)))), np.finfo(float).tiny)
-    for exponent in range(-12, -3):
-        jitter = base * 10.0 ** exponent
-        try:
-            factor = sla.cho_factor(A + jitter * np.eye(A.shape[0]), lower=True, check_finite=False)
-        except sla.LinAlgError:
-            continue
+        factor, jitter = cholesky_with_jitter(A, range(-12, -3), what=name)
+    except NotPositiveDefiniteError as exc:
+        raise NotPositiveDefiniteError(f"{exc}; check that G is a Gram matrix") from None
+    if jitter > 0:
         warnings.warn(f"{name} is not numerically positive definite; added jitter {jitter:.3g} "
                       "to the diagonal", RuntimeWarning, stacklevel=3)
-        return factor
-    raise np.linalg.LinAlgError(f"{name} is not positive definite even with jitter "
-                                f"{base * 1e-4:.3g}; check that G is a Gram matrix")
+    return factor
 
 
 def kernel_ridge_loo_residuals(G, Y, ridge: float) -> np.ndarray:

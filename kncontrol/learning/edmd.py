@@ -23,15 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-from kncontrol._validation import (
-    NotFittedError,
-    SolverError,
-    as_array,
-    as_batch,
-    check_bool,
-    check_finite,
-    check_no_kwargs,
-)
+from kncontrol._linalg import NotPositiveDefiniteError, cholesky_with_jitter
+from kncontrol._params import Interval, Options, ParamsMixin, check_is_fitted
+from kncontrol._validation import SolverError, as_batch, check_finite
 from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
 from kncontrol.kernels.scales import pairwise_distance_quantile
 
@@ -39,20 +33,6 @@ __all__ = ["KernelEDMD", "FitInfo"]
 
 SCALE_RULES = ("auto", "sparsity", "fixed")
 SELECTION_RULES = ("auto", "loo", "multistep")
-# the constructor argument of each subclass's second kernel, by its input name
-_INPUT_KERNEL_NAMES = {"v": "policy_kernel", "a": "action_kernel"}
-
-
-def _positive_grid(values, name: str, *, strict: bool) -> np.ndarray:
-    """A non-empty 1-D sequence of finite numbers > 0 (``strict``) or >= 0, else a named error."""
-    if isinstance(values, (str, bytes)):
-        raise TypeError(f"{name} must be a non-empty sequence of numbers; got {values!r}")
-    arr = as_array(values, name, "a non-empty sequence of numbers")
-    if arr.ndim != 1 or arr.size == 0:
-        raise ValueError(f"{name} must be a non-empty 1-D sequence of numbers; got {values!r}")
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0 if strict else arr < 0):
-        raise ValueError(f"{name} must hold finite numbers {'> 0' if strict else '>= 0'}; got {arr.tolist()}")
-    return arr
 
 
 def _check_spread(arr: np.ndarray, name: str) -> None:
@@ -84,17 +64,10 @@ class FitInfo:
 
 def _factor(H: np.ndarray):
     """Cholesky of the regularised Gram with a jitter fallback: returns (factor, jitter)."""
-    scale = max(float(np.mean(np.diag(H))), 1e-300)
-    jitter = 0.0
-    for attempt in range(8):
-        try:
-            c = sla.cho_factor(H if jitter == 0 else H + jitter * np.eye(H.shape[0]), lower=True,
-                               check_finite=False)
-            return c, jitter
-        except np.linalg.LinAlgError:
-            jitter = scale * 10.0 ** (-12 + 2 * attempt)
-    raise SolverError("the regularised Gram matrix is not positive definite even with jitter "
-                      f"{jitter:.3g}; increase regularization")
+    try:
+        return cholesky_with_jitter(H, range(-12, 3, 2), what="the regularised Gram matrix")
+    except NotPositiveDefiniteError as exc:
+        raise NotPositiveDefiniteError(f"{exc}; increase regularization") from None
 
 
 def _condition_estimate(H: np.ndarray, factor) -> float:
@@ -158,7 +131,7 @@ class _ShapedScale:
         return self.kernel.with_scale(s if self.shape is None else s * self.shape)
 
 
-class KernelEDMD:
+class KernelEDMD(ParamsMixin):
     """Kernel EDMD of ``(x, w) -> y`` with a product kernel; base of both operators.
 
     Parameters
@@ -181,12 +154,28 @@ class KernelEDMD:
     """
 
     _input_name = "w"
+    # the constructor parameter holding the second kernel (policy or action kernel)
+    _input_kernel_param = "input_kernel"
+    _kernel_types = (type(None), RadialKernel, LinearRadialKernel)
+    _parameter_constraints = {
+        "state_kernel": [None, RadialKernel, LinearRadialKernel],
+        "input_kernel": [None, RadialKernel, LinearRadialKernel],
+        "regularization": [Options(("auto",)), Interval(float, 0, None, closed="left")],
+        "rank": [None, Interval(int, 1, None)],
+        "scales": [Options(SCALE_RULES)],
+        "sparsity_target": [Interval(float, 0, 1, closed="neither")],
+        "scale_factors": ["positive sequence"],
+        "regularization_grid": ["non-negative sequence"],
+        "drop_origin": ["boolean"],
+        "selection_subsample": [Interval(int, 2, None)],
+        "seed": [None, Interval(int, 0, None)],
+        "selection": [Options(SELECTION_RULES)],
+    }
 
-    def __init__(self, state_kernel=None, input_kernel=None, regularization="auto", rank=None,
-                 scales="auto", sparsity_target=0.5,
-                 scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
-                 regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True,
-                 selection_subsample=600, seed=0, selection="auto"):
+    def __init__(self, *, state_kernel=None, input_kernel=None, regularization="auto", rank=None,
+                 scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
+                 regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
+                 seed=0, selection="auto"):
         self.state_kernel = state_kernel
         self.input_kernel = input_kernel
         self.regularization = regularization
@@ -201,6 +190,11 @@ class KernelEDMD:
         self.selection = selection
 
     # ------------------------------------------------------------ helpers
+    @property
+    def _second_kernel(self):
+        """The constructor's policy or action kernel (``None``: the default)."""
+        return getattr(self, self._input_kernel_param)
+
     def _default_input_kernel(self):
         return RadialKernel(k=2)
 
@@ -208,42 +202,11 @@ class KernelEDMD:
         raise NotImplementedError
 
     def _check_fitted(self):
-        if not hasattr(self, "Theta_"):
-            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call fit(snapshots) first")
-
-    def _validate_params(self):
-        if self.selection not in SELECTION_RULES:
-            raise ValueError(f"selection must be one of {SELECTION_RULES}; got {self.selection!r}")
-        if self.scales not in SCALE_RULES:
-            raise ValueError(f"scales must be one of {SCALE_RULES}; got {self.scales!r}")
-        if not (isinstance(self.regularization, str) and self.regularization == "auto"):
-            try:
-                beta = float(self.regularization)
-            except (TypeError, ValueError):
-                raise TypeError(f"regularization must be a number >= 0 or 'auto'; got {self.regularization!r}") from None
-            if not np.isfinite(beta) or beta < 0:
-                raise ValueError(f"regularization must be finite and >= 0; got {self.regularization!r}")
-        if self.rank is not None and (isinstance(self.rank, bool) or not isinstance(self.rank, (int, np.integer))
-                                      or self.rank < 1):
-            raise ValueError(f"rank must be None or a positive integer; got {self.rank!r}")
-        target = self.sparsity_target
-        if isinstance(target, (bool, np.bool_)) or not isinstance(target, (int, float, np.integer, np.floating)):
-            raise TypeError(f"sparsity_target must be a number in (0, 1); got {target!r}")
-        if not 0 < float(target) < 1:
-            raise ValueError(f"sparsity_target must be in (0, 1); got {target!r}")
-        _positive_grid(self.scale_factors, "scale_factors", strict=True)
-        _positive_grid(self.regularization_grid, "regularization_grid", strict=False)
-        check_bool(self.drop_origin, "drop_origin")
-        for kernel, nm in ((self.state_kernel, "state_kernel"),
-                           (self.input_kernel, _INPUT_KERNEL_NAMES.get(self._input_name, "input_kernel"))):
-            if kernel is not None and not isinstance(kernel, (RadialKernel, LinearRadialKernel)):
-                raise TypeError(f"{nm} must be None, a RadialKernel or a LinearRadialKernel; "
-                                f"got {type(kernel).__name__} {kernel!r}")
+        check_is_fitted(self, "n_samples_")
 
     # ---------------------------------------------------------------- fit
-    def fit(self, snapshots, **kwargs):
-        """Learn the operator from snapshots; returns ``self``."""
-        check_no_kwargs(kwargs, f"{type(self).__name__}.fit", self._fit_kwargs)
+    def _fit(self, snapshots, **kwargs):
+        """Learn the operator from snapshots; returns ``self`` (``fit`` of the subclasses)."""
         t0 = time.perf_counter()
         self._validate_params()
         from kncontrol.data.snapshots import Snapshots
@@ -255,7 +218,7 @@ class KernelEDMD:
             check_finite(arr, nm)
             _check_spread(arr, nm)
         skx = self.state_kernel if self.state_kernel is not None else LinearRadialKernel(k=2)
-        skw = self.input_kernel if self.input_kernel is not None else self._default_input_kernel()
+        skw = self._second_kernel if self._second_kernel is not None else self._default_input_kernel()
         skx, skw = skx.with_dim(X.shape[1]), skw.with_dim(W.shape[1])
         n_drop = 0
         if self.drop_origin and isinstance(skx, LinearRadialKernel):
@@ -331,7 +294,9 @@ class KernelEDMD:
         self.input_box_ = box[X.shape[1]:] if box is not None else np.stack([W.min(0), W.max(0)], axis=1)
         return self
 
-    _fit_kwargs: tuple = ()
+    def fit(self, snapshots):
+        """Learn the operator from snapshots; returns ``self``."""
+        return self._fit(snapshots)
 
     def _extra_fit(self, snapshots, kwargs):
         """Hook for subclasses (e.g. to store the policy family)."""

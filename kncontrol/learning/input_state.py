@@ -31,16 +31,14 @@ import functools
 
 import numpy as np
 
-from kncontrol._validation import as_array, as_batch, check_finite, check_no_kwargs, check_positive
+from kncontrol._params import Options
+from kncontrol._validation import as_array, as_batch, check_finite, check_positive
 from kncontrol.learning.edmd import KernelEDMD
 from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
 
 __all__ = ["InputStateKoopman", "kernel_derivatives"]
 
-_OPTIONS = ("sparsity_target", "scale_factors", "regularization_grid", "drop_origin",
-            "selection_subsample", "seed")
-EVALUATE_METHODS = ("auto", "exact", "loop")
-EVALUATE_FORMULATIONS = ("lifted", "relift")
+EVALUATE_FORMULATIONS = ("auto", "lifted", "relift")
 
 
 @functools.lru_cache(maxsize=None)
@@ -163,9 +161,13 @@ class InputStateKoopman(KernelEDMD):
         linear–radial one, for which it would be a zero row of the Gram
         matrix (``kappa(0, .) = 0``); ``True`` with a linear–radial kernel is
         an error.
-    **kwargs : ``sparsity_target``, ``scale_factors``, ``regularization_grid``,
-        ``drop_origin``, ``selection_subsample``, ``seed`` (see
-        :class:`~kncontrol.learning.edmd.KernelEDMD`).
+    rank : None
+        Kept for the same option set as :class:`KoopmanNemytskii`; only ``None``
+        (the full model) is offered here.
+    sparsity_target, scale_factors, regularization_grid, drop_origin, selection_subsample,
+    seed : see :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    selection : {"auto", "loo"}
+        Leave-one-out one-step selection (open-loop data has no validation orbits).
 
     Attributes
     ----------
@@ -199,33 +201,42 @@ class InputStateKoopman(KernelEDMD):
     """
 
     _input_name = "a"
-    _fit_kwargs: tuple = ()
-    _chunk_columns = 2048
-
-    def __init__(self, state_kernel=None, action_kernel=None, regularization="auto", scales="auto",
-                 add_equilibrium=None, **kwargs):
-        check_no_kwargs(kwargs, "InputStateKoopman", _OPTIONS)
+    _input_kernel_param = "action_kernel"
+    _parameter_constraints = {
+        **{k: v for k, v in KernelEDMD._parameter_constraints.items() if k != "input_kernel"},
+        "action_kernel": [None, RadialKernel],
+        "add_equilibrium": [None, "boolean"],
         # No rank-r option: the composed recursion of evaluate() cannot share a
         # per-policy matrix, and a compressed P is amplified by |C| (measured
         # 10-30 % cost errors on the CSTR at r = 100-300), so only the full model is offered.
-        super().__init__(state_kernel=state_kernel, input_kernel=action_kernel,
-                         regularization=regularization, rank=None, scales=scales, **kwargs)
-        self.action_kernel = action_kernel
-        self.add_equilibrium = add_equilibrium
+        "rank": [None],
+        # no validation orbits for open-loop data, so no multi-step selection
+        "selection": [Options(("auto", "loo"))],
+    }
+    _chunk_columns = 2048
 
-    def get_params(self) -> dict:
-        return {"state_kernel": self.state_kernel, "action_kernel": self.action_kernel,
-                "regularization": self.regularization, "scales": self.scales,
-                "add_equilibrium": self.add_equilibrium, "sparsity_target": self.sparsity_target}
+    def __init__(self, *, state_kernel=None, action_kernel=None, regularization="auto", rank=None,
+                 scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
+                 regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
+                 seed=0, selection="auto", add_equilibrium=None):
+        self.state_kernel = state_kernel
+        self.action_kernel = action_kernel
+        self.regularization = regularization
+        self.rank = rank
+        self.scales = scales
+        self.sparsity_target = sparsity_target
+        self.scale_factors = scale_factors
+        self.regularization_grid = regularization_grid
+        self.drop_origin = drop_origin
+        self.selection_subsample = selection_subsample
+        self.seed = seed
+        self.selection = selection
+        self.add_equilibrium = add_equilibrium
 
     @property
     def action_kernel_(self):
         """The fitted action kernel (alias of ``input_kernel_``)."""
         return self.input_kernel_
-
-    @property
-    def n_actions_(self) -> int:
-        return self.n_inputs_
 
     # ---------------------------------------------------------------- fit
     def _inputs(self, snapshots):
@@ -254,7 +265,7 @@ class InputStateKoopman(KernelEDMD):
                              "add_equilibrium=None/False.")
         return bool(add)
 
-    def fit(self, snapshots, **kwargs):
+    def fit(self, snapshots):
         """Learn the operator from open-loop snapshots; returns ``self``.
 
         Examples
@@ -274,7 +285,6 @@ class InputStateKoopman(KernelEDMD):
         """
         from kncontrol.data.snapshots import Snapshots
 
-        check_no_kwargs(kwargs, "InputStateKoopman.fit")
         if not isinstance(snapshots, Snapshots):
             raise TypeError(f"snapshots must be a kncontrol.Snapshots; got {type(snapshots).__name__}")
         self._inputs(snapshots)
@@ -289,7 +299,8 @@ class InputStateKoopman(KernelEDMD):
                                  np.vstack([snapshots.a, np.zeros((1, na))]),
                                  np.vstack([snapshots.y, np.zeros((1, nx))]), "open-loop",
                                  dict(snapshots.meta, equilibrium_datum=True))
-        super().fit(data)
+        self._validate_params()
+        self._fit(data)
         self.data_hash_ = snapshots.data_hash()
         nx = snapshots.x.shape[1]
         box = snapshots.meta.get("box")
@@ -541,8 +552,9 @@ class InputStateKoopman(KernelEDMD):
         return lift, step
 
     # -------------------------------------------------- policy evaluation
-    def evaluate(self, cost, V, X0, family=None, action_cost: str = "plugin", batch_size: int = 64,
-                 progress: bool = False, method: str = "auto", formulation: str = "lifted") -> np.ndarray:
+    def evaluate(self, cost, V, X0, family=None, action_cost: str | None = None,
+                 batch_size: int | None = None, progress: bool = False, method: str = "auto",
+                 formulation: str = "auto") -> np.ndarray:
         r"""Predicted accumulated cost of each policy from each initial state: ``(n_policies, n_x0)``.
 
         Open-loop Koopman synthesis (paper strategies 5–6): each policy is
@@ -560,21 +572,21 @@ class InputStateKoopman(KernelEDMD):
         family : PolicyFamily
             Required (the operator itself knows no policies); ``n_states`` and
             ``n_actions`` must match the model.
-        action_cost : {"plugin", "observable"}
-            How ``r(a_t)`` is read for ``t >= 1``: ``"plugin"`` uses the action
+        action_cost : {"plugin", "observable"} or None
+            How ``r(a_t)`` is read for ``t >= 1`` (``None``: ``"plugin"``): ``"plugin"`` uses the action
             fed to the model, ``u(x_hat_t | v)``; ``"observable"`` the operator's
             prediction of the observable ``u(. | v)``,
             ``sum_i alpha^t_i u(y_i | v)``. The action fed to the model is
             ``u(x_hat_t | v)`` in both cases.
-        batch_size : policies per chunk (all of a chunk's policies × initial
-            states are propagated as one matrix product per step).
-        method : {"auto", "exact", "loop"}
-            ``"exact"`` (= ``"auto"``) is the batched lifted recursion;
-            ``"loop"`` the literal per-policy, per-state recursion
+        batch_size : policies per chunk (default ``None``: 64; all of a chunk's policies ×
+            initial states are propagated as one matrix product per step).
+        method : {"auto", "batched", "reference"}
+            ``"batched"`` (= ``"auto"``, alias ``"exact"``) is the batched lifted recursion;
+            ``"reference"`` (alias ``"loop"``) the literal per-policy, per-state recursion
             :math:`\alpha^{t+1} = \Theta(k_A(a_t) \circ (G_{XY}\alpha^t))` (a
             reference, slow).
-        formulation : {"lifted", "relift"}
-            ``"lifted"`` (default, the paper's composition) propagates the RKHS
+        formulation : {"auto", "lifted", "relift"}
+            ``"lifted"`` (= ``"auto"``, the default: the paper's composition) propagates the RKHS
             coefficients as above. ``"relift"`` composes the policy with the
             one-step surrogate instead, :math:`\hat x_{t+1} = \hat F(\hat x_t,
             u(\hat x_t \mid v))` (:meth:`rollout_relift`): ``O(m)`` per pair and
@@ -607,7 +619,7 @@ class InputStateKoopman(KernelEDMD):
         True
         """
         from kncontrol.systems.cost import QuadraticCost
-        from kncontrol.learning.koopman_nemytskii import ACTION_COST_READINGS
+        from kncontrol.learning.koopman_nemytskii import ACTION_COST_READINGS, resolve_batch_size, resolve_method
         from kncontrol.policies.family import PolicyFamily
 
         self._check_fitted()
@@ -622,24 +634,24 @@ class InputStateKoopman(KernelEDMD):
             raise ValueError(f"family {family.name!r} maps {family.n_states} states to {family.n_actions} "
                              f"actions; the model has {self.n_states_} states and {self.n_inputs_} actions")
         cost.check_dims(self.n_states_, self.n_inputs_, "evaluate")
+        if action_cost is None:
+            action_cost = "plugin"
         if action_cost not in ACTION_COST_READINGS:
-            raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS}; got {action_cost!r}")
-        if method not in EVALUATE_METHODS:
-            raise ValueError(f"method must be one of {EVALUATE_METHODS}; got {method!r}")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer; got {batch_size!r}")
+            raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS} or None; got {action_cost!r}")
+        method = resolve_method(method)
+        batch_size = resolve_batch_size(batch_size, 64)
         Vb = family.check_params(V, "V")
         X0b, _ = as_batch(X0, "X0", self.n_states_, allow_1d_as="point")
         if formulation not in EVALUATE_FORMULATIONS:
             raise ValueError(f"formulation must be one of {EVALUATE_FORMULATIONS}; got {formulation!r}")
+        if formulation == "auto":
+            formulation = "lifted"
         if formulation == "relift" and (action_cost != "plugin" or method != "auto"):
             raise ValueError("formulation='relift' has no lifted coefficients to read: it takes "
                              f"action_cost='plugin' and method='auto'; got action_cost={action_cost!r}, "
                              f"method={method!r}")
-        if method == "auto":
-            method = "exact"
         out = np.empty((Vb.shape[0], X0b.shape[0]))
-        if method == "loop":
+        if method == "reference":
             for p in range(Vb.shape[0]):
                 out[p] = self._evaluate_loop(cost, Vb[p], X0b, family, action_cost)
             return out

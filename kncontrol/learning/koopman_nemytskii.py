@@ -18,14 +18,36 @@ import warnings
 
 import numpy as np
 
-from kncontrol._validation import as_batch, check_no_kwargs
+from kncontrol._validation import as_batch
 from kncontrol.learning.edmd import KernelEDMD
 
-__all__ = ["KoopmanNemytskii", "ACTION_COST_READINGS", "FORMULATIONS"]
+__all__ = ["KoopmanNemytskii", "ACTION_COST_READINGS", "FORMULATIONS", "EVALUATE_METHODS"]
 
 ACTION_COST_READINGS = ("observable", "plugin")
 _RELIFT_BLOCK = 1 << 18
 FORMULATIONS = ("auto", "lifted", "relift")
+# evaluate(method=...) of both operators: "batched" (the batched exact recursion), "reference" (the plain
+# per-policy recursion, slow) or "auto"; older names kept as aliases
+EVALUATE_METHODS = ("auto", "batched", "reference")
+METHOD_ALIASES = {"reduced": "batched", "dense": "reference", "exact": "batched", "loop": "reference"}
+
+
+def resolve_method(method) -> str:
+    """``method`` of ``evaluate`` in its canonical name, or a ``ValueError`` naming the choices."""
+    name = METHOD_ALIASES.get(method, method) if isinstance(method, str) else method
+    if name not in EVALUATE_METHODS:
+        raise ValueError(f"method must be one of {EVALUATE_METHODS} (aliases {sorted(METHOD_ALIASES)}); "
+                         f"got {method!r}")
+    return name
+
+
+def resolve_batch_size(batch_size, default: int) -> int:
+    """``batch_size`` of ``evaluate``: ``None`` means the estimator's own block size."""
+    if batch_size is None:
+        return default
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer or None; got {batch_size!r}")
+    return int(batch_size)
 
 
 def _values_of(g, Y: np.ndarray) -> np.ndarray:
@@ -59,8 +81,8 @@ class KoopmanNemytskii(KernelEDMD):
         factorisation of the state kernel, ``G_XY ~= Phi_X Phi_Y^T``, which makes
         policy evaluation an ``r x r`` recursion per policy.
     scales : ``"auto"`` (leave-one-out), ``"sparsity"`` (paper) or ``"fixed"``.
-    **kwargs : ``sparsity_target``, ``scale_factors``, ``regularization_grid``,
-        ``drop_origin`` (see :class:`~kncontrol.learning.edmd.KernelEDMD`).
+    sparsity_target, scale_factors, regularization_grid, drop_origin,
+    selection_subsample, seed, selection : see :class:`~kncontrol.learning.edmd.KernelEDMD`.
 
     Examples
     --------
@@ -79,24 +101,45 @@ class KoopmanNemytskii(KernelEDMD):
     """
 
     _input_name = "v"
-    _fit_kwargs = ("family", "validation")
+    _input_kernel_param = "policy_kernel"
+    _parameter_constraints = {**{k: v for k, v in KernelEDMD._parameter_constraints.items() if k != "input_kernel"},
+                              "policy_kernel": KernelEDMD._parameter_constraints["input_kernel"]}
     _union_chunk = 48
 
-    def __init__(self, state_kernel=None, policy_kernel=None, regularization="auto", rank=None,
-                 scales="auto", **kwargs):
-        check_no_kwargs(kwargs, "KoopmanNemytskii",
-                        ("sparsity_target", "scale_factors", "regularization_grid", "drop_origin",
-                         "selection_subsample", "seed", "selection"))
-        super().__init__(state_kernel=state_kernel, input_kernel=policy_kernel,
-                         regularization=regularization, rank=rank, scales=scales, **kwargs)
+    def __init__(self, *, state_kernel=None, policy_kernel=None, regularization="auto", rank=None,
+                 scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
+                 regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
+                 seed=0, selection="auto"):
+        self.state_kernel = state_kernel
         self.policy_kernel = policy_kernel
+        self.regularization = regularization
+        self.rank = rank
+        self.scales = scales
+        self.sparsity_target = sparsity_target
+        self.scale_factors = scale_factors
+        self.regularization_grid = regularization_grid
+        self.drop_origin = drop_origin
+        self.selection_subsample = selection_subsample
+        self.seed = seed
+        self.selection = selection
 
-    def get_params(self) -> dict:
-        return {"state_kernel": self.state_kernel, "policy_kernel": self.policy_kernel,
-                "regularization": self.regularization, "rank": self.rank, "scales": self.scales,
-                "sparsity_target": self.sparsity_target, "scale_factors": self.scale_factors,
-                "regularization_grid": self.regularization_grid, "drop_origin": self.drop_origin,
-                "selection_subsample": self.selection_subsample, "seed": self.seed, "selection": self.selection}
+    def fit(self, snapshots, *, family=None, validation=None):
+        """Learn the operator from closed-loop snapshots; returns ``self``.
+
+        Parameters
+        ----------
+        snapshots : Snapshots
+            Closed-loop data ``(x, v, y)``, e.g. from :func:`~kncontrol.sample_snapshots`.
+        family : PolicyFamily, optional
+            The family the snapshots were sampled with. Default: ``snapshots.family``
+            (set by the samplers), so :meth:`evaluate` need not be told again.
+        validation : Snapshots, optional
+            Held-out closed-loop orbits (:func:`~kncontrol.sample_trajectories`) for
+            multi-step model selection (see ``selection``).
+        """
+        if family is None and snapshots is not None:
+            family = getattr(snapshots, "family", None)
+        return self._fit(snapshots, family=family, validation=validation)
 
     def _inputs(self, snapshots):
         if snapshots.kind != "closed-loop":
@@ -395,7 +438,7 @@ class KoopmanNemytskii(KernelEDMD):
 
     # -------------------------------------------------- policy evaluation
     def evaluate(self, cost, V, X0, family=None, action_cost: str | None = None,
-                 batch_size: int = 256, progress: bool = False, method: str = "auto",
+                 batch_size: int | None = None, progress: bool = False, method: str = "auto",
                  formulation: str = "auto") -> np.ndarray:
         """Predicted accumulated cost of each policy from each initial state: ``(n_policies, n_x0)``.
 
@@ -414,10 +457,12 @@ class KoopmanNemytskii(KernelEDMD):
             ``"plugin"`` uses ``u(x_hat_t | v)``. They agree for laws linear in ``x``.
             ``None`` (default): ``"observable"`` for the lifted formulation, ``"plugin"``
             for relift (which has no lifted coefficients to read an observable from).
+        batch_size : policies per block (default ``None``: 256).
         method : how the lifted recursion is computed: ``"auto"`` (the rank-``r``
             recursion when ``rank`` is set, else the exact reduced recursion),
-            ``"reduced"`` or ``"dense"`` (the plain ``m x m`` recursion, one policy at
-            a time; a reference).
+            ``"batched"`` (alias ``"reduced"``: the exact reduced recursion, batched) or
+            ``"reference"`` (alias ``"dense"``: the plain ``m x m`` recursion, one policy at
+            a time). The same names as :meth:`InputStateKoopman.evaluate`.
         formulation : ``"lifted"`` (the operator recursion of the paper's §4.3),
             ``"relift"`` (each predicted state is fed back through the one-step
             predictor, :meth:`rollout_relift`, batched over every policy and state) or
@@ -481,12 +526,10 @@ class KoopmanNemytskii(KernelEDMD):
         cost.check_dims(self.n_states_, family.n_actions, "evaluate")
         if action_cost is not None and action_cost not in ACTION_COST_READINGS:
             raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS} or None; got {action_cost!r}")
-        if method not in ("auto", "reduced", "dense"):
-            raise ValueError(f"method must be 'auto', 'reduced' or 'dense'; got {method!r}")
+        method = resolve_method(method)
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}; got {formulation!r}")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer; got {batch_size!r}")
+        batch_size = resolve_batch_size(batch_size, 256)
         Vb = family.check_params(V, "V")
         X0b, _ = as_batch(X0, "X0", self.n_states_, allow_1d_as="point")
         if formulation == "auto":
@@ -500,7 +543,7 @@ class KoopmanNemytskii(KernelEDMD):
                                  f"method={method!r}")
             return _report_non_finite(self._evaluate_relift(cost, Vb, X0b, family, progress), "relift")
         action_cost = action_cost or "observable"
-        if method == "dense":
+        if method == "reference":
             return _report_non_finite(self._evaluate_dense(cost, Vb, X0b, family, action_cost), "lifted")
         use_rank = self.rank is not None and method == "auto"
         out = np.empty((Vb.shape[0], X0b.shape[0]))

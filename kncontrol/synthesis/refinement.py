@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from kncontrol._params import ParamsMixin, clone
 from kncontrol._validation import as_batch, as_box, check_in_box, check_no_kwargs, check_positive
 
 __all__ = ["refine_synthesis"]
@@ -157,8 +158,8 @@ def refine_synthesis(plant, family, cost, x0, rounds: int = 3, m_per_round: int 
         raise TypeError(f"seed must be an integer (every round's sampler is seeded from it); got {seed!r}")
     if model is None:
         model = KoopmanNemytskii()
-    if not hasattr(model, "get_params") or not hasattr(model, "fit"):
-        raise TypeError(f"model must be an unfitted estimator with get_params() and fit(); got {type(model).__name__}")
+    if not isinstance(model, ParamsMixin):
+        raise TypeError(f"model must be an estimator with get_params() and fit(); got {type(model).__name__}")
     X0, _ = as_batch(x0, "x0", plant.n_states, allow_1d_as="point")
     check_in_box(X0, as_box(plant.x_bounds, "plant.x_bounds", plant.n_states), "x0", "error", tol=1e-9)
     from kncontrol.systems.cost import QuadraticCost
@@ -176,7 +177,7 @@ def refine_synthesis(plant, family, cost, x0, rounds: int = 3, m_per_round: int 
     for r in range(rounds + 1):
         parts.append(_snapshots(plant, family, m_per_round, box, int(seed) + r))
         data = _concat(parts)
-        est = type(model)(**model.get_params())
+        est = clone(model)
         est.fit(data, family=family)
         res = synthesize(est, family.with_bounds(box) if r > 0 else family, cost, X0, seed=seed, **synthesize_options)
         true = _true_cost(plant, family, cost, res.params, X0)

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kncontrol._validation import (NotFittedError, SolverError, TrustWarning, as_batch, check_in_box, check_no_kwargs,
+from kncontrol._params import check_is_fitted
+from kncontrol._validation import (SolverError, TrustWarning, as_batch, check_in_box, check_no_kwargs,
                           check_positive)
 from kncontrol.policies.explicit import ExplicitController
 
@@ -149,10 +150,11 @@ class SynthesisResult:
 
 
 def _check_model(model, family):
-    if not hasattr(model, "evaluate"):
-        raise TypeError(f"model must be a fitted operator with an evaluate() method; got {type(model).__name__}")
-    if not hasattr(model, "Theta_"):
-        raise NotFittedError(f"synthesis needs a fitted model: call {type(model).__name__}.fit(snapshots) first")
+    from kncontrol.learning.edmd import KernelEDMD
+
+    if not isinstance(model, KernelEDMD):
+        raise TypeError(f"model must be a fitted KoopmanNemytskii or InputStateKoopman; got {type(model).__name__}")
+    check_is_fitted(model)
     from kncontrol.policies.family import PolicyFamily
 
     if not isinstance(family, PolicyFamily):
