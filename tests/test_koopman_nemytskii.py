@@ -224,7 +224,11 @@ def test_bad_input():
         m.evaluate(cost, [[2.0, 0.0]], [[0.1, 0.1]])
     with pytest.raises(ValueError, match="the cost is for 1 states"):
         m.evaluate(QuadraticCost.create(1, 1, horizon=5), [[0.0, 0.0]], [[0.1, 0.1]])
+    # snapshots that do not know their family (built by hand): evaluate must be told
+    import dataclasses
+
     unf = KoopmanNemytskii(scales="fixed", state_kernel=LinearRadialKernel(scale=0.5),
-                           policy_kernel=RadialKernel(scale=1.0), regularization=1e-6).fit(data)
+                           policy_kernel=RadialKernel(scale=1.0), regularization=1e-6).fit(
+        dataclasses.replace(data, family=None))
     with pytest.raises(ValueError, match="needs the policy family"):
         unf.evaluate(cost, [[0.0, 0.0]], [[0.1, 0.1]])

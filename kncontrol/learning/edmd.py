@@ -25,7 +25,7 @@ import scipy.linalg as sla
 
 from kncontrol._linalg import NotPositiveDefiniteError, cholesky_with_jitter
 from kncontrol._params import Interval, Options, ParamsMixin, check_is_fitted
-from kncontrol._validation import SolverError, as_batch, check_finite
+from kncontrol._validation import as_batch, check_finite
 from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
 from kncontrol.kernels.scales import pairwise_distance_quantile
 

@@ -619,7 +619,7 @@ class InputStateKoopman(KernelEDMD):
         True
         """
         from kncontrol.systems.cost import QuadraticCost
-        from kncontrol.learning.koopman_nemytskii import ACTION_COST_READINGS, resolve_batch_size, resolve_method
+        from kncontrol.learning._common import ACTION_COST_READINGS, resolve_batch_size, resolve_method
         from kncontrol.policies.family import PolicyFamily
 
         self._check_fitted()

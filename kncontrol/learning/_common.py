@@ -1,0 +1,71 @@
+"""Helpers shared by the two operators' prediction and evaluation code (public names, private module)."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from kncontrol._validation import check_positive
+
+__all__ = ["ACTION_COST_READINGS", "EVALUATE_METHODS", "FORMULATIONS", "METHOD_ALIASES", "RELIFT_BLOCK",
+           "check_steps", "report_non_finite", "resolve_batch_size", "resolve_method", "values_of"]
+
+ACTION_COST_READINGS = ("observable", "plugin")
+# rows (policy x state pairs x data points) per block of the batched relift
+RELIFT_BLOCK = 1 << 18
+FORMULATIONS = ("auto", "lifted", "relift")
+# evaluate(method=...) of both operators: "batched" (the batched exact recursion), "reference" (the plain
+# per-policy recursion, slow) or "auto"; older names kept as aliases
+EVALUATE_METHODS = ("auto", "batched", "reference")
+METHOD_ALIASES = {"reduced": "batched", "dense": "reference", "exact": "batched", "loop": "reference"}
+
+
+def resolve_method(method) -> str:
+    """``method`` of ``evaluate`` in its canonical name, or a ``ValueError`` naming the choices."""
+    name = METHOD_ALIASES.get(method, method) if isinstance(method, str) else method
+    if name not in EVALUATE_METHODS:
+        raise ValueError(f"method must be one of {EVALUATE_METHODS} (aliases {sorted(METHOD_ALIASES)}); "
+                         f"got {method!r}")
+    return name
+
+
+def resolve_batch_size(batch_size, default: int) -> int:
+    """``batch_size`` of ``evaluate``: ``None`` means the estimator's own block size."""
+    if batch_size is None:
+        return default
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer or None; got {batch_size!r}")
+    return int(batch_size)
+
+
+
+def values_of(g, Y: np.ndarray) -> np.ndarray:
+    """Values of an observable (numpy callable or CasADi Function) on the rows of ``Y``: ``(m, p)``."""
+    import casadi as ca
+
+    if isinstance(g, ca.Function):
+        out = np.asarray(g.map(Y.shape[0])(Y.T))
+        return out.reshape(-1, Y.shape[0]).T
+    if not callable(g):
+        raise TypeError(f"g must be a callable g(states) -> values or a CasADi Function; got {type(g).__name__}")
+    vals = np.asarray(g(Y), dtype=float)
+    if vals.ndim == 1:
+        vals = vals[:, None]
+    if vals.shape[0] != Y.shape[0]:
+        raise ValueError(f"g must return one row per state: expected {Y.shape[0]} rows, got shape {vals.shape}")
+    return vals
+
+
+
+def report_non_finite(J: np.ndarray, formulation: str) -> np.ndarray:
+    """Warn, naming the condition, when predicted costs overflowed; the values stay as they are."""
+    bad = int(np.count_nonzero(~np.isfinite(J)))
+    if bad:
+        warnings.warn(f"KoopmanNemytskii.evaluate: {bad} of {J.size} predicted costs are not finite (the {formulation} "
+                      "prediction overflowed); synthesize leaves such candidates out and counts them",
+                      RuntimeWarning, stacklevel=3)
+    return J
+
+
+def check_steps(steps) -> int:
+    return int(check_positive(steps, "steps", integer=True))

@@ -1,0 +1,424 @@
+r"""Nyström (Falkon-style) estimate of the Koopman–Nemytskii and input–state operators.
+
+The dense estimate (:mod:`kncontrol.learning.edmd`, algorithms.md §2) factorises the
+``m x m`` matrix :math:`G + m\beta I`. Here the estimator is restricted to the span of
+``M << m`` kernel sections at *centres* :math:`z_c = (x_c, w_c)`, ``c in C``, chosen
+among the data. With the product kernel :math:`\bar k = \kappa \varkappa`,
+
+* :math:`K_{mC} = (K_X)_{:, C} \circ (K_W)_{:, C}` (``m x M``), :math:`K_{CC}` (``M x M``),
+* the one-step kernel ridge regression over that span (the ``1/m``-normalised loss
+  plus :math:`\beta \|f\|^2`) has the normal equations
+  :math:`(K_{mC}^\top K_{mC} + m\beta K_{CC})\, a = K_{mC}^\top Y`, so with
+  :math:`A = (K_{mC}^\top K_{mC} + m\beta K_{CC})^{-1}` the coefficients over the data are
+  :math:`\alpha(x, w) = K_{mC} A\, k_C(x, w)`, :math:`k_C(x, w) = \kappa(X_C, x) \circ \varkappa(W_C, w)`;
+* readout :math:`C = Y^\top K_{mC} A` (``n x M``) and multi-step propagator
+  :math:`P = G_{X_C Y} K_{mC} A` (``M x M``), :math:`G_{X_C Y}[c, i] = \kappa(x_c, y_i)`.
+
+The recursion :math:`b^{t+1} = P_{SS}(k_S \circ b^t)`, :math:`\hat x = C_{:,S}(k_S \circ b^t)`
+is then the dense one with the centres in the place of the data.
+
+Numerics (as Falkon and kooplearn do it): with :math:`K_{CC} = L L^\top` (Cholesky, jitter
+fallback) the Nyström features are :math:`\Phi = K_{mC} L^{-\top}` (``m x M``), and
+
+.. math:: A = L^{-\top} S^{-1} L^{-1}, \qquad S = \Phi^\top \Phi + m\beta I,
+
+so :math:`C^\top = L^{-\top} S^{-1} \Phi^\top Y` and
+:math:`P^\top = L^{-\top} S^{-1} (G_{X_C Y}\Phi)^\top`. The data are visited in row blocks;
+only :math:`\Phi^\top\Phi`, :math:`\Phi^\top Y` and :math:`G_{X_C Y}\Phi` (all ``M x M`` or
+``M x n``) are accumulated, so memory is :math:`O(M^2 + bM)` for blocks of ``b`` rows and no
+``m x m`` (nor ``m x M``) array is formed. Time: :math:`O(mM^2 + M^3)` flops and ``3 m M``
+kernel evaluations. At ``M = m`` this is the dense estimate (:math:`K_{mC} A = \Theta`).
+
+Centres come from a pivoted Cholesky factorisation of the product kernel on a seeded
+candidate subsample: ``"greedy"`` (largest residual first: quasi-uniform centres and a
+well-conditioned :math:`K_{CC}`), ``"rpcholesky"`` (randomly pivoted, Chen et al. 2023,
+pivots drawn with probability proportional to the residual diagonal) or ``"uniform"``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+from kncontrol._linalg import cholesky_with_jitter
+from kncontrol._validation import as_array, check_finite, check_positive
+
+__all__ = ["NystromFit", "CENTER_METHODS", "select_centers", "nystrom_fit", "nystrom_readout",
+           "nystrom_coefficients"]
+
+CENTER_METHODS = ("greedy", "rpcholesky", "uniform")
+#: entries of one ``(rows x M)`` block of the streaming pass (2 MB of float64)
+BLOCK_ELEMENTS = 1 << 18
+#: a pivot whose residual falls below this share of the largest diagonal ends the factorisation
+PIVOT_RTOL = 1e-13
+
+
+@dataclass(frozen=True)
+class NystromFit:
+    """The Nyström estimate: centres, readout ``C``, propagator ``P`` and their factors.
+
+    Attributes
+    ----------
+    centers_x, centers_w : ndarray, shapes ``(M, n_x)`` and ``(M, n_w)``
+        The centres :math:`(x_c, w_c)`, in the order in which they were chosen.
+    center_indices : ndarray of int, shape ``(M,)``
+        Their rows in the data.
+    C : ndarray, shape ``(n_y, M)``
+        Readout :math:`Y^\\top K_{mC} A`.
+    P : ndarray, shape ``(M, M)``
+        Propagator :math:`G_{X_C Y} K_{mC} A`.
+    A : ndarray, shape ``(M, M)``
+        :math:`(K_{mC}^\\top K_{mC} + m\\beta K_{CC})^{-1}` (symmetric).
+    readouts : ndarray, shape ``(M, q)``, or None
+        :math:`A K_{mC}^\\top g(Y)` for the extra observable values given to the fit.
+    kcc_factor : ndarray, shape ``(M, M)``
+        Lower Cholesky factor ``L`` of :math:`K_{CC}` (+ ``kcc_jitter`` I).
+    system_factor : ndarray, shape ``(M, M)``
+        Lower Cholesky factor of :math:`S = \\Phi^\\top\\Phi + m\\beta I` (+ ``jitter`` I).
+    regularization : float
+        :math:`\\beta` as given.
+    jitter, kcc_jitter : float
+        Diagonal shifts the two factorisations needed (0 if none).
+    pivot_residual : float
+        Relative trace residual :math:`\\operatorname{tr}(K - \\Phi\\Phi^\\top)/\\operatorname{tr} K` of the
+        pivoted Cholesky on the candidates (``nan`` for ``"uniform"``).
+    trace_residual : float
+        The same over all data: :math:`1 - \\|\\Phi\\|_F^2 / \\operatorname{tr} G`.
+    condition_kcc, condition_system : float
+        1-norm condition estimates (LAPACK ``pocon``) of :math:`K_{CC}` and ``S``.
+    n_samples : int
+        ``m``.
+    method : str
+        The centre rule.
+    timings : dict
+        Seconds spent choosing centres, in the streaming pass, in the ``M x M`` solves, in total.
+    """
+
+    centers_x: np.ndarray
+    centers_w: np.ndarray
+    center_indices: np.ndarray
+    C: np.ndarray
+    P: np.ndarray
+    A: np.ndarray
+    readouts: np.ndarray | None
+    kcc_factor: np.ndarray = field(repr=False)
+    system_factor: np.ndarray = field(repr=False)
+    regularization: float = 0.0
+    jitter: float = 0.0
+    kcc_jitter: float = 0.0
+    pivot_residual: float = float("nan")
+    trace_residual: float = float("nan")
+    condition_kcc: float = float("nan")
+    condition_system: float = float("nan")
+    n_samples: int = 0
+    method: str = "greedy"
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def n_centers(self) -> int:
+        """``M``."""
+        return int(self.center_indices.size)
+
+    def to_dict(self) -> dict:
+        """Scalar diagnostics and shapes (JSON-able; the arrays stay on the object)."""
+        return {"n_centers": self.n_centers, "n_samples": int(self.n_samples), "method": self.method,
+                "regularization": float(self.regularization), "jitter": float(self.jitter),
+                "kcc_jitter": float(self.kcc_jitter), "pivot_residual": float(self.pivot_residual),
+                "trace_residual": float(self.trace_residual), "condition_kcc": float(self.condition_kcc),
+                "condition_system": float(self.condition_system),
+                "timings": {k: float(v) for k, v in self.timings.items()}}
+
+    def summary(self) -> str:
+        """One line: sizes, residuals, conditioning and time."""
+        t = self.timings
+        return (f"Nyström ({self.method}) M = {self.n_centers} of m = {self.n_samples}: trace residual "
+                f"{self.trace_residual:.2e}, cond(K_CC) {self.condition_kcc:.2e}, cond(S) "
+                f"{self.condition_system:.2e}, jitter {self.jitter:.2g}/{self.kcc_jitter:.2g}; "
+                f"{t.get('total_s', float('nan')):.2f} s (centres {t.get('centers_s', float('nan')):.2f}, "
+                f"pass {t.get('pass_s', float('nan')):.2f}, solve {t.get('solve_s', float('nan')):.2f})")
+
+
+# ------------------------------------------------------------------ helpers
+def _product_column(kx, kw, X, W, p: int) -> np.ndarray:
+    return kx.gram(X, X[p:p + 1])[:, 0] * kw.gram(W, W[p:p + 1])[:, 0]
+
+
+def _product_gram(kx, kw, X, W, XC, WC) -> np.ndarray:
+    K = kx.gram(X, XC)
+    K *= kw.gram(W, WC)
+    return K
+
+
+def _condition(L: np.ndarray, A: np.ndarray) -> float:
+    """1-norm condition estimate of SPD ``A`` from its lower Cholesky factor (``dpocon``)."""
+    rcond, info = sla.lapack.dpocon(L, float(np.max(np.sum(np.abs(A), axis=0))), uplo="L")
+    return float(1.0 / rcond) if info == 0 and rcond > 0 else float("inf")
+
+
+def _rows_per_block(n_centers: int, block_elements: int) -> int:
+    return max(1, int(block_elements) // max(1, n_centers))
+
+
+def _check_data(X, W, Y=None):
+    X = check_finite(as_array(X, "X"), "X")
+    W = check_finite(as_array(W, "W"), "W")
+    if X.ndim != 2 or W.ndim != 2 or X.shape[0] != W.shape[0]:
+        raise ValueError(f"X and W must be 2-D with one row per sample; got shapes {X.shape} and {W.shape}")
+    if Y is not None:
+        Y = check_finite(as_array(Y, "Y"), "Y")
+        if Y.ndim != 2 or Y.shape[0] != X.shape[0]:
+            raise ValueError(f"Y must be 2-D with {X.shape[0]} rows (one per sample); got shape {Y.shape}")
+    return X, W, Y
+
+
+# ------------------------------------------------------------ centre choice
+def select_centers(X, W, kx, kw, n_centers: int, method: str = "greedy", n_candidates: int | None = None,
+                   seed: int = 0):
+    """Choose centres among the rows of ``(X, W)`` for the product kernel ``kx * kw``.
+
+    Parameters
+    ----------
+    X, W : ndarray, shapes ``(m, n_x)`` and ``(m, n_w)``
+    kx, kw : kernels with ``gram`` and ``diag`` (e.g. :class:`~kncontrol.kernels.RadialKernel`).
+    n_centers : int
+        ``M`` (at most ``m``). Fewer are returned if the residual vanishes first
+        (pivot below ``PIVOT_RTOL`` times the largest diagonal).
+    method : ``"greedy"``, ``"rpcholesky"`` or ``"uniform"``.
+    n_candidates : int, optional
+        Size of the seeded candidate subsample the factorisation runs on (default
+        ``min(m, max(4 M, 4000))``); the cost is ``O(n_candidates M^2)``.
+    seed : int
+        Seeds the candidate subsample and the random pivots.
+
+    Returns
+    -------
+    indices : ndarray of int, shape ``(M',)``
+        Rows of the data, in pivot order.
+    residual : float
+        Relative trace residual on the candidates (``nan`` for ``"uniform"``).
+
+    Examples
+    --------
+    Greedy pivoting on the 1-D kernel picks the point farthest from those already chosen:
+
+    >>> from kncontrol.kernels import RadialKernel
+    >>> X = np.array([[0.0], [0.1], [1.0], [0.55]])
+    >>> k = RadialKernel(dim=1, k=1, scale=2.0)
+    >>> one = RadialKernel(dim=1, k=1, scale=1.0)
+    >>> idx, res = select_centers(X, np.zeros((4, 1)), k, one, 3)
+    >>> idx.tolist()
+    [0, 2, 3]
+    """
+    if method not in CENTER_METHODS:
+        raise ValueError(f"method must be one of {CENTER_METHODS}; got {method!r}")
+    X, W, _ = _check_data(X, W)
+    m = X.shape[0]
+    M = int(check_positive(n_centers, "n_centers", integer=True))
+    if M > m:
+        raise ValueError(f"n_centers must be at most the number of samples ({m}); got {M}")
+    rng = np.random.default_rng(seed)
+    if method == "uniform":
+        return np.sort(rng.choice(m, M, replace=False)), float("nan")
+    nc = m if n_candidates is None and m <= max(4 * M, 4000) else (
+        min(m, max(4 * M, 4000)) if n_candidates is None else int(check_positive(n_candidates, "n_candidates",
+                                                                                integer=True)))
+    if nc < M:
+        raise ValueError(f"n_candidates must be at least n_centers ({M}); got {nc}")
+    cand = np.arange(m) if nc >= m else np.sort(rng.choice(m, nc, replace=False))
+    Xc, Wc = X[cand], W[cand]
+    d = np.asarray(kx.diag(Xc), float) * np.asarray(kw.diag(Wc), float)
+    total = float(d.sum())
+    floor = PIVOT_RTOL * float(d.max()) if d.size else 0.0
+    LT = np.zeros((M, cand.size))                 # rows: the factor's columns (contiguous GEMV)
+    piv = np.empty(M, dtype=np.intp)
+    chosen = np.zeros(cand.size, dtype=bool)
+    r = M
+    for i in range(M):
+        if method == "greedy":
+            p = int(np.argmax(np.where(chosen, -np.inf, d)))
+        else:
+            w = np.where(chosen, 0.0, d)
+            s = w.sum()
+            p = int(rng.choice(cand.size, p=w / s)) if s > 0 else int(np.argmax(w))
+        if not d[p] > floor:
+            r = i
+            break
+        col = _product_column(kx, kw, Xc, Wc, p)
+        if i:
+            col -= LT[:i, p] @ LT[:i]
+        LT[i] = col / np.sqrt(d[p])
+        d -= LT[i] ** 2
+        np.maximum(d, 0.0, out=d)
+        d[p] = 0.0
+        chosen[p] = True
+        piv[i] = p
+    return cand[piv[:r]], float(d[~chosen].sum() / max(total, 1e-300))
+
+
+# ------------------------------------------------------------------- fit
+def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed: int = 0,
+                method: str = "greedy", centers=None, n_candidates: int | None = None,
+                observables=None, block_elements: int = BLOCK_ELEMENTS) -> NystromFit:
+    """Nyström estimate of the one-step regression ``(x, w) -> y`` and of its propagator.
+
+    Parameters
+    ----------
+    X, W, Y : ndarray, shapes ``(m, n_x)``, ``(m, n_w)``, ``(m, n_y)``
+        States, second inputs (policy parameters or actions) and successors.
+    kx, kw : state kernel and second kernel (``gram``, ``diag``); ``kx`` also gives
+        :math:`G_{X_C Y}`, so ``n_y == n_x`` for the propagator to be meaningful.
+    beta : float
+        :math:`\\beta >= 0` of the ``1/m``-normalised ridge, as in the dense ``Theta``.
+    n_centers : int
+        ``M``; required unless ``centers`` is given.
+    seed : int
+        Seeds the centre choice.
+    method : ``"greedy"``, ``"rpcholesky"`` or ``"uniform"`` (see :func:`select_centers`).
+    centers : array of int, optional
+        Explicit centre rows (then ``method`` and ``n_centers`` are not used).
+    n_candidates : int, optional
+        Candidate subsample of the pivoted Cholesky.
+    observables : ndarray, shape ``(m, q)``, optional
+        Values ``g(y_i)`` of extra observables; their readouts
+        :math:`A K_{mC}^\\top g(Y)` are returned in ``readouts``.
+    block_elements : int
+        Entries of one ``(rows x M)`` block of the streaming pass.
+
+    Returns
+    -------
+    NystromFit
+
+    Examples
+    --------
+    With every sample a centre, the Nyström readout is the dense ``Y^T Theta``:
+
+    >>> from kncontrol.kernels import RadialKernel
+    >>> rng = np.random.default_rng(0)
+    >>> X, W = rng.uniform(-1, 1, (40, 1)), rng.uniform(-1, 1, (40, 1))
+    >>> Y = np.sin(X) + 0.1 * W
+    >>> kx, kw = RadialKernel(dim=1, k=1, scale=0.7), RadialKernel(dim=1, k=1, scale=0.9)
+    >>> fit = nystrom_fit(X, W, Y, kx, kw, beta=1e-4, centers=np.arange(40))
+    >>> G = kx.gram(X) * kw.gram(W)
+    >>> Theta = np.linalg.inv(G + 40 * 1e-4 * np.eye(40))
+    >>> bool(np.allclose(fit.C, Y.T @ Theta, atol=1e-9)), bool(np.allclose(fit.P, kx.gram(X, Y) @ Theta, atol=1e-9))
+    (True, True)
+    """
+    t0 = time.perf_counter()
+    X, W, Y = _check_data(X, W, Y)
+    m = X.shape[0]
+    beta = float(check_positive(beta, "beta", strict=False))
+    Gv = None
+    if observables is not None:
+        Gv = check_finite(as_array(observables, "observables"), "observables")
+        Gv = Gv[:, None] if Gv.ndim == 1 else Gv
+        if Gv.ndim != 2 or Gv.shape[0] != m:
+            raise ValueError(f"observables must have {m} rows (one per sample); got shape {Gv.shape}")
+    if centers is not None:
+        idx = np.asarray(centers)
+        if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+            raise TypeError(f"centers must be a non-empty 1-D array of row indices; got {centers!r}")
+        if idx.min() < 0 or idx.max() >= m or np.unique(idx).size != idx.size:
+            raise ValueError(f"centers must be distinct rows in [0, {m}); got min {idx.min()}, max {idx.max()}, "
+                             f"{idx.size - np.unique(idx).size} repeated")
+        method, p_res = "given", float("nan")
+    else:
+        if n_centers is None:
+            raise TypeError("nystrom_fit needs n_centers (or explicit centers)")
+        idx, p_res = select_centers(X, W, kx, kw, n_centers, method, n_candidates, seed)
+    t1 = time.perf_counter()
+    XC, WC = X[idx], W[idx]
+    M = idx.size
+    KCC = _product_gram(kx, kw, XC, WC, XC, WC)
+    KCC = 0.5 * (KCC + KCC.T)
+    (L, _), kcc_jitter = cholesky_with_jitter(KCC, what="the centres' Gram matrix K_CC")
+    L = np.tril(L)
+    cond_kcc = _condition(L, KCC + kcc_jitter * np.eye(M))
+    del KCC
+
+    # streaming pass: F = Phi^T Phi, B = Phi^T [Y, g(Y)], Q = G_{X_C Y} Phi
+    V = Y if Gv is None else np.hstack([Y, Gv])
+    F = np.zeros((M, M), order="F")
+    B = np.zeros((M, V.shape[1]))
+    Q = np.zeros((M, M))
+    tr_g = tr_phi = 0.0
+    rows = _rows_per_block(M, block_elements)
+    for s in range(0, m, rows):
+        sl = slice(s, s + rows)
+        PhiT = sla.solve_triangular(L, _product_gram(kx, kw, XC, WC, X[sl], W[sl]), lower=True,
+                                    check_finite=False)                       # (M, b) = L^{-1} K_Cb
+        F = sla.blas.dsyrk(1.0, PhiT, beta=1.0, c=F, lower=1, overwrite_c=1)
+        B += PhiT @ V[sl]
+        Q += kx.gram(XC, Y[sl]) @ PhiT.T
+        tr_g += float(np.sum(np.asarray(kx.diag(X[sl])) * np.asarray(kw.diag(W[sl]))))
+        tr_phi += float(np.einsum("ij,ij->", PhiT, PhiT))
+    t2 = time.perf_counter()
+
+    F = np.tril(F)
+    F = F + np.tril(F, -1).T
+    S = F
+    S[np.diag_indices(M)] += m * beta
+    (Ls, _), jitter = cholesky_with_jitter(S, what="the Nyström system Phi^T Phi + m beta I")
+    Ls = np.tril(Ls)
+    cond_s = _condition(Ls, S + jitter * np.eye(M))
+    Lt = lambda Z: sla.solve_triangular(L, Z, lower=True, trans="T", check_finite=False)  # noqa: E731
+    R = Lt(sla.cho_solve((Ls, True), B, check_finite=False))                 # A K_mC^T [Y, g(Y)]
+    PT = Lt(sla.cho_solve((Ls, True), Q.T, check_finite=False))              # (G_{X_C Y} K_mC A)^T
+    Linv = sla.solve_triangular(L, np.eye(M), lower=True, check_finite=False)
+    A = Lt(sla.cho_solve((Ls, True), Linv, check_finite=False))
+    A = 0.5 * (A + A.T)
+    t3 = time.perf_counter()
+    n_y = Y.shape[1]
+    return NystromFit(
+        centers_x=XC, centers_w=WC, center_indices=np.asarray(idx, dtype=np.intp), C=np.ascontiguousarray(R[:, :n_y].T),
+        P=np.ascontiguousarray(PT.T), A=A, readouts=None if Gv is None else np.ascontiguousarray(R[:, n_y:]),
+        kcc_factor=L, system_factor=Ls, regularization=beta, jitter=float(jitter), kcc_jitter=float(kcc_jitter),
+        pivot_residual=p_res, trace_residual=float(1.0 - tr_phi / tr_g) if tr_g > 0 else float("nan"),
+        condition_kcc=cond_kcc, condition_system=cond_s, n_samples=m, method=method,
+        timings={"centers_s": t1 - t0, "pass_s": t2 - t1, "solve_s": t3 - t2, "total_s": t3 - t0})
+
+
+# ---------------------------------------------------- after the fit
+def nystrom_readout(fit: NystromFit, X, W, values, kx, kw, block_elements: int = BLOCK_ELEMENTS) -> np.ndarray:
+    """Readout :math:`A K_{mC}^\\top g(Y)` of observable values ``g(y_i)`` (``(m, q)``): shape ``(M, q)``.
+
+    One streaming pass over the data ``(X, W)`` the fit was made from, in the factored form
+    :math:`L^{-\\top} S^{-1}\\Phi^\\top g(Y)` (for ``g`` the identity this is ``fit.C.T``).
+    """
+    X, W, _ = _check_data(X, W)
+    G = check_finite(as_array(values, "values"), "values")
+    G = G[:, None] if G.ndim == 1 else G
+    if G.ndim != 2 or G.shape[0] != X.shape[0] or X.shape[0] != fit.n_samples:
+        raise ValueError(f"values must have one row per sample of the fit ({fit.n_samples}); got shape {G.shape} "
+                         f"for {X.shape[0]} samples")
+    L, M = fit.kcc_factor, fit.n_centers
+    B = np.zeros((M, G.shape[1]))
+    rows = _rows_per_block(M, block_elements)
+    for s in range(0, X.shape[0], rows):
+        sl = slice(s, s + rows)
+        K = _product_gram(kx, kw, fit.centers_x, fit.centers_w, X[sl], W[sl])
+        B += sla.solve_triangular(L, K, lower=True, check_finite=False) @ G[sl]
+    Z = sla.cho_solve((fit.system_factor, True), B, check_finite=False)
+    return sla.solve_triangular(L, Z, lower=True, trans="T", check_finite=False)
+
+
+def nystrom_coefficients(fit: NystromFit, X, W, Xq, Wq, kx, kw,
+                         block_elements: int = BLOCK_ELEMENTS) -> np.ndarray:
+    """One-step coefficients over the data, :math:`\\alpha = K_{mC} A k_C(x, w)`, for paired query rows: ``(n, m)``.
+
+    ``(X, W)`` are the data the fit was made from; the output is ``n x m`` (the caller's size).
+    """
+    X, W, _ = _check_data(X, W)
+    Xq, Wq, _ = _check_data(Xq, Wq)
+    kq = _product_gram(kx, kw, fit.centers_x, fit.centers_w, Xq, Wq)            # (M, n)
+    U = sla.solve_triangular(fit.kcc_factor, kq, lower=True, check_finite=False)
+    U = sla.cho_solve((fit.system_factor, True), U, check_finite=False)        # S^{-1} L^{-1} k_C
+    out = np.empty((Xq.shape[0], X.shape[0]))
+    rows = _rows_per_block(fit.n_centers, block_elements)
+    for s in range(0, X.shape[0], rows):
+        sl = slice(s, s + rows)
+        PhiT = sla.solve_triangular(fit.kcc_factor, _product_gram(kx, kw, fit.centers_x, fit.centers_w,
+                                                                 X[sl], W[sl]), lower=True, check_finite=False)
+        out[:, sl] = U.T @ PhiT
+    return out

@@ -1,0 +1,364 @@
+"""Policy evaluation through the Koopman–Nemytskii operator: the accumulated cost of many policies at once.
+
+:class:`PolicyEvaluation` holds :meth:`~kncontrol.KoopmanNemytskii.evaluate` and what it needs: the
+lifted (operator-recursion) and relift formulations, the measured choice between them
+(:meth:`formulation_for`) and the spectral radius of a policy's propagator. It is a base class of
+:class:`~kncontrol.KoopmanNemytskii` and works on that estimator's fitted state.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from kncontrol._validation import as_batch
+from kncontrol.learning._common import (ACTION_COST_READINGS, FORMULATIONS, check_steps, report_non_finite,
+                                        resolve_batch_size, resolve_method)
+
+__all__ = ["PolicyEvaluation"]
+
+
+class PolicyEvaluation:
+    """Policy evaluation of a fitted Koopman–Nemytskii operator (a base class; see the module docstring)."""
+
+    # -------------------------------------------------- policy evaluation
+    def evaluate(self, cost, V, X0, family=None, action_cost: str | None = None,
+                 batch_size: int | None = None, progress: bool = False, method: str = "auto",
+                 formulation: str = "auto") -> np.ndarray:
+        """Predicted accumulated cost of each policy from each initial state: ``(n_policies, n_x0)``.
+
+        ``psi = sum_{t<T} gamma^t (x_t'Q x_t + a_t'R a_t) + x_T'Qf x_T``, ``T = cost.horizon``,
+        with ``x_0 = x0``, ``a_0 = u(x0 | v)`` exact and predicted ``x_t``, ``a_t`` after.
+
+        Parameters
+        ----------
+        cost : QuadraticCost
+        V : (n_policies, n_params) policy parameters (inside the family's box).
+        X0 : (n_x0, n_states) initial states.
+        family : the policy family (default: the one given to ``fit``).
+        action_cost : how ``r(u(x_t))`` is read for ``t >= 1``:
+            ``"observable"`` predicts the observable ``u(.|v)`` by the operator,
+            ``a_t = sum_i alpha^t_i u(y_i | v)`` (the paper's kernel quadratic form);
+            ``"plugin"`` uses ``u(x_hat_t | v)``. They agree for laws linear in ``x``.
+            ``None`` (default): ``"observable"`` for the lifted formulation, ``"plugin"``
+            for relift (which has no lifted coefficients to read an observable from).
+        batch_size : policies per block (default ``None``: 256).
+        method : how the lifted recursion is computed: ``"auto"`` (the rank-``r``
+            recursion when ``rank`` is set, else the exact reduced recursion),
+            ``"batched"`` (alias ``"reduced"``: the exact reduced recursion, batched) or
+            ``"reference"`` (alias ``"dense"``: the plain ``m x m`` recursion, one policy at
+            a time). The same names as :meth:`InputStateKoopman.evaluate`.
+        formulation : ``"lifted"`` (the operator recursion of the paper's §4.3),
+            ``"relift"`` (each predicted state is fed back through the one-step
+            predictor, :meth:`rollout_relift`, batched over every policy and state) or
+            ``"auto"`` (default): the one :meth:`formulation_for` picks for this model
+            and horizon by a measured criterion.
+
+        Examples
+        --------
+        With ``action_cost="plugin"`` the cost is the sum along :meth:`rollout`
+        with ``a_t = u(x_hat_t | v)``; by hand:
+
+        >>> from kncontrol import KoopmanNemytskii, sample_snapshots
+        >>> from models import tank
+        >>> p, f = tank.plant(), tank.policy_family()
+        >>> model = KoopmanNemytskii(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_snapshots(p, f, 200, method="sobol", seed=0), family=f)
+        >>> from kncontrol import QuadraticCost
+        >>> cost = QuadraticCost.create(1, 1, Q=1.0, R=0.5, Qf=2.0, horizon=8)
+        >>> V, X0 = np.array([[0.2], [-0.5]]), np.array([[1.0], [-1.5]])
+        >>> J = model.evaluate(cost, V, X0, action_cost="plugin", formulation="lifted")
+        >>> hand = np.empty((2, 2))
+        >>> for i, v in enumerate(V):
+        ...     xs = model.rollout(X0, v, 8)[..., 0]                      # (n_x0, 9)
+        ...     us = np.stack([f(xs[:, [t]], v)[:, 0] for t in range(8)], axis=1)
+        ...     hand[i] = (xs[:, :8] ** 2).sum(1) + 0.5 * (us ** 2).sum(1) + 2.0 * xs[:, 8] ** 2
+        >>> J.shape, bool(np.allclose(J, hand))
+        ((2, 2), True)
+        >>> bool(np.allclose(model.evaluate(cost, V, X0, formulation="lifted"),
+        ...                  model.evaluate(cost, V, X0, method="dense")))
+        True
+
+        ``formulation="relift"`` is the same sum along :meth:`rollout_relift`, and
+        ``"auto"`` is whichever :meth:`formulation_for` measured to be right for this model:
+
+        >>> Jr = model.evaluate(cost, V, X0, formulation="relift")
+        >>> for i, v in enumerate(V):
+        ...     xs = model.rollout_relift(X0, v, 8)[..., 0]
+        ...     us = np.stack([f(xs[:, [t]], v)[:, 0] for t in range(8)], axis=1)
+        ...     hand[i] = (xs[:, :8] ** 2).sum(1) + 0.5 * (us ** 2).sum(1) + 2.0 * xs[:, 8] ** 2
+        >>> bool(np.allclose(Jr, hand, rtol=1e-12))
+        True
+        >>> auto = model.evaluate(cost, V, X0)
+        >>> bool(np.array_equal(auto, model.evaluate(cost, V, X0, formulation=model.formulation_for(8))))
+        True
+        """
+        from kncontrol.systems.cost import QuadraticCost
+
+        self._check_fitted()
+        if not isinstance(cost, QuadraticCost):
+            raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
+        family = family if family is not None else getattr(self, "family_", None)
+        if family is None:
+            raise ValueError("evaluate needs the policy family: pass family= here or to fit()")
+        from kncontrol.policies.family import PolicyFamily
+
+        if not isinstance(family, PolicyFamily):
+            raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
+        if family.n_params != self.n_inputs_:
+            raise ValueError(f"family {family.name!r} has {family.n_params} parameters; "
+                             f"the model was fitted on {self.n_inputs_}")
+        cost.check_dims(self.n_states_, family.n_actions, "evaluate")
+        if action_cost is not None and action_cost not in ACTION_COST_READINGS:
+            raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS} or None; got {action_cost!r}")
+        method = resolve_method(method)
+        if formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {FORMULATIONS}; got {formulation!r}")
+        batch_size = resolve_batch_size(batch_size, 256)
+        Vb = family.check_params(V, "V")
+        X0b, _ = as_batch(X0, "X0", self.n_states_, allow_1d_as="point")
+        if formulation == "auto":
+            # a lifted-only reading or method asked for explicitly means the lifted recursion
+            lifted_only = action_cost == "observable" or method != "auto"
+            formulation = "lifted" if lifted_only else self.formulation_for(cost.horizon)
+        if formulation == "relift":
+            if action_cost == "observable" or method != "auto":
+                raise ValueError("formulation='relift' has no lifted coefficients to read: it takes "
+                                 f"action_cost='plugin' (or None) and method='auto'; got action_cost={action_cost!r}, "
+                                 f"method={method!r}")
+            return report_non_finite(self._evaluate_relift(cost, Vb, X0b, family, progress), "relift")
+        action_cost = action_cost or "observable"
+        if method == "reference":
+            return report_non_finite(self._evaluate_dense(cost, Vb, X0b, family, action_cost), "lifted")
+        use_rank = self.rank is not None and method == "auto"
+        out = np.empty((Vb.shape[0], X0b.shape[0]))
+        chunks = range(0, Vb.shape[0], batch_size)
+        if progress:
+            from kncontrol._progress import progress_bar
+
+            chunks = progress_bar(chunks, desc="policy evaluation", unit="batch")
+        KX0 = self.state_kernel_.gram(self.X_, X0b)          # (m, n_x0)
+        for s in chunks:
+            Vc = Vb[s:s + batch_size]
+            fn = self._evaluate_rank if use_rank else self._evaluate_reduced
+            with np.errstate(over="ignore", invalid="ignore"):
+                out[s:s + batch_size] = fn(cost, Vc, X0b, KX0, family, action_cost)
+        return report_non_finite(out, "lifted")
+
+    def _evaluate_relift(self, cost, Vb, X0, family, progress=False, rows: int = 8192):
+        """Relift costs for every (policy, initial state) pair, with plugin actions.
+
+        Policies are sorted so that neighbours share their policy-kernel support, and
+        run in chunks of about ``rows`` (policy, state) rows: one state-kernel block and
+        one matrix product per step for the whole chunk.
+        """
+        T, n0 = cost.horizon, X0.shape[0]
+        n_p = Vb.shape[0]
+        Xhat = np.empty((n_p, T, n0, self.n_states_))
+        order = np.lexsort(Vb.T[::-1])
+        per = max(1, rows // n0)
+        chunks = range(0, n_p, per)
+        if progress:
+            from kncontrol._progress import progress_bar
+
+            chunks = progress_bar(chunks, desc="policy evaluation (relift)", unit="batch")
+        for s in chunks:
+            idx = order[s:s + per]
+            KV = np.repeat(self.input_kernel_.gram(Vb[idx], self.W_), n0, axis=0)
+            traj = self._relift(np.tile(X0, (idx.size, 1)), KV, T)        # (n_c * n0, T, nx)
+            Xhat[idx] = traj.reshape(idx.size, n0, T, -1).transpose(0, 2, 1, 3)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._accumulate(cost, family, Vb, X0, Xhat, None, "plugin")
+
+    def formulation_for(self, horizon: int, n_policies: int = 8, n_states: int = 16,
+                        tolerance: float = 0.05) -> str:
+        """The formulation ``evaluate(formulation="auto")`` uses at this horizon: measured, not a rule.
+
+        On probe pairs drawn from the training data (``n_policies`` policy parameters and
+        ``n_states`` states of the snapshots, seeded by the model's ``seed``), the lifted
+        recursion and relift are run for ``horizon`` steps. The lifted recursion (the
+        paper's, and the fast one) is kept where it agrees with relift to ``tolerance``
+        (relative, in the largest state norm along the orbit) on 90% of the probes (a few probes
+        at the data's edge, under destabilising policies, are poor in both); otherwise
+        relift, whose one-step re-projection does not carry the lifted recursion's
+        spurious growing modes (algorithms.md §6). The measurement is cached per horizon
+        and kept in :attr:`formulation_checks_`.
+        """
+        self._check_fitted()
+        horizon = check_steps(horizon)
+        cache = self.__dict__.setdefault("formulation_checks_", {})
+        if horizon not in cache:
+            val = getattr(self, "validation_errors_", None)
+            if val is not None:
+                # measured against the truth: the formulation with the smaller multi-step error
+                # on the validation orbits given to fit
+                form = "lifted" if val["lifted"] <= val["relift"] else "relift"
+                cache[horizon] = {"formulation": form, "criterion": "validation orbits", **val}
+            else:
+                cache[horizon] = self._formulation_check(horizon, n_policies, n_states, tolerance)
+        return cache[horizon]["formulation"]
+
+    def _formulation_check(self, horizon, n_policies, n_states, tolerance) -> dict:
+        rng = np.random.default_rng(self.seed)
+        m = self.n_samples_
+        Vp = self.W_[rng.choice(m, min(n_policies, m), replace=False)]
+        Xp = self.X_[rng.choice(m, min(n_states, m), replace=False)]
+        gaps = []
+        with np.errstate(over="ignore", invalid="ignore"):
+            for v in Vp:
+                lifted = self.rollout(Xp, v, horizon)[:, 1:]
+                relift = self._relift(Xp, np.repeat(self.input_kernel_.gram(v[None], self.W_), len(Xp), 0), horizon)
+                scale = np.maximum(np.linalg.norm(relift, axis=2).max(1), np.linalg.norm(Xp, axis=1))
+                gap = np.linalg.norm(lifted - relift, axis=2).max(1) / np.maximum(scale, 1e-300)
+                gaps.append(np.where(np.isfinite(gap), gap, np.inf))
+        gaps = np.concatenate(gaps)
+        worst = float(np.max(gaps))
+        q90 = float(np.quantile(gaps, 0.9))
+        return {"formulation": "lifted" if q90 <= tolerance else "relift", "criterion": "lifted-relift gap",
+                "max_gap": worst, "q90_gap": q90,
+                "median_gap": float(np.median(gaps)), "tolerance": float(tolerance), "horizon": int(horizon),
+                "n_probes": int(gaps.size)}
+
+    def spectral_radius(self, v) -> float:
+        r"""Spectral radius of the learned closed-loop propagator for the policy ``v``.
+
+        The lifted recursion for a fixed ``v`` is linear, ``b^{t+1} = P_{SS} \operatorname{diag}(k_S) b^t``
+        on the support ``S`` of ``k_V(v)`` (algorithms.md §2, §6); its growth is governed by
+        :math:`\rho(P_{SS} \operatorname{diag} k_S)`. A value above 1 for a stabilising law
+        means the lifted predictions grow where the plant's do not.
+        """
+        self._check_fitted()
+        Vb, _ = as_batch(v, "v", self.n_inputs_, allow_1d_as="point")
+        if Vb.shape[0] != 1:
+            raise ValueError(f"v must be one policy parameter vector of length {self.n_inputs_}; got {Vb.shape[0]} rows")
+        kv = self.input_kernel_.gram(Vb, self.W_)[0]
+        S = np.flatnonzero(kv)
+        if S.size == 0:
+            return 0.0
+        M = self.P_[np.ix_(S, S)] * kv[S][None, :]
+        if S.size <= 400:
+            return float(np.abs(np.linalg.eigvals(M)).max())
+        # Large supports: the dominant eigenvalue by Arnoldi (ARPACK), O(|S|^2) per product
+        # instead of the O(|S|^3) of a full eigendecomposition.
+        from scipy.sparse.linalg import ArpackNoConvergence, eigs
+
+        try:
+            lam = eigs(M, k=1, which="LM", tol=1e-10, ncv=min(S.size - 1, 40), maxiter=20 * S.size,
+                       v0=np.ones(S.size), return_eigenvectors=False)
+        except ArpackNoConvergence as exc:  # pragma: no cover - then the full decomposition
+            lam = exc.eigenvalues if len(exc.eigenvalues) else np.linalg.eigvals(M)
+        return float(np.abs(lam).max())
+
+    def _action_readouts(self, family, Vc):
+        """``Theta @ u(Y | v)`` for every policy: ``(n_p, m, n_a)``, and ``u(Y | v)``."""
+        if family.linear_in_params:
+            # u = Psi(x) v: Theta u(Y | v) = (Theta Psi(Y)) v, with Theta Psi(Y) computed once
+            cache = getattr(self, "_readout_cache", None)
+            if cache is None or cache[0] is not family:
+                psi = family.basis_values(self.Y_)                        # (m, n_a, n_params)
+                th = (self.Theta_ @ psi.reshape(psi.shape[0], -1)).reshape(psi.shape)
+                cache = self._readout_cache = (family, psi, th)
+            _, psi, th = cache
+            return np.einsum("jap,vp->vja", th, Vc), np.einsum("jap,vp->vja", psi, Vc)
+        UY = family.outer_unchecked(self.Y_, Vc)                        # (n_p, m, n_a)
+        n_p, m, na = UY.shape
+        flat = UY.transpose(1, 0, 2).reshape(m, n_p * na)
+        return (self.Theta_ @ flat).reshape(m, n_p, na).transpose(1, 0, 2), UY
+
+    def _evaluate_reduced(self, cost, Vc, X0, KX0, family, action_cost):
+        """Exact reduced recursion, run as an adjoint sweep on the readout rows.
+
+        With ``D = diag(k_S)``, ``O`` the readout rows (state, and observable
+        actions) restricted to ``S``: output at ``t+1`` is ``O D (P_SS D)^t b^0``.
+        Sweeping ``L_{t+1} = L_t P_SS D`` from the left costs
+        ``(n_states + n_actions)|S|^2`` per step, independent of the number of
+        initial states. Policies of a chunk share the union ``U`` of their
+        supports, so the sweep is one matrix–matrix product per step (entries
+        outside a policy's own support stay exactly zero through ``D``).
+        """
+        T, nx, na = cost.horizon, self.n_states_, family.n_actions
+        ThU = self._action_readouts(family, Vc)[0] if action_cost == "observable" else None
+        n_out = nx + (na if ThU is not None else 0)
+        KV = self.input_kernel_.gram(Vc, self.W_)
+        n_p, n0 = Vc.shape[0], X0.shape[0]
+        Xhat = np.zeros((n_p, T, n0, nx))
+        Ahat = np.zeros((n_p, max(T - 1, 0), n0, na))
+        order = np.lexsort(Vc.T[::-1])                    # neighbouring policies share supports
+        for s in range(0, n_p, self._union_chunk):
+            idx = order[s:s + self._union_chunk]
+            U = np.flatnonzero(np.any(KV[idx] != 0, axis=0))
+            if U.size == 0:
+                continue
+            K = KV[np.ix_(idx, U)]                          # (n_c, |U|)
+            PUU = self.P_[np.ix_(U, U)]
+            rows = np.broadcast_to(self.C_[:, U], (idx.size, nx, U.size))
+            if ThU is not None:
+                rows = np.concatenate([rows, ThU[idx][:, U, :].transpose(0, 2, 1)], axis=1)
+            mask = np.repeat(K, n_out, axis=0)               # (n_c * n_out, |U|)
+            L = rows.reshape(-1, U.size) * mask
+            B0 = KX0[U]
+            for t in range(T):
+                o = (L @ B0).reshape(idx.size, n_out, n0)
+                Xhat[idx, t] = o[:, :nx].transpose(0, 2, 1)
+                if t < T - 1:
+                    if ThU is not None:
+                        Ahat[idx, t] = o[:, nx:].transpose(0, 2, 1)
+                    L = L @ PUU
+                    L *= mask
+        return self._accumulate(cost, family, Vc, X0, Xhat, Ahat, action_cost)
+
+    def _evaluate_rank(self, cost, Vc, X0, KX0, family, action_cost):
+        """Rank-``r`` recursion with ``P ~= A B^T``: ``b^t = A z^t`` for ``t >= 1``.
+
+        ``z^1 = B^T D b^0``, ``z^{t+1} = M_v z^t`` with ``M_v = B^T D A``; the
+        output at ``t+1`` is ``O D A z^t`` (``t >= 1``) and ``O D b^0`` at ``t = 1``
+        (exact). Every per-policy matrix is a sum over samples weighted by
+        ``k_v``, so all policies of a chunk come from one matrix product with
+        Khatri–Rao products of the factors.
+        """
+        T, nx, na = cost.horizon, self.n_states_, family.n_actions
+        A, B, _ = self.propagator_factors_
+        m, r = A.shape
+        n_p, n0 = Vc.shape[0], X0.shape[0]
+        KV = self.input_kernel_.gram(Vc, self.W_)                          # (n_p, m)
+        KR = np.einsum("jr,js->jrs", B, A).reshape(m, r * r)
+        M = (KV @ KR).reshape(n_p, r, r)                                    # B^T D A
+        Z = (KV @ np.einsum("jr,jn->jrn", B, KX0).reshape(m, r * n0)).reshape(n_p, r, n0)
+        OX1 = (KV @ np.einsum("ij,jn->jin", self.C_, KX0).reshape(m, nx * n0)).reshape(n_p, nx, n0)
+        OX = (KV @ np.einsum("ij,jr->jir", self.C_, A).reshape(m, nx * r)).reshape(n_p, nx, r)
+        Xhat = np.empty((n_p, T, n0, nx))
+        Ahat = np.zeros((n_p, max(T - 1, 0), n0, na))
+        Xhat[:, 0] = OX1.transpose(0, 2, 1)
+        L = OX
+        if action_cost == "observable" and T > 1:
+            ThU = self._action_readouts(family, Vc)[0] * KV[:, :, None]    # (n_p, m, n_a)
+            Ahat[:, 0] = np.einsum("pja,jn->pna", ThU, KX0)
+            L = np.concatenate([OX, np.einsum("pja,jr->par", ThU, A)], axis=1)
+        # adjoint sweep: L_t = O M^(t-1) has n_states + n_actions rows, not n_x0 columns
+        for t in range(1, T):
+            o = np.matmul(L, Z)
+            Xhat[:, t] = o[:, :nx].transpose(0, 2, 1)
+            if t < T - 1:
+                if L.shape[1] > nx:
+                    Ahat[:, t] = o[:, nx:].transpose(0, 2, 1)
+                L = np.matmul(L, M)
+        return self._accumulate(cost, family, Vc, X0, Xhat, Ahat, action_cost)
+
+    def _evaluate_dense(self, cost, Vb, X0, family, action_cost):
+        """Plain ``alpha^{t+1} = Theta (k_V ∘ (G_XY alpha^t))``, one policy at a time (a reference)."""
+        T = cost.horizon
+        KX0 = self.state_kernel_.gram(self.X_, X0)
+        KV = self.input_kernel_.gram(Vb, self.W_)
+        UY = family.outer_unchecked(self.Y_, Vb) if action_cost == "observable" else None
+        Xhat = np.empty((Vb.shape[0], T, X0.shape[0], self.n_states_))
+        Ahat = np.zeros((Vb.shape[0], max(T - 1, 0), X0.shape[0], family.n_actions))
+        for p in range(Vb.shape[0]):
+            kv = KV[p][:, None]
+            alpha = self.Theta_ @ (kv * KX0)
+            for t in range(T):
+                Xhat[p, t] = (self.Y_.T @ alpha).T
+                if UY is not None and t < T - 1:
+                    Ahat[p, t] = (UY[p].T @ alpha).T
+                if t < T - 1:
+                    alpha = self.Theta_ @ (kv * (self.GXY_ @ alpha))
+        return self._accumulate(cost, family, Vb, X0, Xhat, Ahat, action_cost)
+
+
