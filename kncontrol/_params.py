@@ -36,6 +36,8 @@ class Options:
         return isinstance(value, (str, int, float, bool, type(None))) and value in self.values
 
     def __str__(self) -> str:
+        if len(self.values) == 1:
+            return repr(self.values[0])
         return "one of " + ", ".join(repr(v) for v in self.values)
 
 
