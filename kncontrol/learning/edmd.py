@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 import warnings
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,11 +29,18 @@ from kncontrol._params import Interval, Options, ParamsMixin, check_is_fitted
 from kncontrol._validation import as_batch, check_finite
 from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
 from kncontrol.kernels.scales import pairwise_distance_quantile
+from kncontrol.learning.nystrom import nystrom_coefficients, nystrom_fit, nystrom_readout
 
 __all__ = ["KernelEDMD", "FitInfo"]
 
 SCALE_RULES = ("auto", "sparsity", "fixed")
 SELECTION_RULES = ("auto", "loo", "multistep")
+SOLVERS = ("dense", "nystrom", "auto")
+#: solver="auto" uses the Nyström estimate above this many samples (the dense fit is O(m^3) time and
+#: O(m^2) memory: 29 s and 1.9 GB at m = 5000; see comparisons/benchmarks/scale.py)
+AUTO_NYSTROM_ABOVE = 5000
+#: centres of the Nyström estimate when n_centers is None (fit O(m M^2), evaluation O(M^2) per policy-step)
+DEFAULT_N_CENTERS = 1000
 
 
 def _check_spread(arr: np.ndarray, name: str) -> None:
@@ -44,7 +52,7 @@ def _check_spread(arr: np.ndarray, name: str) -> None:
                          "distances overflow float64 (inf), so no kernel scale can be chosen. Rescale the data")
 
 
-@dataclass
+@dataclass(frozen=True)
 class FitInfo:
     """What ``fit`` chose and measured (kept as ``fit_info_``)."""
 
@@ -60,6 +68,32 @@ class FitInfo:
     seconds: float
     criterion: str = "loo"
     multistep_error: float | None = None
+
+    def summary(self) -> str:
+        """One line: the chosen scales and ridge, the selection criterion and its score, the fit time."""
+        score = (f"multi-step error {self.multistep_error:.3g}" if self.multistep_error is not None
+                 else f"LOO RMSE {self.loo_rmse:.3g}" if self.loo_rmse is not None else "no score")
+        return (f"scales: state {self.state_scale:.4g}, input {self.input_scale:.4g}; regularization "
+                f"{self.regularization:.3g} (jitter {self.jitter:.3g}); selected by {self.criterion} ({score}) "
+                f"over {len(self.selection)} candidates; condition number {self.condition_number:.3g}; Gram "
+                f"{100 * self.gram_sparsity:.1f}% zeros; {self.n_dropped_origin} origin samples dropped; "
+                f"{self.seconds:.3g} s")
+
+    def to_dict(self) -> dict:
+        """Plain numbers and lists (JSON-ready)."""
+        return {k: _plain(v) for k, v in dataclasses.asdict(self).items()}
+
+
+def _plain(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
 
 
 def _factor(H: np.ndarray):
@@ -151,6 +185,15 @@ class KernelEDMD(ParamsMixin):
         radii around the sparsity rule), ``"sparsity"`` (the paper's rule:
         Gram share of zeros = ``sparsity_target``) or ``"fixed"`` (the kernels'
         own ``scale``).
+    solver : ``"dense"`` (default: the ``m x m`` estimate above), ``"nystrom"``
+        (:mod:`kncontrol.learning.nystrom`: ``n_centers`` centres chosen among the data by
+        greedy pivoted Cholesky; ``O(m M^2)`` time, ``O(M^2)`` memory) or ``"auto"``
+        (``"nystrom"`` above ``AUTO_NYSTROM_ABOVE`` samples). With ``"nystrom"``, ``X_``,
+        ``W_``, ``Y_`` hold the centres' snapshots, ``C_`` and ``P_`` are over the centres,
+        ``A_`` and ``nystrom_`` replace ``Theta_`` and ``GXY_`` (which are not formed), and
+        the reference (``m x m``) evaluation paths are not available. Scales and
+        regularisation are selected as for ``"dense"`` (on ``selection_subsample`` samples).
+    n_centers : ``None`` (``min(m, DEFAULT_N_CENTERS)``) or the number ``M`` of Nyström centres.
     """
 
     _input_name = "w"
@@ -170,12 +213,14 @@ class KernelEDMD(ParamsMixin):
         "selection_subsample": [Interval(int, 2, None)],
         "seed": [None, Interval(int, 0, None)],
         "selection": [Options(SELECTION_RULES)],
+        "solver": [Options(SOLVERS)],
+        "n_centers": [None, Interval(int, 1, None)],
     }
 
     def __init__(self, *, state_kernel=None, input_kernel=None, regularization="auto", rank=None,
                  scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
                  regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
-                 seed=0, selection="auto"):
+                 seed=0, selection="auto", solver="dense", n_centers=None):
         self.state_kernel = state_kernel
         self.input_kernel = input_kernel
         self.regularization = regularization
@@ -188,6 +233,8 @@ class KernelEDMD(ParamsMixin):
         self.selection_subsample = selection_subsample
         self.seed = seed
         self.selection = selection
+        self.solver = solver
+        self.n_centers = n_centers
 
     # ------------------------------------------------------------ helpers
     @property
@@ -390,6 +437,10 @@ class KernelEDMD(ParamsMixin):
 
     def _finish_fit(self, X, W, Y, kx, kw, beta):
         m = X.shape[0]
+        self.solver_ = "nystrom" if self.solver == "nystrom" or (self.solver == "auto" and m > AUTO_NYSTROM_ABOVE) \
+            else "dense"
+        if self.solver_ == "nystrom":
+            return self._finish_fit_nystrom(X, W, Y, kx, kw, beta)
         KX = kx.gram(X)
         KW = kw.gram(W)
         G = KX * KW
@@ -435,6 +486,67 @@ class KernelEDMD(ParamsMixin):
                           f"(condition number {self._cond:.2e}); consider a larger regularization",
                           RuntimeWarning, stacklevel=3)
 
+    def _finish_fit_nystrom(self, X, W, Y, kx, kw, beta):
+        """The Nyström estimate (:func:`~kncontrol.learning.nystrom.nystrom_fit`) with the centres as the data."""
+        m = X.shape[0]
+        M = min(m, DEFAULT_N_CENTERS if self.n_centers is None else int(self.n_centers))
+        family = getattr(self, "family_", None)
+        # the readout of the family's basis (the observable action cost) in the same pass over the data
+        basis = family.basis_values(Y) if family is not None and family.linear_in_params else None
+        fit = nystrom_fit(X, W, Y, kx, kw, beta, n_centers=M, seed=0 if self.seed is None else self.seed,
+                          observables=None if basis is None else basis.reshape(m, -1))
+        idx = fit.center_indices
+        self._jitter = fit.jitter + fit.kcc_jitter
+        self._sparsity = fit.kmc_sparsity
+        self._cond = fit.condition_system
+        if fit.jitter > 0 or fit.kcc_jitter > 0:
+            warnings.warn(f"{type(self).__name__} (solver='nystrom'): jitter {fit.kcc_jitter:.3g} on K_CC and "
+                          f"{fit.jitter:.3g} on Phi^T Phi + m beta I were needed to factorise them",
+                          RuntimeWarning, stacklevel=3)
+        self.state_kernel_, self.input_kernel_ = kx, kw
+        self._readout_cache = None if basis is None else (family, None, fit.readouts.reshape((idx.size,) + basis.shape[1:]))
+        self._nystrom_data = (X, W, Y)
+        self.X_, self.W_, self.Y_ = X[idx], W[idx], Y[idx]
+        self.center_indices_ = idx
+        self.n_centers_ = int(idx.size)
+        self.nystrom_ = fit
+        self.regularization_ = beta + fit.jitter / m
+        self.jitter_ = self._jitter
+        self.A_ = fit.A
+        self.C_ = fit.C
+        self.P_ = fit.P
+        if self.rank is not None:
+            # G_{X_C Y} ~= Phi_C Phi_Y^T, so P ~= Phi_C (A K_mC^T Phi_Y)^T (one more pass over the data)
+            Phi, self.rank_residual_ = _pivoted_cholesky(kx, np.vstack([self.X_, Y]), int(min(self.rank, m + idx.size)))
+            self.propagator_factors_ = (Phi[: idx.size], self._observable_readout(Phi[idx.size:]), None)
+        self.n_states_ = X.shape[1]
+        self.n_inputs_ = W.shape[1]
+        self.n_samples_ = m
+        if self._cond > 1e12:
+            warnings.warn(f"{type(self).__name__}: the Nyström system Phi^T Phi + m beta I is ill-conditioned "
+                          f"(condition number {self._cond:.2e}); consider a larger regularization",
+                          RuntimeWarning, stacklevel=3)
+
+    @property
+    def _is_nystrom(self) -> bool:
+        return getattr(self, "solver_", "dense") == "nystrom"
+
+    def _successors(self) -> np.ndarray:
+        """The data's successors ``y_i`` (all ``m``; on the Nyström path ``Y_`` holds only the centres')."""
+        return self._nystrom_data[2] if self._is_nystrom else self.Y_
+
+    def _observable_readout(self, values: np.ndarray) -> np.ndarray:
+        """``Theta g(Y)`` (dense) or ``A K_mC^T g(Y)`` (Nyström) for values ``g(y_i)`` on :meth:`_successors`."""
+        if not self._is_nystrom:
+            return self.Theta_ @ values
+        X, W, _ = self._nystrom_data
+        return nystrom_readout(self.nystrom_, X, W, values, self.state_kernel_, self.input_kernel_)
+
+    def _reference_only_dense(self, what: str) -> None:
+        if self._is_nystrom:
+            raise ValueError(f"{what} is the plain m x m recursion on Theta; this {type(self).__name__} was fitted "
+                             "with solver='nystrom', which forms no m x m matrix: use the default method")
+
     # -------------------------------------------------------- prediction
     def _state_batch(self, x, name="x"):
         X, single = as_batch(x, name, self.n_states_, allow_1d_as="point")
@@ -462,6 +574,9 @@ class KernelEDMD(ParamsMixin):
     def coefficients(self, x, w) -> np.ndarray:
         """One-step RKHS coefficients ``alpha = Theta (k_X(x) ∘ k_W(w))``; shape ``(n, m)``.
 
+        With ``solver="nystrom"``: ``alpha = K_mC A k_C(x, w)``, still over all ``m`` data
+        (``alpha @ g(y)`` for values on the data's successors).
+
         Examples
         --------
         Against a direct solve with ``(G + m beta I)``, and ``x_hat+ = Y^T alpha``:
@@ -484,6 +599,9 @@ class KernelEDMD(ParamsMixin):
         self._check_fitted()
         X, _ = self._state_batch(x)
         Wq = self._input_batch(w, X.shape[0], self._input_name)
+        if self._is_nystrom:
+            Xd, Wd, _ = self._nystrom_data
+            return nystrom_coefficients(self.nystrom_, Xd, Wd, X, Wq, self.state_kernel_, self.input_kernel_)
         return self._features(X, Wq) @ self.Theta_
 
     def _accumulate(self, cost, family, Vc, X0, Xhat, Ahat, action_cost):

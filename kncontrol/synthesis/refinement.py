@@ -10,6 +10,8 @@ do, so a lab rig wrapped in Python can stand in for a simulator.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import time
 
 import numpy as np
@@ -194,6 +196,5 @@ def refine_synthesis(plant, family, cost, x0, rounds: int = 3, m_per_round: int 
         w = half * shrink ** level
         box = np.stack([np.maximum(incumbent - w, fb[:, 0]), np.minimum(incumbent + w, fb[:, 1])], axis=1)
     final = best[1]
-    final.rounds = history
-    final.seconds = dict(final.seconds, refinement_total=time.perf_counter() - t0)
-    return final
+    return dataclasses.replace(final, rounds=history,
+                               seconds=dict(final.seconds, refinement_total=time.perf_counter() - t0))

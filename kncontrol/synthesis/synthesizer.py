@@ -94,7 +94,7 @@ class TrustDiagnostics:
                 "n_sos_outliers": int(self.n_sos_outliers)}
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class SynthesisResult:
     """What :func:`synthesize` found.
 
@@ -144,6 +144,23 @@ class SynthesisResult:
         if self.diagnostics is not None:
             text += "\n" + self.diagnostics.summary()
         return text
+
+    def to_dict(self) -> dict:
+        """Plain numbers, lists and the law's own dict (JSON-ready); the candidate arrays are left out."""
+        def num(x):
+            return None if x is None else float(x)
+
+        opt = self.optimizer_result
+        return {"params": np.asarray(self.params).tolist(), "predicted_cost": num(self.predicted_cost),
+                "controller": self.controller.to_dict(), "n_candidates": int(len(self.candidates)),
+                "sos_params": np.asarray(self.sos_params).tolist(), "sos_predicted_cost": num(self.sos_predicted_cost),
+                "polish": self.polish, "stage": self.stage,
+                "stage_costs": {k: num(v) for k, v in self.stage_costs.items()},
+                "seconds": {k: num(v) for k, v in self.seconds.items()},
+                "optimizer_result": None if opt is None else opt.to_dict(),
+                "diagnostics": None if self.diagnostics is None else self.diagnostics.to_dict(),
+                "rounds": [{k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
+                           for r in self.rounds]}
 
     def __repr__(self) -> str:
         return f"SynthesisResult({self.summary()})"

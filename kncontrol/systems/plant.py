@@ -91,6 +91,20 @@ class Linearization:
     Ac: np.ndarray | None = None
     Bc: np.ndarray | None = None
 
+    def summary(self) -> str:
+        """The discrete Jacobians' spectral radius and, where known, the continuous eigenvalues' real parts."""
+        rho = float(np.max(np.abs(np.linalg.eigvals(self.A))))
+        text = f"discrete (dt = {self.dt:g}): A {self.A.shape}, B {self.B.shape}, spectral radius of A {rho:.4g}"
+        if self.Ac is not None:
+            text += f"; continuous: max Re(eig(Ac)) {float(np.max(np.linalg.eigvals(self.Ac).real)):.4g}"
+        return text
+
+    def to_dict(self) -> dict:
+        """The matrices as nested lists (JSON-ready)."""
+        return {"A": self.A.tolist(), "B": self.B.tolist(), "dt": self.dt,
+                "Ac": None if self.Ac is None else self.Ac.tolist(),
+                "Bc": None if self.Bc is None else self.Bc.tolist()}
+
     def to_statespace(self, kind: str = "discrete"):
         """Return a python-control ``StateSpace`` with full state output.
 
@@ -126,7 +140,7 @@ class Linearization:
         raise ValueError(f"kind must be 'discrete' or 'continuous'; got {kind!r}")
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class SimulationResult:
     """Closed-loop trajectories of a plant under one controller.
 
@@ -150,6 +164,20 @@ class SimulationResult:
     @property
     def n_orbits(self) -> int:
         return self.states.shape[0]
+
+    def summary(self) -> str:
+        """Orbits, steps, the identity-weight cost per orbit, time per controller call and failures."""
+        J = self.total_cost()
+        t = self.compute_times
+        return (f"{self.n_orbits} orbits x {self.steps} steps (dt = {self.dt:g}); cost (identity weights) "
+                f"median {float(np.median(J)):.4g}, max {float(np.max(J)):.4g}; controller call median "
+                f"{1e6 * float(np.median(t)) if t.size else float('nan'):.3g} us; {self.failures} failures")
+
+    def to_dict(self) -> dict:
+        """Arrays as nested lists (JSON-ready)."""
+        return {"states": self.states.tolist(), "actions": self.actions.tolist(),
+                "compute_times": self.compute_times.tolist(), "dt": self.dt, "failures": int(self.failures),
+                "messages": list(self.messages)}
 
     @property
     def steps(self) -> int:
