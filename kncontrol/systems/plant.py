@@ -14,6 +14,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
+from kncontrol.protocols import Controller
 from kncontrol._validation import (
     SolverError,
     as_array,
@@ -561,9 +562,9 @@ class Plant:
         Parameters
         ----------
         x0 : (n_states,) or (n_orbits, n_states)
-        controller : callable mapping a state ``(n_states,)`` to an action.
-            Controllers with ``supports_batch = True`` are called once per step
-            on the whole batch of orbits.
+        controller : a :class:`~kncontrol.Controller`, or any callable mapping a state
+            ``(n_states,)`` to an action. A Controller whose ``supports_batch`` is True is
+            called once per step on the whole batch of orbits; a plain callable once per orbit.
         steps : number of steps.
         clip : saturate actions to ``a_bounds`` before applying them.
         on_error : ``"raise"`` or ``"record"`` (hold the previous action,
@@ -594,7 +595,7 @@ class Plant:
             raise TypeError(f"controller must be callable as controller(x) -> a; got {type(controller).__name__}")
         self.check_states(X0, "x0")
         if batch is None:
-            batch = bool(getattr(controller, "supports_batch", False))
+            batch = isinstance(controller, Controller) and bool(controller.supports_batch)
         n = X0.shape[0]
         states = np.empty((n, steps + 1, self.n_states))
         actions = np.zeros((n, steps, self.n_actions))
