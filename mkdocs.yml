@@ -14,6 +14,7 @@ strict: true
 
 theme:
   name: material
+  font: false            # no web fonts from Google: the site renders offline
   features:
     - navigation.sections
     - navigation.top
@@ -39,6 +40,9 @@ markdown_extensions:
   - pymdownx.highlight:
       anchor_linenums: true
   - pymdownx.inlinehilite
+  # Formulas: arithmatex marks them (generic mode: \(...\) and \[...\] in
+  # span/div.arithmatex) and the hook below turns them into MathML at build
+  # time, so pages render their equations without JavaScript or a network.
   - pymdownx.arithmatex:
       generic: true
   # Tutorial scripts, their recorded output and the generated comparison table
@@ -48,9 +52,16 @@ markdown_extensions:
       base_path: ["."]
       check_paths: true
 
-extra_javascript:
-  - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+# TeX -> MathML (latex2mathml) for the Markdown pages, the docstrings' :math:
+# roles and the table of contents; a formula it cannot convert stops the build.
+hooks:
+  - docs/hooks/tex_mathml.py
+extra_css:
+  - stylesheets/mathml.css
+
+# The hook's source is not part of the site.
+exclude_docs: |
+  /hooks/
 
 plugins:
   - search
@@ -112,6 +123,7 @@ nav:
       - Koopman MPC: koopman_mpc.md
       - Landau–Stuart motivation (§1.1–1.2): studies/landau-stuart.md
   - When to trust a synthesized law: trust.md
+  - Architecture: architecture.md
   - Performance: performance.md
   - Conventions: conventions.md
   - Mutation testing: mutation.md
@@ -126,7 +138,8 @@ nav:
       - Synthesis: api/synthesis.md
       - Explicit controllers: api/controller.md
       - Kernel sum-of-squares: api/optimize.md
-      - Baselines: api/baselines.md
+      - Controllers: api/baselines.md
+      - Protocols: api/protocols.md
       - Diagnostics: api/diagnostics.md
       - Comparison: api/compare.md
       - Errors and warnings: api/errors.md

@@ -30,7 +30,7 @@ def main(argv=None):
 
     from kncontrol import InputStateKoopman, sample_open_loop
     from kncontrol.learning.diagnostics import lifted_spectral_radius, true_costs
-    from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+    from kncontrol.kernels import LinearRadialKernel, RadialKernel
     from comparisons.studies.cstr_synthesis import cstr_cost
 
     warnings.simplefilter("ignore", RuntimeWarning)      # the radial models' conditioning warning

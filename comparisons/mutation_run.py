@@ -56,17 +56,23 @@ KILLS_FILE = "tests/test_mutation_kills.py"
 
 # module key -> (source path, test files that exercise it); the module's own doctests are added.
 MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
-    "kernels": ("kncontrol/kernels.py", ("tests/test_kernels.py", "tests/test_scales.py")),
+    "wendland": ("kncontrol/kernels/wendland.py", ("tests/test_kernels.py", "tests/test_scales.py")),
+    "kernels": ("kncontrol/kernels/radial.py", ("tests/test_kernels.py", "tests/test_scales.py")),
     "edmd": (
-        "kncontrol/edmd.py",
+        "kncontrol/learning/edmd.py",
         ("tests/test_koopman_nemytskii.py", "tests/test_trust.py", "tests/test_input_state.py"),
     ),
     "operators": (
-        "kncontrol/operators.py",
+        "kncontrol/learning/koopman_nemytskii.py",
         ("tests/test_koopman_nemytskii.py", "tests/test_trust.py", "tests/test_input_state.py"),
     ),
+    "policy_evaluation": (
+        "kncontrol/learning/policy_evaluation.py",
+        ("tests/test_koopman_nemytskii.py", "tests/test_trust.py"),
+    ),
     "kernel_sos": ("kncontrol/optimize/kernel_sos.py", ("tests/test_kernel_sos.py",)),
-    "synthesis": ("kncontrol/synthesis.py", ("tests/test_synthesis_export.py", "tests/test_trust.py")),
+    "sos_dual": ("kncontrol/optimize/dual.py", ("tests/test_kernel_sos.py",)),
+    "synthesis": ("kncontrol/synthesis/synthesizer.py", ("tests/test_synthesis_export.py", "tests/test_trust.py")),
 }
 
 _ARITH = {"Add", "Sub", "Mul", "Div", "FloorDiv", "Mod", "Pow"}

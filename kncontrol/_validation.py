@@ -31,6 +31,7 @@ __all__ = [
     "check_no_kwargs",
     "check_positive",
     "check_writable_folder",
+    "check_seed",
 ]
 
 
@@ -296,3 +297,29 @@ def check_writable_folder(path, name: str) -> Path:
         what = "is not writable" if probe == target else f"cannot be created: {probe} is not writable"
         raise ValueError(f"{name}: expected a writable folder; got {str(path)!r} ({what})")
     return target
+
+
+def check_seed(seed, name: str = "seed", *, allow_none: bool = True):
+    """``seed`` if it is an integer >= 0 (or ``None`` when allowed: numpy's seed contract), else a named error.
+
+    Examples
+    --------
+    >>> check_seed(3), check_seed(None)
+    (3, None)
+    >>> check_seed(-1)
+    Traceback (most recent call last):
+        ...
+    ValueError: seed must be None or an integer >= 0; got -1
+    >>> check_seed(None, allow_none=False)
+    Traceback (most recent call last):
+        ...
+    TypeError: seed must be an integer >= 0; got NoneType None
+    """
+    what = "None or an integer >= 0" if allow_none else "an integer >= 0"
+    if seed is None and allow_none:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"{name} must be {what}; got {type(seed).__name__} {seed!r}")
+    if seed < 0:
+        raise ValueError(f"{name} must be {what}; got {seed!r}")
+    return seed

@@ -6,6 +6,7 @@ L-BFGS-B on the condensed cost, the discrete LQR by scipy's DARE solver, and
 the Radau IIA collocation map (do-mpc's discretisation) by Newton's method.
 """
 import shutil
+from collections import Counter
 import subprocess
 import sys
 
@@ -111,7 +112,7 @@ def test_mpc_equals_finite_horizon_lqr_on_linear_plant(kind, atol):
         np.testing.assert_allclose(a, -K0 @ x, atol=atol, rtol=0)
         x = A_LIN @ x + B_LIN @ a
     assert mpc.failures == 0 and len(mpc.stats) == 4
-    assert np.all(np.abs(mpc._plan_actions) < 100)  # no constraint was active
+    assert np.all(np.abs(mpc.last_plan.actions) < 100)  # no constraint was active
 
 
 @pytest.mark.parametrize("kind", ["linear", "sqp"])
@@ -143,7 +144,7 @@ def test_constrained_linear_problem_against_lbfgsb():
     for kind, atol in (("linear", 1e-6), ("sqp", 1e-6), ("ipopt", 1e-6)):
         mpc = _mpc(kind, plant, cost)
         mpc(x0)
-        np.testing.assert_allclose(mpc._plan_actions[:, 0], ref, atol=atol, err_msg=kind)
+        np.testing.assert_allclose(mpc.last_plan.actions[:, 0], ref, atol=atol, err_msg=kind)
 
 
 def test_linear_mpc_state_constraints_hold():
@@ -153,11 +154,11 @@ def test_linear_mpc_state_constraints_hold():
     x0 = np.array([0.45, 0.5])
     free = LinearMPC(linear_plant(), cost)
     free(x0)
-    assert np.abs(free._plan_states[1:]).max() > 0.6  # the unconstrained plan leaves the box
+    assert np.abs(free.last_plan.states[1:]).max() > 0.6  # the unconstrained plan leaves the box
     mpc = LinearMPC(plant, cost, state_constraints=True)
     mpc(x0)
     assert mpc.failures == 0
-    assert np.abs(mpc._plan_states[1:]).max() <= 0.6 + 1e-7
+    assert np.abs(mpc.last_plan.states[1:]).max() <= 0.6 + 1e-7
 
 
 def test_nmpc_state_constraints_sqp_and_ipopt_agree(cstr_plant):
@@ -169,8 +170,8 @@ def test_nmpc_state_constraints_sqp_and_ipopt_agree(cstr_plant):
         mpc = NonlinearMPC(cstr_plant, cost, solver=solver, state_constraints=True)
         mpc(x0)
         assert mpc.failures == 0
-        assert np.all(np.abs(mpc._plan_states[1:]) <= 0.25 + 1e-7)
-        plans.append(mpc._plan_actions)
+        assert np.all(np.abs(mpc.last_plan.states[1:]) <= 0.25 + 1e-7)
+        plans.append(mpc.last_plan.actions)
     assert np.isclose(plans[0][0, 0], -0.180983, atol=1e-6)  # unconstrained: -0.121
     np.testing.assert_allclose(plans[0], plans[1], atol=1e-6)  # IPOPT's interior-point tol 1e-8
 
@@ -203,7 +204,7 @@ def test_nmpc_backends_agree_on_cstr(cstr_plant):
         d_same.append(np.abs(same_model(x) - a).max())
         d_colloc.append(np.abs(colloc(x) - a).max())
         # discretisation gap along the optimal plan: RK4 (4 substeps) vs Radau IIA
-        for xk, ak in zip(ref._plan_states[:-1], ref._plan_actions):
+        for xk, ak in zip(ref.last_plan.states[:-1], ref.last_plan.actions):
             delta = max(delta, np.abs(cstr_plant.step(xk, ak) - radau2_step(xk, float(ak[0]))).max())
         x = cstr_plant.step(x, a)
     # Same NLP (do-mpc on F): agreement to the IPOPT tolerance.
@@ -245,8 +246,7 @@ def test_nmpc_does_not_lose_to_lqr_on_cstr(cstr_plant):
     for x0 in ([0.25, -0.25], [-0.2, 0.15]):
         costs = []
         for ctrl in (mpc, K):
-            if hasattr(ctrl, "reset"):
-                ctrl.reset()
+            ctrl.reset()
             r = cstr_plant.simulate(x0, ctrl, 50)
             costs.append(float(np.sum(r.states ** 2) + np.sum(r.actions ** 2) + np.sum(ctrl(r.states[0, -1]) ** 2)))
         assert costs[0] <= costs[1] * (1 + 1e-6)
@@ -262,7 +262,7 @@ def test_nmpc_multistart_finds_one_optimum(cstr_plant):
         out = mpc.plan(x0, (rng.uniform(-1, 1, (16, 2)), rng.uniform(-1, 1, (15, 1))))
         assert out.success
         np.testing.assert_allclose(out.actions, ref.actions, atol=1e-7)
-    assert mpc.stats == []  # plan() records nothing
+    assert len(mpc.stats) == 0  # plan() records nothing
 
 
 # ------------------------------------------------------ failures, stats
@@ -273,21 +273,21 @@ def test_solver_exception_is_recorded_and_falls_back(cstr_plant, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("solver exploded")
 
-    good = mpc._impl.qp.solve
-    monkeypatch.setattr(mpc._impl.qp, "solve", boom)
+    good = mpc.engine.qp.solve
+    monkeypatch.setattr(mpc.engine.qp, "solve", boom)
     a0 = mpc(x)  # no plan yet: the LQR action
     np.testing.assert_allclose(a0, -mpc.lqr_gain @ x, atol=1e-14)
     rec = mpc.stats[-1]
     assert (rec["success"], rec["status"], rec["fallback"]) == (False, "exception", "lqr")
     assert "solver exploded" in rec["message"]
-    monkeypatch.setattr(mpc._impl.qp, "solve", good)
+    monkeypatch.setattr(mpc.engine.qp, "solve", good)
     mpc(x)
-    plan = mpc._plan_actions.copy()
-    monkeypatch.setattr(mpc._impl.qp, "solve", boom)
+    plan = mpc.last_plan.actions.copy()
+    monkeypatch.setattr(mpc.engine.qp, "solve", boom)
     a2 = mpc(x)  # the next action of the last plan
     np.testing.assert_allclose(a2, plan[1])
     assert mpc.stats[-1]["fallback"] == "shift"
-    assert mpc.failures == 2 and mpc.summary()["fallbacks"] == {"lqr": 1, "shift": 1}
+    assert mpc.failures == 2 and mpc.stats.fallback_counts() == {"lqr": 1, "shift": 1}
     # a closed loop with a failing solver runs to the end
     r = cstr_plant.simulate(x, mpc, 3)
     assert r.failures == 0 and mpc.failures == 5
@@ -323,12 +323,13 @@ def test_reset_summary_and_interface(cstr_plant):
     first = mpc(x0)
     assert first.shape == (1,)
     cstr_plant.simulate(x0, mpc, 3)
-    s = mpc.summary()
-    assert s["steps"] == 4 and s["failures"] == 0 and s["status_counts"] == {"converged": 4}
-    assert s["time_median_s"] > 0 and s["iterations_mean"] >= 1
+    s = mpc.stats
+    assert s.steps == 4 and s.failures == 0 and Counter(r["status"] for r in s) == {"converged": 4}
+    assert s.median_time_s > 0 and s.iterations >= s.steps
+    assert mpc.summary().startswith("nmpc-casadi (NonlinearMPC, horizon 10): 4 steps, 0 failed solves")
     assert {"time_s", "iterations", "status", "success", "objective"} <= set(mpc.stats[0])
     mpc.reset()
-    assert mpc.stats == [] and mpc._plan_actions is None
+    assert len(mpc.stats) == 0 and mpc.last_plan.actions is None
     np.testing.assert_allclose(mpc(x0), first, atol=1e-12)  # cold start again
     with pytest.raises(ValueError, match="one state of shape"):
         mpc(np.zeros((2, 2)))

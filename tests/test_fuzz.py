@@ -70,12 +70,12 @@ from kncontrol import (
     sample_snapshots,
     synthesize,
 )
-from kncontrol.kernels.wendland import (
+from kncontrol.kernels import (
     LinearRadialKernel,
     ProductKernel,
     RadialKernel,
     Wendland,
-    kernel_from_params,
+    kernel_from_dict,
     wendland_by_recursion,
 )
 from kncontrol.data.snapshots import Snapshots
@@ -1088,7 +1088,7 @@ CASES += [
                                                                                  np.zeros((4, 2, 1)))).map(
             lambda b: Bad(b.value, b.must, "centres")),
     }, examples=80),
-    Case("kernel_from_params", lambda ctx, d: kernel_from_params(d), dict(d=RadialKernel(dim=2).get_params()), {
+    Case("kernel_from_dict", lambda ctx, d: kernel_from_dict(d), dict(d=RadialKernel(dim=2).to_dict()), {
         "d": st.one_of(
             bads(None, [1], "RadialKernel", {"type": "Gaussian"}, {"type": "RadialKernel", "zz_bogus": 1},
                  {"type": "LinearRadialKernel"}, {"type": "LinearRadialKernel", "radial": 5},

@@ -6,7 +6,7 @@ import pytest
 from kncontrol import (InputStateKoopman, NotFittedError, Plant, QuadraticCost, Snapshots, sample_open_loop,
                        sample_snapshots)
 from kncontrol.learning.input_state import kernel_derivatives
-from kncontrol.kernels.wendland import LinearRadialKernel, ProductKernel, RadialKernel
+from kncontrol.kernels import LinearRadialKernel, ProductKernel, RadialKernel
 from models import cstr
 from tolerances import dot_condition, reassociation_rtol
 

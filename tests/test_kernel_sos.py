@@ -1,4 +1,4 @@
-"""Tests of the kernel sum-of-squares optimiser (kncontrol.optimize.kernel_sos).
+"""Tests of the kernel sum-of-squares optimiser (kncontrol.optimize: kernel_sos, dual, result, ...).
 
 Layers: exact references (multimodal test functions with known global minima
 in 1-3 dimensions, a 4-D function with a known minimiser where the method
@@ -10,6 +10,8 @@ non-finite values), the checks behind ``success``, and every error path.
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 import warnings
 
 import newton_sos
@@ -23,6 +25,9 @@ from scipy.stats import qmc
 import kncontrol
 from kncontrol.optimize import kernel_sos as ks
 from kncontrol.optimize import KernelSOSResult, default_kernel_scale, estimate_nu, kernel_sos_minimize
+from kncontrol.optimize.checks import GAP_TOL
+from kncontrol.optimize.inputs import outlier_fence
+from kncontrol.optimize.parameters import LOO_MULTIPLES
 
 
 # --------------------------------------------------------------------------- #
@@ -113,7 +118,7 @@ def test_known_global_minima(case):
     # agrees with the true function (styblinski-tang-2d and two-basin-3d: z is
     # truly worse than the best sample, by 0.08 and 0.011 > z_tolerance).
     assert res.converged and res.certificate_ok and res.z_in_bounds and res.basin_ok, res.status
-    true_gap = fun(res.minimizer[None, :])[0] - f.min()
+    true_gap = fun(res.sos_centre[None, :])[0] - f.min()
     assert res.z_not_worse == bool(true_gap <= res.z_tolerance), (name, true_gap, res.z_tolerance)
     assert res.success == res.z_not_worse
     assert res.n_outliers == 0 and res.n_nonfinite == 0
@@ -121,7 +126,7 @@ def test_known_global_minima(case):
     rng, width = np.ptp(f), np.max(box[:, 1] - box[:, 0])
     assert abs(res.minimum - fstar) <= tol_min * rng, name
     assert abs(res.nu0_minimum - fstar) <= tol_min * rng, name
-    assert np.linalg.norm(res.minimizer - xstar) <= tol_z * width, name
+    assert np.linalg.norm(res.sos_centre - xstar) <= tol_z * width, name
     assert np.linalg.norm(res.polished_minimizer - xstar) <= tol_pol * width, name
     assert abs(res.polished_minimum - fstar) <= tol_min * rng, name
     # eq. (rudi) certifies values - c >= 0 at the samples: c is below the best sample.
@@ -136,11 +141,11 @@ def test_result_carries_units_and_diagnostics(case):
     assert res.alpha.shape == (X.shape[0],)
     assert res.alpha.sum() == pytest.approx(1.0, abs=1e-10)
     np.testing.assert_allclose(res.dual_mean, X.T @ res.alpha, atol=1e-12)
-    np.testing.assert_allclose(res.minimizer, res.dual_mean)
+    np.testing.assert_allclose(res.sos_centre, res.dual_mean)
     assert res.newton_decrement <= res.tol
     assert res.iterations <= res.total_iterations
     # lower_bound is the paper's c of eq. (rudi.2) in the caller's coordinates.
-    z = res.minimizer
+    z = res.sos_centre
     assert res.lower_bound == pytest.approx(res.minimum + 0.5 * res.nu * z @ z, rel=1e-12, abs=1e-12)
     text = repr(res)
     for key in ("minimum", "minimizer", "polished", "nu =", "iterations", "success"):
@@ -160,7 +165,7 @@ def test_downstream_bowl_minimizer_precision(kernel_scale, tol_z):
     xstar, fstar = _truth(_bowl, [0.3, -0.4])
     res = kernel_sos_minimize(X, _bowl(X), kernel_scale=kernel_scale, bounds=box)
     assert res.success, res.status
-    assert np.linalg.norm(res.minimizer - xstar) <= tol_z * 2.0
+    assert np.linalg.norm(res.sos_centre - xstar) <= tol_z * 2.0
     assert np.linalg.norm(res.polished_minimizer - xstar) <= 1e-3 * 2.0
     assert abs(res.polished_minimum - fstar) <= 1e-4
 
@@ -172,7 +177,7 @@ def test_loo_kernel_scale_is_a_candidate_within_the_diameter():
     X = _sobol(box, 7)
     res = kernel_sos_minimize(X, _bowl(X), kernel_scale="loo", nu=0.0, polish=False)
     median = default_kernel_scale(X)
-    assert min(abs(res.kernel_scale / median - m) for m in ks._LOO_MULTIPLES) < 1e-9
+    assert min(abs(res.kernel_scale / median - m) for m in LOO_MULTIPLES) < 1e-9
     assert res.kernel_scale <= pdist(X).max()
     fixed = kernel_sos_minimize(X, _bowl(X), kernel_scale=0.7, nu=0.0, polish=False)
     assert fixed.kernel_scale == 0.7 and float(fixed.kernel.scale) == 0.7
@@ -222,9 +227,9 @@ def test_kernel_sos_beats_the_best_sample_in_4d(seed):
     e_best = np.linalg.norm(res.sample_minimizer - _X4)
     np.testing.assert_array_equal(res.sample_minimizer, X[np.argmin(f)])
     assert res.sample_minimum == f.min() > 0.0
-    e_z = np.linalg.norm(res.minimizer - _X4)
+    e_z = np.linalg.norm(res.sos_centre - _X4)
     assert e_z < e_best
-    assert _quad_cos_4d(res.minimizer[None, :])[0] < f.min()
+    assert _quad_cos_4d(res.sos_centre[None, :])[0] < f.min()
     e_pol = np.linalg.norm(res.polished_minimizer - _X4)
     assert e_pol <= 0.25 * e_best
     assert _quad_cos_4d(res.polished_minimizer[None, :])[0] <= 0.1 * f.min()
@@ -246,18 +251,18 @@ def test_outlier_fence_matches_a_hand_computation():
     f = rng.standard_normal(101)
     f[[7, 40]] = [50.0, 1e6]
     q1, q3 = np.percentile(f, [25, 75])
-    level, spread, rule, above = ks._outlier_fence(f, 10.0)
+    level, spread, rule, above = outlier_fence(f, 10.0)
     assert rule == "IQR" and spread == pytest.approx(q3 - q1) and level == pytest.approx(q3 + 10 * (q3 - q1))
     assert np.flatnonzero(above).tolist() == [7, 40]
     # Zero IQR (a plateau on 80% of the samples): the 10-90% range, above Q90.
     g = np.concatenate([np.zeros(80), np.linspace(1.0, 4.0, 20)])
-    level, spread, rule, above = ks._outlier_fence(g, 10.0)
+    level, spread, rule, above = outlier_fence(g, 10.0)
     q10, q90 = np.percentile(g, [10, 90])
     assert rule == "10-90% range" and level == pytest.approx(q90 + 10 * (q90 - q10)) and not above.any()
     # One value from the 10% to the 90% quantile: no fence.
     h = np.concatenate([np.zeros(90), [1.0, 1e9]])
-    assert ks._outlier_fence(h, 10.0)[0] == np.inf
-    assert ks._outlier_fence(f, None)[0] == np.inf
+    assert outlier_fence(h, 10.0)[0] == np.inf
+    assert outlier_fence(f, None)[0] == np.inf
 
 
 @pytest.mark.parametrize("rank", [0, 128, 255])
@@ -288,11 +293,11 @@ def test_one_outlier_value_is_left_out(rank):
     assert res.value_scale == pytest.approx(np.ptp(np.delete(f, i)))
     keep = np.arange(X.shape[0]) != i
     ref = kernel_sos_minimize(X[keep], f[keep], bounds=box)
-    np.testing.assert_allclose(res.minimizer, ref.minimizer, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.sos_centre, ref.sos_centre, rtol=0, atol=1e-12)
     np.testing.assert_allclose(res.polished_minimizer, ref.polished_minimizer, rtol=0, atol=1e-9)
     assert res.minimum == pytest.approx(ref.minimum, abs=1e-12)
     assert res.success == ref.success
-    assert np.linalg.norm(res.minimizer - _X3) <= h
+    assert np.linalg.norm(res.sos_centre - _X3) <= h
     assert np.linalg.norm(res.polished_minimizer - _X3) <= 0.5 * h
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -309,7 +314,7 @@ def test_outlier_free_data_give_the_plain_range_scaling():
     b = kernel_sos_minimize(X, f, polish=False, outlier_fence=None)
     assert a.n_outliers == 0 and a.outlier_level < np.inf and b.outlier_level == np.inf
     assert a.value_scale == b.value_scale == np.ptp(f)
-    np.testing.assert_array_equal(a.minimizer, b.minimizer)
+    np.testing.assert_array_equal(a.sos_centre, b.sos_centre)
     assert a.minimum == b.minimum
 
 
@@ -326,7 +331,7 @@ def test_nonfinite_values_are_left_out_and_counted():
     assert "3 non-finite" in res.status
     keep = np.setdiff1d(np.arange(X.shape[0]), bad)
     ref = kernel_sos_minimize(X[keep], f[keep], bounds=box)
-    np.testing.assert_allclose(res.minimizer, ref.minimizer, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.sos_centre, ref.sos_centre, rtol=0, atol=1e-12)
     assert res.minimum == pytest.approx(ref.minimum, abs=1e-12)
     assert res.value_offset == pytest.approx(f[keep].min())
 
@@ -339,7 +344,7 @@ def test_success_false_names_the_failed_check_max_iter():
     with pytest.warns(RuntimeWarning, match="maximum number of iterations"):
         res = kernel_sos_minimize(X, forrester(X), max_iter=1, polish=False)
     assert not res.success and not res.converged and "converged" in res.failed_checks
-    assert res.minimizer is None and res.z_in_bounds is None      # nu > 0 never attempted
+    assert res.sos_centre is None and res.minimizer is None and res.z_in_bounds is None   # nu > 0 never attempted
 
 
 def test_success_false_names_the_failed_check_nu_too_large():
@@ -351,7 +356,7 @@ def test_success_false_names_the_failed_check_nu_too_large():
     assert res.converged and res.certificate_ok and res.z_in_bounds
     assert res.basin_ok is False and "basin_ok" in res.failed_checks and not res.success
     # The parabola vertex m lies below the nu = 0 bound by more than 1% of the range.
-    assert (res.nu0_minimum - res.minimum) / np.ptp(f) > ks._GAP_TOL
+    assert (res.nu0_minimum - res.minimum) / np.ptp(f) > GAP_TOL
 
 
 def test_success_false_names_the_failed_check_z_outside_bounds():
@@ -369,7 +374,7 @@ def test_success_false_names_the_failed_check_z_outside_bounds():
     with pytest.warns(RuntimeWarning, match="lies outside bounds"):
         res = kernel_sos_minimize(X, f, nu=estimate_nu(X, f, fraction=1.0), bounds=box)
     assert res.converged and res.certificate_ok
-    assert res.minimizer[0] > 1.0
+    assert res.sos_centre[0] > 1.0
     assert res.z_in_bounds is False and "z_in_bounds" in res.failed_checks and not res.success
 
 
@@ -382,7 +387,7 @@ def test_success_false_when_z_is_worse_than_the_best_sample():
     with pytest.warns(RuntimeWarning, match="no better than the best sample"):
         res = kernel_sos_minimize(X, f, bounds=box)
     assert res.failed_checks == ["z_not_worse"] and not res.success
-    true_gap = fun(res.minimizer[None, :])[0] - f.min()
+    true_gap = fun(res.sos_centre[None, :])[0] - f.min()
     assert true_gap > res.z_tolerance
     assert res.z_value_vs_best_sample == pytest.approx(true_gap, rel=0.1)
     assert res.z_tolerance == pytest.approx(1e-3 * res.value_spread)
@@ -399,6 +404,75 @@ def test_checks_and_summary_line():
     zero = kernel_sos_minimize(u, (u - 0.3) ** 2, nu=0.0, polish=False)
     assert zero.success and zero.checks["z_in_bounds"] is None and zero.polish_start is None
     assert "checks behind success" in repr(res)
+
+
+# --------------------------------------------------------------------------- #
+# The result: best estimate, frozen, to_dict
+# --------------------------------------------------------------------------- #
+def test_minimizer_is_the_better_of_the_polish_and_the_parabola_centre(case):
+    """``minimizer`` is the polished point when its interpolant value is at most z's, else z.
+
+    On every test function the polish won, and it is the better point on the true function
+    too: measured J(minimizer) - J* = 4e-14..0.02 against J(z) - J* = 6e-4..0.22, and
+    |minimizer - x*| <= tol_pol * width (asserted in test_known_global_minima).
+    """
+    name, X, f, box, xstar, fstar, tols, res = case
+    fun = CASES[name][0]
+    assert res.polished_minimum <= res.z_interpolant_value
+    assert res.minimizer_source == "polish" and res.minimizer is res.polished_minimizer
+    assert fun(res.minimizer[None, :])[0] < fun(res.sos_centre[None, :])[0]
+    lines = res.summary().splitlines()
+    assert lines[2].startswith("  minimizer   = [") and f"polished from {res.polish_start}" in lines[2]
+    assert lines[3].startswith("  sos_centre  = [")
+
+
+def test_minimizer_without_polish_is_the_parabola_centre_and_with_nu_zero_the_polished_point():
+    u = np.linspace(-1.0, 1.0, 21)
+    f = (u - 0.3) ** 2
+    raw = kernel_sos_minimize(u, f, bounds=[(-1.0, 1.0)], polish=False)
+    assert raw.minimizer_source == "sos_centre" and raw.polished_minimizer is None
+    np.testing.assert_array_equal(raw.minimizer, raw.sos_centre)
+    np.testing.assert_allclose(raw.sos_centre, raw.alpha @ u[:, None], rtol=0, atol=1e-15)
+    zero = kernel_sos_minimize(u, f, bounds=[(-1.0, 1.0)], nu=0.0)
+    assert zero.sos_centre is None and zero.minimizer_source == "polish"
+    assert zero.polish_start in ("dual_mean", "best_sample")
+    # x* = 0.3: the interpolant's minimiser lies within 1% of the grid spacing 0.1 (measured 7.8e-4)
+    assert abs(zero.minimizer[0] - 0.3) <= 1e-3
+
+
+def test_result_is_frozen():
+    u = np.linspace(-1.0, 1.0, 21)
+    res = kernel_sos_minimize(u, (u - 0.3) ** 2, nu=0.0, polish=False)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        res.minimum = 0.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        res.minimizer = np.zeros(1)
+
+
+def test_to_dict_is_json_and_holds_every_field():
+    from kncontrol.kernels import kernel_from_dict
+
+    X = _sobol([(-1.0, 1.0)] * 2, 6)
+    f = _bowl(X)
+    f[[4, 9]] = [np.nan, 1e6]
+    res = kernel_sos_minimize(X, f, bounds=[(-1.0, 1.0)] * 2)
+    d = json.loads(json.dumps(res.to_dict(), allow_nan=False))
+    names = {fld.name for fld in dataclasses.fields(res)}
+    assert set(d) == names | {"checks", "failed_checks"}
+    assert d["minimum"] == res.minimum and d["nu"] == res.nu and d["status"] == res.status
+    assert d["alpha"] == res.alpha.tolist() and d["points"] == res.points.tolist()
+    assert d["minimizer"] == res.minimizer.tolist() and d["sos_centre"] == res.sos_centre.tolist()
+    assert d["nonfinite_index"] == [4] and d["outlier_index"] == [9] and d["bounds"] == [[-1.0, 1.0]] * 2
+    assert d["checks"] == res.checks and d["failed_checks"] == res.failed_checks
+    assert d["nu_history"] == json.loads(json.dumps(res.nu_history))
+    assert kernel_from_dict(d["kernel"]) == res.kernel
+    # Non-finite numbers become None (JSON has none): no fence -> outlier_level inf.
+    free = kernel_sos_minimize(X[:20], _bowl(X[:20]), nu=0.0, polish=False, outlier_fence=None)
+    d0 = free.to_dict()
+    assert free.outlier_level == np.inf and d0["outlier_level"] is None and d0["minimizer"] is None
+    # A callable kernel has no to_dict: its repr is stored.
+    kern = lambda A, B: np.exp(-cdist(A, B) / 0.5)        # noqa: E731
+    assert kernel_sos_minimize(X[:20], _bowl(X[:20]), kern, nu=0.0, polish=False).to_dict()["kernel"] == repr(kern)
 
 
 # --------------------------------------------------------------------------- #
@@ -498,7 +572,7 @@ def test_value_normalisation_is_equivariant():
     assert b.value_scale == pytest.approx(1e6 * a.value_scale)
     assert b.minimum == pytest.approx(1e6 * a.minimum - 3e7, rel=1e-9)
     assert b.nu == pytest.approx(1e6 * a.nu, rel=1e-9)
-    np.testing.assert_allclose(a.minimizer, b.minimizer, atol=1e-9)
+    np.testing.assert_allclose(a.sos_centre, b.sos_centre, atol=1e-9)
     assert b.primal_residual <= 1e-6 * b.value_scale and a.primal_residual <= 1e-6 * a.value_scale
 
 
@@ -508,12 +582,12 @@ def test_translation_invariance_of_the_minimizer():
     shift = np.array([10.0, -7.0])
     a = kernel_sos_minimize(X, f, nu=1.0, polish=False)
     b = kernel_sos_minimize(X + shift, f, nu=1.0, polish=False)
-    np.testing.assert_allclose(b.minimizer, a.minimizer + shift, atol=1e-8)
+    np.testing.assert_allclose(b.sos_centre, a.sos_centre + shift, atol=1e-8)
     assert b.minimum == pytest.approx(a.minimum, abs=1e-10)
 
 
 def test_default_kernel_is_wendland_k2_with_sobolev_order_above_d_over_2_plus_2():
-    from kncontrol.kernels.wendland import RadialKernel
+    from kncontrol.kernels import RadialKernel
 
     for d in (1, 2, 3):
         X = _sobol([(-1.0, 1.0)] * d, 5)
@@ -526,8 +600,8 @@ def test_default_kernel_is_wendland_k2_with_sobolev_order_above_d_over_2_plus_2(
 
 
 def test_default_kernel_scale_rule():
-    from kncontrol.kernels.scales import pairwise_distance_quantile, sparsity
-    from kncontrol.kernels.wendland import RadialKernel
+    from kncontrol.kernels import pairwise_distance_quantile, sparsity
+    from kncontrol.kernels import RadialKernel
 
     X = _sobol([(0.0, 1.0)] * 2, 8)
     s = default_kernel_scale(X)
@@ -547,7 +621,7 @@ def test_default_kernel_scale_rule():
 
 
 def test_custom_kernel_object_and_callable_agree():
-    from kncontrol.kernels.wendland import RadialKernel
+    from kncontrol.kernels import RadialKernel
 
     X = _sobol([(0.0, 1.0)], 6)
     f = forrester(X)
@@ -618,7 +692,7 @@ def test_auto_nu_shrinks_after_a_failed_basin_check(monkeypatch):
     assert len(tried) >= 2 and not res.nu_history[1]["passed"]
     np.testing.assert_allclose(np.array(tried[1:]) / np.array(tried[:-1]), ks.NU_SHRINK)
     assert res.success and res.nu == pytest.approx(tried[-1])
-    assert abs(res.minimizer[0] - 0.757249) < 0.01
+    assert abs(res.sos_centre[0] - 0.757249) < 0.01
     assert "reduced" in res.status
 
 
@@ -626,7 +700,7 @@ def test_two_equal_basins_give_nu_zero():
     """No unique minimiser: the secant rule returns 0 and eq. (rudi) is solved."""
     u = np.linspace(-1.5, 1.5, 61)
     res = kernel_sos_minimize(u, (u ** 2 - 1) ** 2, polish=False)
-    assert res.nu == 0.0 and res.minimizer is None
+    assert res.nu == 0.0 and res.sos_centre is None and res.minimizer is None
     assert res.success
     assert res.minimum == pytest.approx(0.0, abs=2e-3)
 
@@ -763,5 +837,5 @@ def test_low_rank_kernel_rejected_with_reason():
     X, f = _small()
     with pytest.raises(ValueError, match=r"numerical rank 2 .* smaller\s+scale"):
         kernel_sos_minimize(X + 1.0, f, kernel=lambda A, B: A @ B.T)
-    with pytest.raises(ks.SolverError, match="linalg='inverse' needs a positive definite"):
+    with pytest.raises(kncontrol.SolverError, match="linalg='inverse' needs a positive definite"):
         kernel_sos_minimize(X + 1.0, f, kernel=lambda A, B: A @ B.T, linalg="inverse")

@@ -1,4 +1,4 @@
-"""Tests of kncontrol.kernels.wendland against independent references."""
+"""Tests of kncontrol.kernels (wendland, radial, product, serialisation) against independent references."""
 from __future__ import annotations
 
 import json
@@ -10,11 +10,13 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kncontrol.kernels.wendland import (
+from kncontrol.kernels import (
+    KernelBase,
     LinearRadialKernel,
     ProductKernel,
     RadialKernel,
     Wendland,
+    kernel_from_dict,
     kernel_from_params,
     wendland_by_recursion,
 )
@@ -389,9 +391,12 @@ def test_product_kernel_casadi():
     ProductKernel(LinearRadialKernel(dim=2), RadialKernel(dim=1, k=3, scale=2.0), split=2),
 ])
 def test_params_round_trip_through_json(kern):
-    params = json.loads(json.dumps(kern.get_params()))
-    rebuilt = kernel_from_params(params)
+    params = json.loads(json.dumps(kern.to_dict()))
+    rebuilt = kernel_from_dict(params)
     assert rebuilt == kern and repr(rebuilt) == repr(kern)
+    assert type(kern).from_dict(params) == kern and KernelBase.from_dict(params) == kern
+    # The former names are aliases: get_params is to_dict, kernel_from_params is kernel_from_dict.
+    assert kern.get_params() == kern.to_dict() and kernel_from_params is kernel_from_dict
     X = np.random.default_rng(14).uniform(size=(5, 3))
     X = X if kern.dim in (None, 3) else X[:, :kern.dim]
     np.testing.assert_array_equal(rebuilt.gram(X), kern.gram(X))
@@ -444,6 +449,33 @@ def test_bad_inputs():
     with pytest.raises(TypeError, match="second must be a kernel"):
         ProductKernel(RadialKernel(), "gauss", split=1)
     with pytest.raises(ValueError, match="unknown kernel type 'Gaussian'"):
-        kernel_from_params({"type": "Gaussian"})
+        kernel_from_dict({"type": "Gaussian"})
     with pytest.raises(ValueError, match="missing the key 'radial'"):
-        kernel_from_params({"type": "LinearRadialKernel"})
+        kernel_from_dict({"type": "LinearRadialKernel"})
+
+
+def test_to_dict_holds_the_constructor_arguments():
+    """The dicts written out by hand: what a JSON file of a kernel holds."""
+    assert RadialKernel(dim=3, k=0, scale=[0.1, 0.2, 0.3]).to_dict() == {
+        "type": "RadialKernel", "dim": 3, "k": 0, "scale": [0.1, 0.2, 0.3]}
+    assert ProductKernel(LinearRadialKernel(dim=1, k=1, scale=2.0), RadialKernel(dim=2), split=1).to_dict() == {
+        "type": "ProductKernel", "split": 1,
+        "first": {"type": "LinearRadialKernel", "radial": {"type": "RadialKernel", "dim": 1, "k": 1, "scale": 2.0}},
+        "second": {"type": "RadialKernel", "dim": 2, "k": 2, "scale": 1.0}}
+
+
+def test_from_dict_errors_name_the_place():
+    with pytest.raises(ValueError, match="kernel parameters describe a ProductKernel, not a RadialKernel"):
+        RadialKernel.from_dict(ProductKernel(RadialKernel(dim=1), RadialKernel(dim=1), split=1).to_dict())
+    with pytest.raises(ValueError, match="describe a RadialKernel, not a LinearRadialKernel"):
+        LinearRadialKernel.from_dict(RadialKernel().to_dict())
+    with pytest.raises(TypeError, match=r"kernel parameters\['first'\] must be a dict; got list"):
+        kernel_from_dict({"type": "ProductKernel", "first": [1], "second": {}, "split": 1})
+    with pytest.raises(ValueError, match=r"kernel parameters\['second'\]: unknown kernel type None"):
+        ProductKernel.from_dict({"type": "ProductKernel", "first": RadialKernel().to_dict(), "second": {},
+                                 "split": 1})
+    with pytest.raises(TypeError, match=r"state kernel \(RadialKernel\) got unexpected keyword "
+                                        r"argument\(s\) \['sigma'\]"):
+        kernel_from_dict({"type": "RadialKernel", "sigma": 1.0}, name="state kernel")
+    with pytest.raises(ValueError, match=r"k must be in 0..3 .*got 5"):
+        RadialKernel.from_dict({"type": "RadialKernel", "k": 5})

@@ -3,8 +3,10 @@ import numpy as np
 import pytest
 
 from kncontrol import InputStateKoopman, NotFittedError, QuadraticCost, SolverError, sample_open_loop
-from kncontrol.control.koopman_mpc import KoopmanMPC, _LiftedOCP, _ReliftOCP, box_qp
+from kncontrol.control.koopman_mpc import KoopmanMPC, box_qp
+from kncontrol.control.koopman_ocp import LiftedOCP, ReliftOCP
 from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.learning.surrogate import SurrogateModel
 from models import cstr
 
 X0S = np.array([[0.2, -0.2], [-0.15, 0.1], [0.05, 0.22]])
@@ -56,7 +58,7 @@ def test_box_qp_satisfies_the_kkt_conditions_and_matches_osqp():
 
 
 # ------------------------------------------------------------ derivatives
-@pytest.mark.parametrize("problem", [_LiftedOCP, _ReliftOCP])
+@pytest.mark.parametrize("problem", [LiftedOCP, ReliftOCP])
 def test_gradient_and_hessians_against_finite_differences(model, problem):
     N = 6
     pb = problem(model, cost(N, discount=0.9), N)
@@ -119,7 +121,7 @@ def test_sqp_agrees_with_ipopt_on_the_same_model(model, formulation):
         assert conv.stats[-1]["objective"] == pytest.approx(ref.stats[-1]["objective"], rel=1e-9)
         # the default (cold start: 3 Gauss-Newton iterations for lifted)
         np.testing.assert_allclose(rti(x0), a_ref, atol=1e-3)
-        np.testing.assert_allclose(conv._plan_states, ref._plan_states, atol=1e-6)
+        np.testing.assert_allclose(conv.last_plan.states, ref.last_plan.states, atol=1e-6)
 
 
 def test_real_time_iteration_closed_loop_cost_within_one_percent_of_converged(model):
@@ -133,7 +135,7 @@ def test_real_time_iteration_closed_loop_cost_within_one_percent_of_converged(mo
             J.append(c.of_trajectory(r.states[0, :11], r.actions[0, :10]))
             assert mpc.failures == 0
         assert abs(J[1] - J[0]) <= 0.01 * J[0]
-        assert fast.summary()["iterations_max"] <= 3             # cold start 3, then 1 per step
+        assert max(r["iterations"] for r in fast.stats) <= 3             # cold start 3, then 1 per step
 
 
 # ------------------------------------------------------------------ interface
@@ -144,19 +146,19 @@ def test_controller_interface_statistics_and_fallback(model, monkeypatch):
     assert a.shape == (1,) and -1 <= a[0] <= 1
     rec = mpc.stats[-1]
     assert rec["success"] and rec["fallback"] is None and rec["hessian_evaluations"] >= 1
-    assert mpc.predict(X0S[0], mpc._plan_actions).shape == (7, 2)
-    s = mpc.summary()
-    assert s["name"] == "kmpc" and s["steps"] == 1 and s["failures"] == 0
+    assert mpc.predict(X0S[0], mpc.last_plan.actions).shape == (7, 2)
+    assert mpc.name == "kmpc" and mpc.stats.steps == 1 and mpc.stats.failures == 0
+    assert mpc.summary().startswith("kmpc (KoopmanMPC, horizon 6): 1 step, 0 failed solves")
 
     def boom(*args, **kwargs):
         raise SolverError("forced")
 
-    monkeypatch.setattr(mpc._impl, "solve", boom)
+    monkeypatch.setattr(mpc.engine, "solve", boom)
     b = mpc(X0S[0])
     assert mpc.failures == 1 and mpc.stats[-1]["fallback"] == "shift" and "forced" in mpc.stats[-1]["message"]
-    np.testing.assert_allclose(b, mpc._plan_actions[1])           # the shifted plan's next action
+    np.testing.assert_allclose(b, mpc.last_plan.actions[1])           # the shifted plan's next action
     mpc.reset()
-    assert mpc.stats == [] and mpc.failures == 0
+    assert len(mpc.stats) == 0 and mpc.failures == 0
     # a narrower action box is respected
     tight = KoopmanMPC(model, cost(6), a_bounds=[(-0.01, 0.01)])
     assert abs(tight([0.25, -0.25])[0]) <= 0.01 + 1e-12
@@ -199,3 +201,61 @@ def test_bad_arguments_give_clear_errors(model, data):
         mpc(np.zeros((2, 2)))
     with pytest.raises(ValueError, match="finite"):
         mpc([np.nan, 0.0])
+
+
+# ------------------------------------------------------- the learned model as a PredictionModel
+_SurrogateKoopman = InputStateKoopman          # it derives from the PredictionModel mixin
+
+
+def test_surrogate_is_a_prediction_model_with_the_casadi_maps_values(data):
+    from kncontrol.protocols import PredictionModel
+
+    unfitted = _SurrogateKoopman()
+    with pytest.raises(NotFittedError, match="not fitted"):
+        unfitted.n_states
+    m = _SurrogateKoopman(state_kernel=RadialKernel(k=2, scale=0.6), action_kernel=RadialKernel(k=2, scale=2.0),
+                          scales="fixed", regularization=1e-6).fit(data)
+    assert isinstance(m, PredictionModel) and (m.n_states, m.n_actions, m.dt) == (2, 1, 1.0)
+    np.testing.assert_array_equal(m.x_bounds, m.x_bounds_)
+    np.testing.assert_array_equal(m.a_bounds, m.a_bounds_)
+    X = np.random.default_rng(3).uniform(-0.25, 0.25, (4, 2))
+    A = np.random.default_rng(4).uniform(-1, 1, (4, 1))
+    F = m.to_casadi()
+    ref = np.array([np.asarray(F(x, a)).ravel() for x, a in zip(X, A)])
+    np.testing.assert_allclose(m.step(X, A), ref, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(m.step(X[0], A[0]), ref[0], rtol=1e-12, atol=1e-15)
+    # the linearisation at the origin against CasADi's AD of the same map
+    import casadi as ca
+
+    x, a = ca.MX.sym("x", 2), ca.MX.sym("a")
+    jac = ca.Function("surrogate_jac", [x, a], [ca.jacobian(F(x, a), x), ca.jacobian(F(x, a), a)])
+    A0, B0 = (np.asarray(M) for M in jac(np.zeros(2), 0.0))
+    lin = m.linearize()
+    np.testing.assert_allclose(lin.A, A0, rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(lin.B, B0, rtol=1e-10, atol=1e-13)
+    assert lin.Ac is None and lin.dt == 1.0
+
+
+def test_koopman_mpc_predicts_with_the_model_itself(model):
+    """KoopmanMPC predicts with the fitted InputStateKoopman (a SurrogateModel): no stand-in plant."""
+    assert issubclass(InputStateKoopman, SurrogateModel)
+    mpc = KoopmanMPC(model, cost(6))
+    assert mpc.model is model
+
+
+def test_linear_mpc_on_the_surrogate_is_the_finite_horizon_lqr_of_its_linearisation(data):
+    """MPCController takes any PredictionModel: LinearMPC on the learned map."""
+    from kncontrol.control import LinearMPC
+
+    m = _SurrogateKoopman(state_kernel=RadialKernel(k=2, scale=0.6), action_kernel=RadialKernel(k=2, scale=2.0),
+                          scales="fixed", regularization=1e-6).fit(data)
+    lin = m.linearize()
+    c = cost(6)
+    S = c.Qf
+    for _ in range(6):                                   # Riccati recursion for K_0
+        K = np.linalg.solve(c.R + lin.B.T @ S @ lin.B, lin.B.T @ S @ lin.A)
+        S = c.Q + lin.A.T @ S @ (lin.A - lin.B @ K)
+    x = np.array([0.02, -0.01])                          # small: the action box stays inactive
+    mpc = LinearMPC(m, c)
+    np.testing.assert_allclose(mpc(x), -K @ x, atol=1e-9)
+    assert mpc.failures == 0 and repr(mpc).startswith("LinearMPC('linear-mpc', model='InputStateKoopman'")

@@ -5,7 +5,7 @@ import pytest
 
 from kncontrol import KoopmanNemytskii, NotFittedError, Plant, PolicyFamily, QuadraticCost, sample_snapshots
 from kncontrol.learning.diagnostics import true_costs
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from models import cstr, tank
 
 

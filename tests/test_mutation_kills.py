@@ -19,9 +19,11 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from kncontrol import KoopmanNemytskii, PolicyFamily, QuadraticCost, sample_snapshots, sample_trajectories
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel, Wendland
+from kncontrol.kernels import LinearRadialKernel, RadialKernel, Wendland
 from kncontrol.optimize import kernel_sos_minimize
-from kncontrol.optimize.kernel_sos import _cholesky_jitter, _nu_check
+from kncontrol._linalg import NotPositiveDefiniteError
+from kncontrol.optimize.checks import nu_check
+from kncontrol.optimize.dual import factor_hessian
 from kncontrol.synthesis.synthesizer import (_box_cost, _check_model, _holdout_cost_error, _polish, _search_box,
                                  _trust_diagnostics, synthesize)
 from models import cstr, tank
@@ -316,7 +318,7 @@ def test_basin_check_descends_on_the_eight_nearest_neighbours_in_one_dimension()
     order = np.argsort(np.abs(X[:, 0] - X[5, 0]))
     assert order[1:9].tolist() == [4, 6, 3, 7, 2, 8, 1, 9] and order[9] == 0
     box = np.array([[X.min(), X.max()]])
-    ok, reason = _nu_check(X, f, X[5], 0.0, 0.0, box, cKDTree(X))
+    ok, reason = nu_check(X, f, X[5], 0.0, 0.0, box, cKDTree(X))
     assert not ok and "local minimum at sample 5" in reason
 
 
@@ -499,11 +501,11 @@ def test_stage_times_are_within_the_wall_time(tank_model):
         assert 0.0 <= res.seconds[key] <= wall, key
 
 
-class _Sized:
+class _Sized(KoopmanNemytskii):
     """A fitted-looking model of ``n`` states and one input, for the dimension checks of ``synthesize``."""
 
-    def __init__(self, n):
-        self.n_states_, self.n_inputs_, self.Theta_ = n, 1, np.eye(1)
+    def __init__(self, n):                   # a shell with the fitted sizes, not an estimator constructor
+        self.n_states_, self.n_inputs_, self.n_samples_ = n, 1, 1
 
     def evaluate(self, *args, **kwargs):  # pragma: no cover - never called
         raise AssertionError
@@ -665,7 +667,7 @@ def test_basin_check_uses_2d_plus_2_neighbours_in_four_dimensions():
     order = np.argsort(np.linalg.norm(X, axis=1))
     assert order.tolist() == list(range(11))
     box = np.array([[-2.0, 2.0]] * 4)
-    ok, reason = _nu_check(X, f, X[0], 0.0, 0.0, box, cKDTree(X))
+    ok, reason = nu_check(X, f, X[0], 0.0, 0.0, box, cKDTree(X))
     assert ok, reason
 
 
@@ -674,11 +676,11 @@ def test_newton_hessian_jitter_stops_at_1e_minus_6():
     ``-1e-10`` is lifted at ``e = -8``; one of ``-1e-3`` is beyond it (no factor). Kills
     ``range(-14, -5, 2)`` -> ``range(-14, 5, 2)``.
     """
-    base = 2.0 / 3.0
-    L, jitter = _cholesky_jitter(np.diag([1.0, 1.0, -1e-10]))
-    assert L is not None and jitter == pytest.approx(base * 1e-8, rel=1e-15)
-    L, jitter = _cholesky_jitter(np.diag([1.0, 1.0, -1e-3]))
-    assert L is None and np.isnan(jitter)
+    base = (2.0 + 1e-10) / 3.0                     # mean |diagonal|
+    (L, _), jitter = factor_hessian(np.diag([1.0, 1.0, -1e-10]))
+    assert jitter == pytest.approx(base * 1e-8, rel=1e-15)
+    with pytest.raises(NotPositiveDefiniteError):
+        factor_hessian(np.diag([1.0, 1.0, -1e-3]))
 
 
 class _Bounded:

@@ -59,6 +59,22 @@ def test_explicit_controller_roundtrip_bit_for_bit(tmp_path):
         ExplicitController.load(tmp_path / "foreign.json")
 
 
+@pytest.mark.parametrize("key, value, message", [
+    ("n_states", 0, "n_states must be > 0; got 0"),
+    ("n_params", 3.0, "n_params must be an integer; got 3.0"),
+    ("n_actions", 2, "n_actions is 2 but the expression has 1 actions"),
+])
+def test_family_description_with_bad_sizes_is_refused(key, value, message):
+    import re
+
+    d = cstr.policy_family(3).to_dict()
+    back = PolicyFamily.from_dict(d)
+    X = np.array([[0.1, -0.2], [-0.25, 0.2]])
+    np.testing.assert_array_equal(back(X, [-0.5, 0.2, 0.8]), cstr.policy_family(3)(X, [-0.5, 0.2, 0.8]))
+    with pytest.raises(ValueError, match="not a valid policy family description: " + re.escape(message)):
+        PolicyFamily.from_dict({**d, key: value})
+
+
 @pytest.mark.parametrize("method", ["uniform", "sobol", "halton"])
 def test_snapshots_deterministic_and_consistent(method):
     p, f = cstr.plant(), cstr.policy_family(2)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.kernels.scales import (
     kernel_ridge_loo_residuals,
     loo_scale_search,

@@ -52,7 +52,7 @@ def test_synthesis_bad_input(tank_setup):
         synthesize(model, f, cost, [[0.5], [3.0]])
     with pytest.raises(ValueError, match="the cost is for 2 states"):
         synthesize(model, f, QuadraticCost.create(2, 1, horizon=5), X0)
-    with pytest.raises(NotFittedError, match="fitted model"):
+    with pytest.raises(NotFittedError, match="is not fitted yet"):
         synthesize(KoopmanNemytskii(), f, cost, X0)
     with pytest.raises(ValueError, match="optimizer must be one of"):
         synthesize(model, f, cost, X0, optimizer="cma")

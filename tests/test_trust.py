@@ -9,7 +9,7 @@ import scipy.linalg as sla
 from kncontrol import (KoopmanNemytskii, PolicyFamily, QuadraticCost, TrustWarning, best_in_family, refine_synthesis,
                        regret, sample_snapshots, sample_trajectories, synthesize)
 from kncontrol.learning.diagnostics import true_costs
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.data.snapshots import sample_box
 from models import cstr
 from tolerances import dot_condition, reassociation_rtol

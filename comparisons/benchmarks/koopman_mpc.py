@@ -57,7 +57,7 @@ except ImportError:  # run from a checkout without installation
 
 from kncontrol import InputStateKoopman, QuadraticCost, sample_open_loop  # noqa: E402
 from kncontrol.control.koopman_mpc import KoopmanMPC  # noqa: E402
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel  # noqa: E402
+from kncontrol.kernels import LinearRadialKernel, RadialKernel  # noqa: E402
 from models import cstr  # noqa: E402
 
 

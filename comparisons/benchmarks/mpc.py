@@ -66,10 +66,10 @@ def run(controllers: dict, plant, X0, steps):
             cpu = time.process_time() - cpu0
             o = out[key]
             o["costs"].append(J)
-            if hasattr(c, "stats"):
+            if isinstance(c, MPCController):            # solver statistics: the MPCs record every solve
                 o["times"] += [r["time_s"] for r in c.stats]
                 o["iterations"] += [r["iterations"] for r in c.stats]
-                o["failures"] += c.failures
+                o["failures"] += c.stats.failures
                 o["cpu"].append(cpu / len(c.stats))
     return out
 
@@ -77,10 +77,10 @@ def run(controllers: dict, plant, X0, steps):
 def benchmark(n_orbits=4, steps=50, horizon=25, seed=0, jit=False, extra=True):
     plant = cstr.plant()
     cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=horizon)
-    from kncontrol.control.nmpc import _import_do_mpc
+    from kncontrol.control.nmpc_dompc import import_do_mpc
 
     t0 = time.perf_counter()
-    _import_do_mpc()  # several seconds, once per process: not part of the setup time
+    import_do_mpc()  # several seconds, once per process: not part of the setup time
     t_import = time.perf_counter() - t0
     t0 = time.perf_counter()
     dompc = NonlinearMPC(plant, cost, backend="do-mpc")

@@ -9,7 +9,10 @@ from __future__ import annotations
 import numpy as np
 
 from kncontrol._validation import check_bool, check_positive
-from kncontrol.control.mpc_base import MPCController, SolveOutcome, SparseOCPQP, shift_rows, validate_options
+from kncontrol.control.checks import validate_options
+from kncontrol.control.mpc_base import MPCController, SolveOutcome
+from kncontrol.control.ocp_qp import SparseOCPQP
+from kncontrol.control.solver_options import check_options_dict
 
 __all__ = ["LinearMPC"]
 
@@ -19,8 +22,9 @@ class LinearMPC(MPCController):
 
     Parameters
     ----------
-    plant : Plant
-        Its :meth:`~kncontrol.Plant.linearize` gives the discrete ``A``, ``B``.
+    plant : Plant or PredictionModel
+        Its :meth:`~kncontrol.Plant.linearize` gives the discrete ``A``, ``B``
+        (a learned surrogate's linearisation works too).
     cost : QuadraticCost
         ``Q``, ``R`` (positive definite), ``Qf`` and discount.
     horizon : int, optional
@@ -57,8 +61,8 @@ class LinearMPC(MPCController):
                  fallback: str = "shift", name: str = "linear-mpc", **kwargs):
         validate_options(kwargs, "LinearMPC", ())
         super().__init__(plant, cost, horizon, fallback=fallback, name=name)
-        if osqp_options is not None and not isinstance(osqp_options, dict):
-            raise TypeError(f"osqp_options must be a dict; got {type(osqp_options).__name__}")
+        self.plant = self.model
+        osqp_options = check_options_dict(osqp_options, "osqp_options")
         self.state_constraints = check_bool(state_constraints, "state_constraints")
         eps_abs = check_positive(eps_abs, "eps_abs", strict=False)
         eps_rel = check_positive(eps_rel, "eps_rel", strict=False)
@@ -69,10 +73,10 @@ class LinearMPC(MPCController):
         self.A, self.B = lin.A, lin.B
         settings = {"eps_abs": eps_abs, "eps_rel": eps_rel, "polishing": check_bool(polish, "polish"),
                     "max_iter": max_iter}
-        settings.update(osqp_options or {})
+        settings.update(osqp_options)
         c = self.cost
         self.qp = SparseOCPQP(self.n_states, self.n_actions, self.horizon, Q=c.Q, R=c.R, Qf=c.Qf,
-                              discount=c.discount, a_bounds=plant.a_bounds,
+                              discount=c.discount, a_bounds=self.a_bounds,
                               x_bounds=plant.x_bounds if self.state_constraints else None,
                               A=self.A, B=self.B, settings=settings,
                               settings_name="osqp_options (with eps_abs, eps_rel, polish, max_iter)")
@@ -89,12 +93,8 @@ class LinearMPC(MPCController):
     def _solve(self, x: np.ndarray) -> SolveOutcome:
         qp = self.qp
         if self._last is not None and self.has_plan():
-            s = self._plan_age + 1
-            states, actions, _ = self.shifted_guess(x)
-            du = qp.unpack_duals(self._last[1])
-            y = qp.pack_duals(du["init"], shift_rows(du["dynamics"], s), shift_rows(du["a_box"], s),
-                              None if "x_box" not in du else shift_rows(du["x_box"], s))
-            qp.warm_start(z=qp.pack(states, actions), y=y)
+            states, actions, s = self.shifted_guess(x)
+            qp.warm_start(z=qp.pack(states, actions), y=qp.shifted_duals(self._last[1], s))
         sol = qp.solve(x)
         if sol["success"]:
             self._last = (sol["z"], sol["y"])

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from kncontrol._validation import check_no_kwargs
-from kncontrol.control.mpc_base import _check_plant, check_weight
+from kncontrol.control.checks import check_prediction_model, check_weights, describe_model
 
 __all__ = ["lqr", "lqr_gain"]
 
@@ -25,7 +25,9 @@ def lqr_gain(plant, Q=1.0, R=1.0, kind: str = "continuous"):
 
     Parameters
     ----------
-    plant : Plant
+    plant : Plant or PredictionModel
+        Anything with ``linearize()`` (a learned surrogate too, for
+        ``kind="discrete"``).
     Q : array_like or float
         State weight, ``(n_states, n_states)`` symmetric PSD (a scalar means ``Q * I``).
     R : array_like or float
@@ -51,23 +53,22 @@ def lqr_gain(plant, Q=1.0, R=1.0, kind: str = "continuous"):
     """
     import control
 
-    plant = _check_plant(plant)
+    plant = check_prediction_model(plant)
     if kind not in _KINDS:
         raise ValueError(f"kind must be one of {_KINDS}; got {kind!r}")
-    Q = check_weight(Q, plant.n_states, "Q")
-    R = check_weight(R, plant.n_actions, "R", definite=True)
+    Q, R = check_weights(Q, R, plant.n_states, plant.n_actions)
     lin = plant.linearize()
     if kind == "continuous":
         if lin.Ac is None:
-            raise ValueError(f"kind='continuous' needs a continuous-time plant; {plant.name!r} is discrete "
-                             "(use kind='discrete')")
+            raise ValueError(f"kind='continuous' needs a continuous-time plant; {describe_model(plant)!r} is "
+                             "discrete (use kind='discrete')")
         A, B, solve = lin.Ac, lin.Bc, control.lqr
     else:
         A, B, solve = lin.A, lin.B, control.dlqr
     try:
         K, S, E = solve(A, B, Q, R)
     except Exception as exc:  # noqa: BLE001 - python-control raises several types
-        raise ValueError(f"the {kind} LQR problem of {plant.name!r} has no stabilising solution "
+        raise ValueError(f"the {kind} LQR problem of {describe_model(plant)!r} has no stabilising solution "
                          f"(is (A, B) stabilisable and (A, Q) detectable?): {exc}") from exc
     return np.asarray(K, float), np.asarray(S, float), np.asarray(E)
 
@@ -110,6 +111,7 @@ def lqr(plant, Q=1.0, R=1.0, kind: str = "continuous", *, name: str | None = Non
     check_no_kwargs(kwargs, "lqr")
     K, S, E = lqr_gain(plant, Q, R, kind)
     nx, na = plant.n_states, plant.n_actions
+    Q, R = check_weights(Q, R, nx, na)
     name = name or ("lqr" if kind == "continuous" else "lqr-discrete")
     v = (-K).ravel(order="F")  # CasADi reshape is column-major
     half = np.abs(v) + 1.0
@@ -121,6 +123,5 @@ def lqr(plant, Q=1.0, R=1.0, kind: str = "continuous", *, name: str | None = Non
         family = PolicyFamily(x, p, ca.mtimes(ca.reshape(p, na, nx), x), bounds, name=name)
     meta = {"K": K.tolist(), "S": S.tolist(), "closed_loop_eigenvalues": [complex(e).real if
             abs(complex(e).imag) < 1e-15 else str(complex(e)) for e in np.ravel(E)],
-            "Q": check_weight(Q, nx, "Q").tolist(), "R": check_weight(R, na, "R").tolist(),
-            "kind": kind, "plant": plant.name, "law": "a = -K x"}
+            "Q": Q.tolist(), "R": R.tolist(), "kind": kind, "plant": describe_model(plant), "law": "a = -K x"}
     return family.fixed(v, name=name, metadata=meta)

@@ -22,7 +22,7 @@ from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 
-from kncontrol._validation import as_array, as_box, check_finite, check_no_kwargs, check_positive
+from kncontrol._validation import as_array, as_box, check_finite, check_no_kwargs, check_positive, check_seed
 from kncontrol._io import atomic_write
 
 __all__ = ["Snapshots", "Orbit", "sample_snapshots", "sample_open_loop", "sample_trajectories", "sample_box"]
@@ -41,7 +41,7 @@ def sample_box(box: np.ndarray, n: int, method: str = "uniform", seed: int | Non
     """
     box = as_box(box, "box")
     check_positive(n, "n", integer=True)
-    seed = _check_seed(seed)
+    seed = check_seed(seed)
     d = box.shape[0]
     if method == "uniform":
         u = np.random.default_rng(seed).random((n, d))
@@ -63,17 +63,6 @@ def sample_box(box: np.ndarray, n: int, method: str = "uniform", seed: int | Non
     else:
         raise ValueError(f"method must be one of {METHODS}; got {method!r}")
     return box[:, 0] + u * (box[:, 1] - box[:, 0])
-
-
-def _check_seed(seed):
-    """``seed`` if it is ``None`` or an integer >= 0 (numpy's seed contract), else a named error."""
-    if seed is None:
-        return None
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"seed must be None or an integer >= 0; got {type(seed).__name__} {seed!r}")
-    if seed < 0:
-        raise ValueError(f"seed must be None or an integer >= 0; got {seed!r}")
-    return seed
 
 
 class Orbit(NamedTuple):

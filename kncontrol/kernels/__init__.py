@@ -1,7 +1,23 @@
-"""Wendland, radial, linear-radial and product kernels, and their scales."""
+"""Wendland, radial, linear-radial and product kernels, their serialisation, and their scales.
+
+Modules: :mod:`~kncontrol.kernels.wendland` (the profiles), :mod:`~kncontrol.kernels.radial`
+(:class:`RadialKernel`, :class:`LinearRadialKernel`), :mod:`~kncontrol.kernels.product`
+(:class:`ProductKernel`), :mod:`~kncontrol.kernels.scales` (support radii). Every kernel has
+``to_dict()`` and the classmethod ``from_dict(d)``; :func:`kernel_from_dict` rebuilds any of them.
+``get_params`` and :func:`kernel_from_params` are aliases of ``to_dict`` and :func:`kernel_from_dict`.
+"""
 from __future__ import annotations
 
-from kncontrol.kernels.wendland import Wendland, wendland_by_recursion, RadialKernel, LinearRadialKernel, ProductKernel, kernel_from_params  # noqa: F401
-from kncontrol.kernels.scales import pairwise_distance_quantile, scale_for_sparsity, sparsity, kernel_ridge_loo_residuals, loo_scale_search  # noqa: F401
+from kncontrol.kernels._common import KernelBase, kernel_from_dict
+from kncontrol.kernels.wendland import Wendland, wendland_by_recursion, wendland_profile
+from kncontrol.kernels.radial import LinearRadialKernel, RadialKernel
+from kncontrol.kernels.product import ProductKernel
+from kncontrol.kernels.scales import (kernel_ridge_loo_residuals, loo_scale_search, pairwise_distance_quantile,
+                                      scale_for_sparsity, sparsity)
 
-__all__ = ["LinearRadialKernel", "ProductKernel", "RadialKernel", "Wendland", "kernel_from_params", "kernel_ridge_loo_residuals", "loo_scale_search", "pairwise_distance_quantile", "scale_for_sparsity", "sparsity", "wendland_by_recursion"]
+#: Alias of :func:`kernel_from_dict` (the former name), kept for callers.
+kernel_from_params = kernel_from_dict
+
+__all__ = ["KernelBase", "LinearRadialKernel", "ProductKernel", "RadialKernel", "Wendland", "kernel_from_dict",
+           "kernel_from_params", "kernel_ridge_loo_residuals", "loo_scale_search", "pairwise_distance_quantile",
+           "scale_for_sparsity", "sparsity", "wendland_by_recursion", "wendland_profile"]

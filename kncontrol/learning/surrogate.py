@@ -15,10 +15,6 @@ exactly as it takes a :class:`~kncontrol.Plant`:
   :meth:`~kncontrol.InputStateKoopman.to_casadi`;
 - ``linearize()``: the :class:`~kncontrol.Linearization` of that surrogate
   at the origin (the equilibrium), from the analytic kernel derivatives.
-
-:func:`as_prediction_model` returns such a model for a fitted
-``InputStateKoopman`` whose class does not derive from the mixin (a
-:class:`SurrogateView` that shares its state).
 """
 from __future__ import annotations
 
@@ -26,7 +22,7 @@ import numpy as np
 
 from kncontrol.systems.plant import Linearization
 
-__all__ = ["SurrogateModel", "SurrogateView", "as_prediction_model"]
+__all__ = ["SurrogateModel"]
 
 
 class SurrogateModel:
@@ -41,11 +37,9 @@ class SurrogateModel:
     --------
     >>> from kncontrol import InputStateKoopman, sample_open_loop
     >>> from kncontrol.protocols import PredictionModel
-    >>> from kncontrol.kernels.wendland import RadialKernel
+    >>> from kncontrol.kernels import RadialKernel
     >>> from models import cstr
-    >>> class Model(SurrogateModel, InputStateKoopman):
-    ...     pass
-    >>> model = Model(state_kernel=RadialKernel(k=2), scales="sparsity", regularization=1e-8).fit(
+    >>> model = InputStateKoopman(state_kernel=RadialKernel(k=2), scales="sparsity", regularization=1e-8).fit(
     ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
     >>> isinstance(model, PredictionModel), model.n_states, model.n_actions, model.dt
     (True, 2, 1, 1.0)
@@ -114,8 +108,8 @@ class SurrogateModel:
 
         >>> from kncontrol import InputStateKoopman, sample_open_loop
         >>> from models import cstr
-        >>> model = SurrogateView(InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
-        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0)))
+        >>> model = InputStateKoopman(scales="sparsity", regularization=1e-8).fit(
+        ...     sample_open_loop(cstr.plant(), 200, method="sobol", seed=0))
         >>> lin, h = model.linearize(), 1e-6
         >>> A_fd = np.column_stack([(model.step(h * e, [0.0]) - model.step(-h * e, [0.0])) / (2 * h)
         ...                         for e in np.eye(2)])
@@ -130,39 +124,3 @@ class SurrogateModel:
         A = self.C_ @ (ka[:, 0, None] * dkx[:, 0, :])
         B = self.C_ @ (kx[:, 0, None] * dka[:, 0, :])
         return Linearization(A=A, B=B, dt=self.dt)
-
-
-class SurrogateView(SurrogateModel):
-    """A fitted input–state model seen as a :class:`SurrogateModel` (it shares the model's state).
-
-    Every attribute not defined by the mixin is the model's own, so the view
-    follows a later ``fit`` of the model.
-
-    Parameters
-    ----------
-    model : InputStateKoopman
-    """
-
-    def __init__(self, model):
-        self.koopman = model
-
-    def __getattr__(self, name):
-        if name == "koopman":          # not set yet (e.g. while unpickling): no recursion
-            raise AttributeError(name)
-        if any(name in vars(klass) for klass in type(self).__mro__):
-            # a mixin member that raised (NotFittedError is an AttributeError): raise it again
-            return object.__getattribute__(self, name)
-        return getattr(self.koopman, name)
-
-    @property
-    def dt_(self) -> float:
-        """The model's ``dt_`` if it has one set, else 1.0."""
-        return float(vars(self.koopman).get("dt_", SurrogateModel.dt_))
-
-    def __repr__(self) -> str:
-        return f"SurrogateView({self.koopman!r})"
-
-
-def as_prediction_model(model):
-    """``model`` if its class derives from :class:`SurrogateModel`, else a :class:`SurrogateView` of it."""
-    return model if isinstance(model, SurrogateModel) else SurrogateView(model)

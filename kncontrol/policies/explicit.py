@@ -1,28 +1,57 @@
 """Explicit feedback laws: a policy family with fixed parameters, and their export.
 
 Every controller in a comparison answers ``controller(x) -> a``. An
-:class:`ExplicitController` also exports itself as a CasADi Function, a JSON
-file that reloads bit for bit, and C code through CasADi's code generator.
+:class:`ExplicitController` is a :class:`kncontrol.protocols.Controller`; it
+also exports itself as a CasADi Function, a JSON file that reloads bit for
+bit, and C code through CasADi's code generator.
+
+One state (a float64 array of shape ``(n_states,)``, what
+:meth:`kncontrol.Plant.simulate` passes) is evaluated by the law's Python
+translation (:mod:`kncontrol.policies.pycode`): the family's CasADi
+instructions run on Python floats, bit for bit as CasADi runs them, in about a
+microsecond. Laws too large for it, or with an operation it does not
+translate, use a buffered CasADi call. Batches go through
+:meth:`PolicyFamily.eval_unchecked`.
 """
 from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 import os
+import weakref
 from collections.abc import Mapping
 from pathlib import Path
+from time import perf_counter
 
 import casadi as ca
 import numpy as np
 
-from kncontrol._validation import as_batch
+from kncontrol._validation import as_batch, check_bool
+from kncontrol.exceptions import SolverError
 from kncontrol._io import atomic_write
 from kncontrol._casadi import safe_name
 from kncontrol.policies.family import PolicyFamily
+from kncontrol.policies.pycode import python_law
+from kncontrol.policies.stats import LawStats
 
 __all__ = ["ExplicitController", "FORMAT"]
 
 FORMAT = "kncontrol.explicit-controller/1"
+
+_F64 = np.dtype(np.float64)
+_EVALUATORS = ("auto", "casadi")
+# one Python translation per family, made on its first fixed() (~0.2 ms), weakly held: it goes with the family
+_TRANSLATIONS = weakref.WeakKeyDictionary()
+
+
+def _translation(family: PolicyFamily):
+    """The :class:`~kncontrol.policies.pycode.PythonLaw` of ``family.function``, or None."""
+    try:
+        return _TRANSLATIONS[family]
+    except KeyError:
+        law = _TRANSLATIONS[family] = python_law(family.function)
+        return law
 
 
 def _version() -> str:
@@ -37,10 +66,24 @@ class ExplicitController:
     Parameters
     ----------
     family : PolicyFamily
-    params : the fixed parameters ``v`` (inside ``family.bounds``).
+    params : the fixed parameters ``v`` (inside ``family.bounds``); kept read-only.
     name : label; defaults to the family's name.
     metadata : free-form JSON-able dict (source, data hash, ...); the
         toolbox version and creation time are added.
+    record_times : bool, default False
+        Whether :attr:`stats` keeps each call's wall-clock time (see :class:`LawStats`);
+        by default it counts calls only: timing adds ~20% to a one-state call.
+    evaluator : ``"auto"`` or ``"casadi"``
+        How one state is evaluated: ``"auto"`` uses the law's Python translation when
+        there is one (:attr:`evaluator_used` says which), ``"casadi"`` always the
+        buffered CasADi Function of :meth:`to_casadi`.
+
+    Attributes
+    ----------
+    n_states, n_actions, name, supports_batch
+        As the :class:`~kncontrol.protocols.Controller` protocol says.
+    stats : LawStats
+        One record per call since the last :meth:`reset` (a batch is one call).
 
     Examples
     --------
@@ -58,19 +101,31 @@ class ExplicitController:
     >>> x = np.array([0.1, -0.2])
     >>> c2(x).shape, bool(np.allclose(c2(x), K @ x)), bool(np.allclose(np.asarray(c2.to_casadi()(x)).ravel(), K @ x))
     ((2,), True, True)
+
+    It is a :class:`~kncontrol.protocols.Controller`; :attr:`stats` counts the calls.
+
+    >>> from kncontrol.protocols import Controller
+    >>> isinstance(c2, Controller), c2.evaluator_used, c2.stats.steps, c2.stats[-1]["rows"]
+    (True, 'python', 2, 1)
+    >>> c2.reset(); c2.stats.steps
+    0
     """
 
     supports_batch = True
 
-    def __init__(self, family: PolicyFamily, params, name: str | None = None, metadata: dict | None = None):
+    def __init__(self, family: PolicyFamily, params, name: str | None = None, metadata: dict | None = None, *,
+                 record_times: bool = False, evaluator: str = "auto"):
         if not isinstance(family, PolicyFamily):
             raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
+        if evaluator not in _EVALUATORS:
+            raise ValueError(f"evaluator must be one of {list(_EVALUATORS)}; got {evaluator!r}")
         self.family = family
         V = family.check_params(params, "params")
         if V.shape[0] != 1:
             raise ValueError(f"params must be one parameter vector of length {family.n_params} (or one row of shape "
                              f"(1, {family.n_params})); got {V.shape[0]} rows, shape {np.shape(params)}")
         self.params = V[0].copy()
+        self.params.flags.writeable = False      # the translation, to_casadi() and the exports all bake it in
         if metadata is not None and not isinstance(metadata, Mapping):
             raise TypeError(f"metadata must be a dict (JSON-able) or None; got {type(metadata).__name__} {metadata!r}")
         self.name = name or family.name
@@ -78,8 +133,13 @@ class ExplicitController:
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
         meta.update(metadata or {})
         self.metadata = meta
+        self.stats = LawStats(record_times=check_bool(record_times, "record_times"))
+        self._timed = self.stats.record_times
+        self._shape = (family.n_states,)
         self._fun: ca.Function | None = None
         self._buffered = None
+        law = _translation(family) if evaluator == "auto" else None
+        self._fast = None if law is None else law.bind(self.params)
 
     @property
     def n_states(self) -> int:
@@ -89,20 +149,66 @@ class ExplicitController:
     def n_actions(self) -> int:
         return self.family.n_actions
 
-    def __call__(self, x) -> np.ndarray:
-        """Action for one state ``(n_states,)`` -> ``(n_actions,)``, or a batch ``(n, n_states)`` -> ``(n, n_actions)``."""
-        if isinstance(x, np.ndarray) and x.shape == (self.n_states,) and x.dtype == np.float64 \
-                and np.isfinite(x).all():
-            # one state: a zero-copy buffered CasADi call (~µs instead of tens of µs)
-            if self._buffered is None:
-                from kncontrol._casadi import BufferedFunction
+    @property
+    def evaluator_used(self) -> str:
+        """``"python"`` (the law's Python translation) or ``"casadi"``: what evaluates one state."""
+        return "casadi" if self._fast is None else "python"
 
-                self._buffered = BufferedFunction(self.to_casadi())
-            return self._buffered(x)[0].ravel().copy()
-        X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
-        V = np.broadcast_to(self.params, (X.shape[0], self.params.size))
-        A = self.family.eval_unchecked(X, V)
-        return A[0] if single else A
+    def reset(self) -> None:
+        """Clear :attr:`stats` (an explicit law has no other state)."""
+        self.stats.clear()
+
+    def __call__(self, x) -> np.ndarray:
+        """Action for one state ``(n_states,)`` -> ``(n_actions,)``, or a batch ``(n, n_states)`` -> ``(n, n_actions)``.
+
+        A NaN or inf in ``x``, or a wrong shape, raises ``ValueError`` naming ``x``.
+        """
+        fast = self._fast
+        if fast is not None and isinstance(x, np.ndarray) and x.shape == self._shape and x.dtype is _F64:
+            t0 = perf_counter() if self._timed else 0.0
+            try:
+                a = fast(x)                  # None if x has a NaN or inf: the general path reports it
+            except (ArithmeticError, ValueError):
+                a = self._casadi_one(x)      # 1/0, log(0), exp overflow: CasADi's inf/nan, as exported
+            if a is not None:
+                stats = self.stats
+                stats.calls += 1
+                if self._timed:
+                    stats.add_time(perf_counter() - t0)
+                return a
+        return self._call_general(x)
+
+    def _call_general(self, x) -> np.ndarray:
+        t0 = perf_counter()
+        if isinstance(x, np.ndarray) and x.shape == self._shape and x.dtype is _F64 \
+                and all(map(math.isfinite, x.tolist())):
+            a, rows = self._casadi_one(x), None
+        else:
+            X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
+            V = np.broadcast_to(self.params, (X.shape[0], self.params.size))
+            A = self.family.eval_unchecked(X, V)
+            a, rows = (A[0], None) if single else (A, X.shape[0])
+        self.stats.count(perf_counter() - t0, rows)
+        return a
+
+    def _casadi_one(self, x: np.ndarray) -> np.ndarray:
+        """One finite float64 state ``(n_states,)`` through a zero-copy buffered call of :meth:`to_casadi`."""
+        if self._buffered is None:
+            # the Function's argument and result live in two numpy arrays (Function.buffer):
+            # no DM conversion, about 8x faster than a DM call
+            xs = ca.SX.sym("x", self.n_states)
+            dense = ca.Function("dense", [xs], [ca.densify(self.to_casadi()(xs))])
+            buf, run = dense.buffer()
+            xin, out = np.zeros(self.n_states), np.zeros(self.n_actions)
+            buf.set_arg(0, memoryview(xin))
+            buf.set_res(0, memoryview(out))
+            self._buffered = (buf, run, xin, out)
+        buf, run, xin, out = self._buffered
+        xin[:] = x
+        run()
+        if buf.ret() != 0:
+            raise SolverError(f"evaluation of the CasADi Function of {self.name!r} failed at x = {x.tolist()}")
+        return out.copy()
 
     def to_casadi(self, name: str | None = None) -> ca.Function:
         """A CasADi Function ``a = f(x)`` with the parameters baked in as constants.

@@ -6,8 +6,6 @@ controller (:meth:`PolicyFamily.fixed`).
 """
 from __future__ import annotations
 
-import json
-
 import casadi as ca
 import numpy as np
 
@@ -239,8 +237,7 @@ class PolicyFamily:
         >>> sub.bounds.tolist(), bool(np.array_equal(sub([[1.0, 2.0]], [-0.5, 0.25]), fam([[1.0, 2.0]], [-0.5, 0.25])))
         ([[-0.5, 0.0], [0.0, 0.25]], True)
         """
-        sat = None if self.saturation is None else self.saturation
-        return PolicyFamily(self._x, self._v, self._raw, bounds, name=self.name, saturation=sat)
+        return PolicyFamily(self._x, self._v, self._raw, bounds, name=self.name, saturation=self.saturation)
 
     # -------------------------------------------------------------- checking
     def check_params(self, v, name: str = "v", on_violation: str = "error") -> np.ndarray:
@@ -345,8 +342,11 @@ class PolicyFamily:
         out = self.eval_unchecked(np.tile(X, (nv, 1)), np.repeat(V, nx, axis=0))
         return out.reshape(nv, nx, self.n_actions)
 
-    def fixed(self, v, name: str | None = None, metadata: dict | None = None):
+    def fixed(self, v, name: str | None = None, metadata: dict | None = None, **options):
         """The explicit controller ``x -> u(x | v)`` for fixed parameters ``v``.
+
+        ``options`` are :class:`~kncontrol.ExplicitController`'s keywords
+        ``record_times`` and ``evaluator``.
 
         Examples
         --------
@@ -358,7 +358,8 @@ class PolicyFamily:
         """
         from kncontrol.policies.explicit import ExplicitController
 
-        return ExplicitController(self, v, name=name, metadata=metadata)
+        check_no_kwargs(options, "PolicyFamily.fixed", allowed=("record_times", "evaluator"))
+        return ExplicitController(self, v, name=name, metadata=metadata, **options)
 
     # --------------------------------------------------------- serialisation
     def to_dict(self) -> dict:
@@ -401,11 +402,17 @@ class PolicyFamily:
         """
         try:
             raw = ca.Function.deserialize(d["casadi"])
-            x, v = ca.SX.sym("x", int(d["n_states"])), ca.SX.sym("v", int(d["n_params"]))
+            n_states = check_positive(d["n_states"], "n_states", integer=True)
+            n_params = check_positive(d["n_params"], "n_params", integer=True)
+            x, v = ca.SX.sym("x", n_states), ca.SX.sym("v", n_params)
             expr = raw(x, v)
-            return cls(x, v, expr, d["bounds"], name=d["name"], saturation=d.get("saturation"))
-        except (KeyError, TypeError, RuntimeError) as exc:
+            fam = cls(x, v, expr, d["bounds"], name=d["name"], saturation=d.get("saturation"))
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ValueError(f"not a valid policy family description: {exc}") from exc
+        if "n_actions" in d and d["n_actions"] != fam.n_actions:
+            raise ValueError(f"not a valid policy family description: n_actions is {d['n_actions']!r} but the "
+                             f"expression has {fam.n_actions} actions")
+        return fam
 
     def __repr__(self) -> str:
         return (f"PolicyFamily({self.name!r}, u = {self._raw}, n_params={self.n_params}, "

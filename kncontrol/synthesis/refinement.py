@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from kncontrol._params import ParamsMixin, clone
-from kncontrol._validation import as_batch, as_box, check_in_box, check_no_kwargs, check_positive
+from kncontrol._validation import as_batch, as_box, check_in_box, check_no_kwargs, check_positive, check_seed
 
 __all__ = ["refine_synthesis"]
 
@@ -156,8 +156,7 @@ def refine_synthesis(plant, family, cost, x0, rounds: int = 3, m_per_round: int 
     shrink = float(check_positive(shrink, "shrink"))
     if not shrink < 1:
         raise ValueError(f"shrink must be in (0, 1); got {shrink}")
-    if seed is None or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"seed must be an integer (every round's sampler is seeded from it); got {seed!r}")
+    check_seed(seed, allow_none=False)                  # every round's sampler is seeded from it
     if model is None:
         model = KoopmanNemytskii()
     if not isinstance(model, ParamsMixin):

@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kncontrol._params import check_is_fitted
+from kncontrol.learning.policy_evaluation import PolicyEvaluation
 from kncontrol._validation import (SolverError, TrustWarning, as_batch, check_in_box, check_no_kwargs,
-                          check_positive)
+                                  check_positive, check_seed)
 from kncontrol.policies.explicit import ExplicitController
 
 __all__ = ["synthesize", "SynthesisResult", "TrustDiagnostics", "OPTIMIZERS", "TRUST_LIMITS"]
@@ -270,9 +271,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     if not isinstance(restrict_to_data, (bool, np.bool_)):
         raise TypeError(f"restrict_to_data must be True or False; got {restrict_to_data!r}")
     polish_iterations = check_positive(polish_iterations, "polish_iterations", integer=True)
-    if seed is not None:
-        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be None or a non-negative integer; got {seed!r}")
+    check_seed(seed)
     if sos_options is not None and not isinstance(sos_options, dict):
         raise TypeError(f"sos_options must be a dict of kernel_sos_minimize keywords; got {type(sos_options).__name__}")
     if evaluate_options is not None and not isinstance(evaluate_options, dict):
@@ -282,8 +281,8 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     closed_loop = getattr(model, "_input_name", "v") == "v"
     formulation = eval_kw.get("formulation", "auto")
     if formulation == "auto":
-        formulation = model.formulation_for(cost.horizon) if hasattr(model, "formulation_for") else "lifted"
-    if hasattr(model, "formulation_for") or "formulation" in eval_kw:
+        formulation = model.formulation_for(cost.horizon) if isinstance(model, PolicyEvaluation) else "lifted"
+    if isinstance(model, PolicyEvaluation) or "formulation" in eval_kw:
         eval_kw["formulation"] = formulation
     budget = 256 if formulation == "relift" else 512
     n_candidates = budget if isinstance(n_candidates, str) and n_candidates == "auto" else n_candidates
@@ -342,8 +341,8 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
             # every stage's point is judged on the model below anyway
             warnings.simplefilter("ignore", RuntimeWarning)
             opt_result = kernel_sos_minimize(V_ok, J, **opts)
-        if opt_result.success and opt_result.minimizer is not None:
-            stage_points["kernel-sos"] = opt_result.minimizer
+        if opt_result.success and opt_result.sos_centre is not None:
+            stage_points["kernel-sos"] = opt_result.sos_centre
         polished = getattr(opt_result, "polished_minimizer", None)
         if polished is not None:   # the optimiser's local polish on its interpolant: a second start
             stage_points["sos-interpolant"] = polished
@@ -437,7 +436,7 @@ def _trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eva
     v1 = v_star[None, :]
     # the other formulation of the same model at v*
     gap = None
-    if hasattr(model, "formulation_for") or "formulation" in eval_kw:
+    if isinstance(model, PolicyEvaluation) or "formulation" in eval_kw:
         other = "relift" if formulation == "lifted" else "lifted"
         kw = {k: v for k, v in eval_kw.items() if k not in ("formulation", "action_cost", "method")}
         if getattr(model, "_input_name", "v") != "v":
@@ -450,7 +449,7 @@ def _trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eva
         if J_other is not None:
             J_rel = J_star if formulation == "relift" else J_other
             gap = float(abs(J_star - J_other) / max(abs(J_rel), 1e-300)) if np.isfinite(J_other) else float("inf")
-    rho = model.spectral_radius(v_star) if hasattr(model, "spectral_radius") else None
+    rho = model.spectral_radius(v_star) if isinstance(model, PolicyEvaluation) else None
     in_support = True
     if closed_loop:
         data_box = getattr(model, "input_box_", None)

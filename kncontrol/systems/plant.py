@@ -607,14 +607,19 @@ class Plant:
             xt = states[:, t]
             if batch:
                 t0 = time.perf_counter()
-                at = np.asarray(controller(xt), float).reshape(n, self.n_actions)
+                raw = controller(xt)
                 times[:, t] = (time.perf_counter() - t0) / n
+                at = np.asarray(raw, float).reshape(n, self.n_actions)
             else:
                 at = np.empty((n, self.n_actions))
                 for i in range(n):
+                    xi = xt[i]
+                    t1 = None
                     t0 = time.perf_counter()
                     try:
-                        at[i] = np.asarray(controller(xt[i]), float).reshape(self.n_actions)
+                        raw = controller(xi)
+                        t1 = time.perf_counter()          # the controller's own time, not this loop's
+                        at[i] = np.asarray(raw, float).reshape(self.n_actions)
                         if not np.all(np.isfinite(at[i])):
                             raise SolverError(f"controller returned a non-finite action {at[i].tolist()}")
                     except Exception as exc:  # noqa: BLE001 - recorded on request
@@ -623,7 +628,7 @@ class Plant:
                         failures += 1
                         messages.append(f"orbit {i}, step {t}: {type(exc).__name__}: {exc}")
                         at[i] = prev[i]
-                    times[i, t] = time.perf_counter() - t0
+                    times[i, t] = (time.perf_counter() if t1 is None else t1) - t0
             if clip:
                 at = self.clip_actions(at)
             actions[:, t] = at
