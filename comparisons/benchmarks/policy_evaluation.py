@@ -15,7 +15,9 @@ Two models are measured: ``paper`` (the paper's 0.5-sparsity scale rule, a
 well-conditioned Gram: the exact agreement criterion 1e-9 is meaningful), and
 ``default`` (leave-one-out scales, condition number ~1e10: two exact
 recursions then agree only to ~cond * eps). The rank is the smallest of
-40, 80, 160, 320 whose mean cost is within 0.5% on 64 probe policies. The
+40, 80, 160, 320 whose mean cost is within ``--rank-tolerance`` (default 1%) on 64 probe
+policies; the reported error is over all 1800 policies. Every evaluation is the lifted operator
+recursion (``formulation="lifted"``), the one the dense reference computes. The
 JSON headline takes ``speedup``/``max_rel_diff`` from ``paper`` and
 ``rank_*`` from ``default``; both models' full numbers are under ``models``.
 
@@ -55,11 +57,14 @@ def dense_reference(model, cost, V, X0, family):
     return out
 
 
+LIFTED = dict(formulation="lifted")        # the operator recursion: what the dense reference computes
+
+
 def measure(name, model, rank_model, cost, V, X0, family, repeats, n_ref):
-    model.evaluate(cost, V[:8], X0)                          # warm caches
-    rank_model.evaluate(cost, V[:8], X0)
-    t_full, J = median_time(lambda: model.evaluate(cost, V, X0), repeats)
-    t_rank, Jr = median_time(lambda: rank_model.evaluate(cost, V, X0), repeats)
+    model.evaluate(cost, V[:8], X0, **LIFTED)                # warm caches
+    rank_model.evaluate(cost, V[:8], X0, **LIFTED)
+    t_full, J = median_time(lambda: model.evaluate(cost, V, X0, **LIFTED), repeats)
+    t_rank, Jr = median_time(lambda: rank_model.evaluate(cost, V, X0, **LIFTED), repeats)
     idx = np.linspace(0, len(V) - 1, n_ref).astype(int)
     t_ref, Jd = median_time(lambda: dense_reference(model, cost, V[idx], X0, family), max(1, repeats - 1))
     per_full, per_rank, per_ref = t_full / len(V), t_rank / len(V), t_ref / n_ref
@@ -81,6 +86,10 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ref-policies", type=int, default=50)
     ap.add_argument("--rank", type=int, default=40)
+    ap.add_argument("--rank-tolerance", type=float, default=0.01,
+                    help="the rank ladder stops at the first rank whose mean cost on 64 probe policies is within "
+                         "this relative error of the exact recursion (default 0.01, the accuracy goal of the "
+                         "scale issue)")
     args = ap.parse_args(argv)
 
     from kncontrol import KoopmanNemytskii, QuadraticCost, sample_snapshots
@@ -95,13 +104,13 @@ def main(argv=None):
     results = {}
     for name, kw in (("paper", dict(scales="sparsity", regularization=1e-7)), ("default", {})):
         m = KoopmanNemytskii(**kw).fit(data, family=family)
-        # the smallest rank (of a doubling ladder) whose mean cost is within 1% on 64 probe policies
+        # the smallest rank (of a doubling ladder) whose mean cost is within the tolerance on 64 probe policies
         probe = V[np.linspace(0, len(V) - 1, 64).astype(int)]
-        J_probe = m.evaluate(cost, probe, X0).mean(1)
+        J_probe = m.evaluate(cost, probe, X0, **LIFTED).mean(1)
         for r in (args.rank, 2 * args.rank, 4 * args.rank, 8 * args.rank):
             mr = KoopmanNemytskii(rank=r, scales="fixed", state_kernel=m.state_kernel_,
                                   policy_kernel=m.policy_kernel_, regularization=m.regularization_).fit(data, family=family)
-            if np.max(np.abs(mr.evaluate(cost, probe, X0).mean(1) / J_probe - 1)) <= 0.005:
+            if np.max(np.abs(mr.evaluate(cost, probe, X0, **LIFTED).mean(1) / J_probe - 1)) <= args.rank_tolerance:
                 break
         results[name] = measure(name, m, mr, cost, V, X0, family, args.repeats, args.ref_policies)
     # headline: exact-path keys from the well-conditioned paper-rule model (where a 1e-9
