@@ -179,7 +179,7 @@ def _check_model(model, family):
         raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
     if family.n_states != model.n_states_:
         raise ValueError(f"family {family.name!r} acts on {family.n_states} states; the model has {model.n_states_}")
-    closed_loop = getattr(model, "_input_name", "v") == "v"
+    closed_loop = isinstance(model, PolicyEvaluation)
     expected = family.n_params if closed_loop else family.n_actions
     if model.n_inputs_ != expected:
         what = "policy parameters" if closed_loop else "actions"
@@ -278,7 +278,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
         raise TypeError(f"evaluate_options must be a dict of model.evaluate keywords; "
                         f"got {type(evaluate_options).__name__}")
     eval_kw = dict(evaluate_options or {})
-    closed_loop = getattr(model, "_input_name", "v") == "v"
+    closed_loop = isinstance(model, PolicyEvaluation)
     formulation = eval_kw.get("formulation", "auto")
     if formulation == "auto":
         formulation = model.formulation_for(cost.horizon) if isinstance(model, PolicyEvaluation) else "lifted"
@@ -343,7 +343,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
             opt_result = kernel_sos_minimize(V_ok, J, **opts)
         if opt_result.success and opt_result.sos_centre is not None:
             stage_points["kernel-sos"] = opt_result.sos_centre
-        polished = getattr(opt_result, "polished_minimizer", None)
+        polished = opt_result.polished_minimizer
         if polished is not None:   # the optimiser's local polish on its interpolant: a second start
             stage_points["sos-interpolant"] = polished
     stage_points = {k: np.clip(np.asarray(v, float), lo, hi) for k, v in stage_points.items()}
@@ -432,14 +432,14 @@ def _trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eva
                        search_box, shrunk, validation, opt_result=None) -> TrustDiagnostics:
     """Measure, at ``v*``, what the model can vouch for; raise a :class:`TrustWarning` where it cannot."""
     reasons = []
-    closed_loop = getattr(model, "_input_name", "v") == "v"
+    closed_loop = isinstance(model, PolicyEvaluation)
     v1 = v_star[None, :]
     # the other formulation of the same model at v*
     gap = None
     if isinstance(model, PolicyEvaluation) or "formulation" in eval_kw:
         other = "relift" if formulation == "lifted" else "lifted"
         kw = {k: v for k, v in eval_kw.items() if k not in ("formulation", "action_cost", "method")}
-        if getattr(model, "_input_name", "v") != "v":
+        if not isinstance(model, PolicyEvaluation):
             kw["action_cost"] = "plugin"
         try:
             with np.errstate(all="ignore"):
@@ -475,8 +475,8 @@ def _trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eva
         reasons.append("v* lies outside the support of the snapshots' policies")
     for r in reasons:
         warnings.warn(f"synthesize: {r}; see result.diagnostics", TrustWarning, stacklevel=3)
-    sos_failed = tuple(getattr(opt_result, "failed_checks", ()) or ())
-    n_out = int(getattr(opt_result, "n_outliers", 0) or 0)
+    sos_failed = tuple(opt_result.failed_checks or ()) if opt_result is not None else ()
+    n_out = int(opt_result.n_outliers or 0) if opt_result is not None else 0
     return TrustDiagnostics(formulation=formulation, relift_gap=gap, spectral_radius=rho, in_support=in_support,
                             holdout_cost_error=holdout, n_excluded=n_excluded, search_box=search_box,
                             box_shrunk=shrunk, warnings=tuple(reasons), sos_failed_checks=sos_failed,
