@@ -100,6 +100,7 @@ not_in_nav: |
   /studies/compare_table.md
   /trust_table.md
   /studies/blas_spread.md
+  /studies/suite_table.md
 
 nav:
   - Home: index.md
@@ -114,11 +115,13 @@ nav:
   - Tutorials:
       - Your own plant and policy family: tutorials/custom-plant.md
       - Export to C and CasADi: tutorials/export-c.md
+      - Benchmark your own plant: tutorials/benchmark-your-plant.md
   - Reproducing the paper:
       - Overview: studies/index.md
       - Liquid storage tank (§4.3): studies/tank.md
       - CSTR synthesis (§5.3): studies/cstr-synthesis.md
       - Comparison table (Table 1): studies/compare.md
+      - Benchmark suite: studies/suite.md
       - NMPC against LQR: nmpc_vs_lqr.md
       - Koopman MPC: koopman_mpc.md
       - Landau–Stuart motivation (§1.1–1.2): studies/landau-stuart.md

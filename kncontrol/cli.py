@@ -1,7 +1,9 @@
 """The ``kncontrol`` command line.
 
 ``kncontrol models`` lists the registered plants; ``kncontrol study NAME``
-runs a paper study; ``kncontrol compare cstr`` builds the comparison table.
+runs a paper study; ``kncontrol compare NAME`` (or ``path/to/file.py:function``)
+builds a benchmark's comparison table and ``kncontrol suite`` runs every
+registered benchmark.
 Every command imports its machinery lazily so that ``--help`` is instant.
 """
 from __future__ import annotations
@@ -55,26 +57,55 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--m", type=_positive_int, default=1000, help="number of snapshots (default 1000)")
     st.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
-    cp = sub.add_parser("compare", help="side-by-side comparison table of control strategies")
-    cp.add_argument("model", choices=["cstr"], help="which plant (the paper's table is for the CSTR)")
-    cp.add_argument("--out", default="results/compare-cstr", help="output folder (default results/compare-cstr)")
-    cp.add_argument("--orbits", type=_positive_int, default=12, help="initial states (default 12)")
-    cp.add_argument("--steps", type=_positive_int, default=50, help="closed-loop steps per orbit (default 50)")
-    cp.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
-    cp.add_argument("--m", type=_positive_int, default=1000, help="snapshots for the learned models (default 1000)")
+    cp = sub.add_parser("compare", help="side-by-side comparison table of control strategies on a benchmark",
+                        description="The comparison table of a registered benchmark (see --list) or of a "
+                                    "benchmark of yours: path/to/file.py:function, a function returning a "
+                                    "comparisons.Benchmark.")
+    cp.add_argument("model", nargs="?", default=None, metavar="BENCHMARK",
+                    help="a registered name (cstr, tank, pendulum, ...; --list) or path/to/file.py:function")
+    cp.add_argument("--list", action="store_true", help="list the registered benchmarks and exit")
+    cp.add_argument("--out", default=None, help="output folder (default results/compare-<name>)")
+    cp.add_argument("--strategies", default=None, metavar="KEYS",
+                    help="comma-separated strategy keys to run (default: the benchmark's default set)")
+    cp.add_argument("--only", default=None, metavar="KEYS", help="alias of --strategies")
+    cp.add_argument("--peers", action="store_true",
+                    help="add the peers' rows (SINDy, EDMDc, policy search) where the default leaves them out (cstr)")
+    cp.add_argument("--orbits", type=_positive_int, default=None, help="initial states (default: the benchmark's, 12)")
+    cp.add_argument("--steps", type=_positive_int, default=None,
+                    help="closed-loop steps per orbit (default: the benchmark's, 50)")
+    cp.add_argument("--seed", type=_nonneg_int, default=None, help="random seed (default: the benchmark's, 0)")
+    cp.add_argument("--m", type=_positive_int, default=None,
+                    help="snapshots for the learned models (default: the benchmark's, 1000)")
     cp.add_argument("--candidates", type=_positive_int, default=512,
                     help="candidate policies per synthesis (default 512)")
     cp.add_argument("--workers", type=_positive_int, default=None,
                     help="local worker processes (default: min(2, CPU count))")
     cp.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a dask.distributed scheduler")
     cp.add_argument("--extended", action="store_true",
-                    help="also run the relift variants of the open-loop Koopman rows (about 25 s more)")
+                    help="also run the extended rows (cstr: the relift variants of the open-loop Koopman rows)")
     cp.add_argument("--cache", default=None, metavar="DIR",
                     help="reuse learned models and laws stored in DIR, keyed by the data hash (default: learn "
                          "everything from scratch)")
     cp.add_argument("--sweep", default=None, metavar="seeds=A:B", help="aggregate tables over seeds A..B-1")
-    cp.add_argument("--only", default=None, help="comma-separated strategy keys to run (default all)")
     cp.add_argument("--no-figures", action="store_true", help="skip the orbit figure")
+    cp.set_defaults(command_parser=cp)
+
+    su = sub.add_parser("suite", help="every registered benchmark with its default strategies: one summary table",
+                        description="Runs the benchmarks with their default strategies in one task graph and "
+                                    "writes suite.md, suite.csv, suite.json, suite.png and each benchmark's table.")
+    su.add_argument("--benchmarks", default=None, metavar="NAMES",
+                    help="comma-separated benchmark names or file.py:function targets (default: all registered)")
+    su.add_argument("--out", default="results/suite", help="output folder (default results/suite)")
+    su.add_argument("--workers", type=_positive_int, default=None,
+                    help="local worker processes (default: min(2, CPU count))")
+    su.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a dask.distributed scheduler")
+    su.add_argument("--cache", default=None, metavar="DIR", help="reuse learned artefacts stored in DIR")
+    su.add_argument("--orbits", type=_positive_int, default=None, help="override every benchmark's orbits")
+    su.add_argument("--steps", type=_positive_int, default=None, help="override every benchmark's steps")
+    su.add_argument("--m", type=_positive_int, default=None, help="override every benchmark's snapshots")
+    su.add_argument("--candidates", type=_positive_int, default=512, help="candidate policies per synthesis")
+    su.add_argument("--no-figures", action="store_true", help="skip the figures")
+    su.set_defaults(command_parser=su)
     return p
 
 
@@ -102,13 +133,13 @@ def main(argv: list[str] | None = None) -> int:
         mod = importlib.import_module(STUDIES[args.name])
         mod.run(out=out, seed=args.seed, m=args.m, figures=not args.no_figures)
         return 0
-    if args.command == "compare":
-        from comparisons.compare import UsageError, run_from_cli
+    if args.command in ("compare", "suite"):
+        from comparisons.engine.cli import UsageError, run_from_cli, run_suite_from_cli
 
         try:
-            return run_from_cli(args)
+            return (run_from_cli if args.command == "compare" else run_suite_from_cli)(args)
         except UsageError as exc:
-            parser.error(str(exc))
+            args.command_parser.error(str(exc))      # "kncontrol compare: error: ...", exit status 2
     return 0
 
 

@@ -162,3 +162,31 @@ def test_every_layer_resolves_as_an_attribute():
         assert mod.__name__ == f"kncontrol.{name}"
     with pytest.raises(AttributeError, match="has no attribute 'nonexistent'"):
         kncontrol.nonexistent                                      # noqa: B018
+
+
+# Duplicated blocks pylint may report, with the reason each is kept (none today).
+ALLOWED_DUPLICATES: dict[frozenset, str] = {}
+
+
+def test_no_duplicated_block_of_four_lines_in_the_library():
+    """pylint's duplicate-code check (``--min-similarity-lines=4``; docstrings, comments, imports and
+    signatures ignored) finds no block repeated across library modules: one home each for the jittered
+    Cholesky (``_linalg``), atomic writes (``_io``), solver options (``control/solver_options``), ..."""
+    pytest.importorskip("pylint", reason="pylint is part of the test extra")
+    run = subprocess.run([sys.executable, "-m", "pylint", "--disable=all", "--enable=duplicate-code",
+                          "--min-similarity-lines=4", "--ignore-imports=yes", "--ignore-signatures=yes",
+                          "--ignore-docstrings=yes", "--ignore-comments=yes", "--score=no", "kncontrol"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600)
+    blocks, current = [], []
+    for line in run.stdout.splitlines():
+        if "R0801" in line:
+            if current:
+                blocks.append(current)
+            current = []
+        elif line.startswith("=="):
+            current.append(line[2:].split(":")[0])
+    if current:
+        blocks.append(current)
+    found = [b for b in blocks if frozenset(b) not in ALLOWED_DUPLICATES]
+    assert found == [], run.stdout[-6000:]
+    assert run.returncode in (0, 8), run.stderr[-2000:]     # 8: refactor messages only (R0801)

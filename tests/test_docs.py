@@ -142,6 +142,30 @@ def test_export_c_recording_is_current(export_c):
     assert_matches_recording(export_c[0], TUTORIALS / "export_c.txt")
 
 
+@pytest.fixture(scope="module")
+def benchmark_your_plant(tmp_path_factory):
+    out = tmp_path_factory.mktemp("platform")
+    return parse_report(_run(TUTORIALS / "benchmark_your_plant.py", "--out", str(out)).stdout), out
+
+
+def test_benchmark_your_plant_tutorial(benchmark_your_plant):
+    r, out = benchmark_your_plant
+    assert r["rows"] == 15 and r["failed rows"] == 0 and r["skipped rows"] == 0
+    assert r["cost, lqr_discrete"] == pytest.approx(r["hand-simulated cost, lqr_discrete"], rel=1e-5)
+    for k in ("lqr", "lqr_discrete", "kn_synthesis_gain", "sindy_tuned", "direct_tpe", "direct_cma"):
+        assert r[f"regret, {k}"] > -1e-6, k          # no law of the family beats its optimum
+    assert r["regret, kn_synthesis_gain"] < 0.05
+    for k in ("nmpc_casadi", "nmpc_do_mpc", "linear_mpc_osqp"):
+        assert abs(r[f"regret, {k}"]) < 5e-3, k
+    assert r["data, direct_cma"].endswith("rollouts of 30 steps")
+    for f in ("table.md", "table.csv", "results.json", "orbits.png"):
+        assert (out / f).is_file(), f
+
+
+def test_benchmark_your_plant_recording_is_current(benchmark_your_plant):
+    assert_matches_recording(benchmark_your_plant[0], TUTORIALS / "benchmark_your_plant.txt")
+
+
 # --------------------------------------------------------------------------- the site
 def _nav_files(nav) -> list[str]:
     files = []

@@ -1120,7 +1120,9 @@ def _stub_work(monkeypatch):
     def started(*args, **kwargs):
         raise WorkStarted()
 
-    monkeypatch.setattr(compare, "execute", started)
+    import comparisons.engine.scheduler as scheduler
+
+    monkeypatch.setattr(scheduler, "execute", started)
     for mod in (s1, s2, s3):
         monkeypatch.setattr(mod, "run", started)
 
@@ -1177,8 +1179,8 @@ def argv_compare(draw, ctx_paths):
         name = draw(st.text(alphabet=string.ascii_lowercase, min_size=1, max_size=5).map(lambda t: "--zz-" + t))
         extra.append(name)
     elif kind == "model":
-        name = "model"
-        model = draw(st.sampled_from(["tank", "CSTR", "", "cstr2"]))
+        name = ("model", "benchmark")
+        model = draw(st.sampled_from(["tankk", "CSTR", "", "cstr2", "nosuch.py:bench"]))
         argv = ["compare", model] + [t for kv in opts.items() for t in kv]
         return argv, name
     argv = ["compare", "cstr"] + [t for kv in opts.items() for t in kv] + extra

@@ -17,7 +17,6 @@ from kncontrol.kernels import (
     RadialKernel,
     Wendland,
     kernel_from_dict,
-    kernel_from_params,
     wendland_by_recursion,
 )
 
@@ -395,8 +394,7 @@ def test_params_round_trip_through_json(kern):
     rebuilt = kernel_from_dict(params)
     assert rebuilt == kern and repr(rebuilt) == repr(kern)
     assert type(kern).from_dict(params) == kern and KernelBase.from_dict(params) == kern
-    # The former names are aliases: get_params is to_dict, kernel_from_params is kernel_from_dict.
-    assert kern.get_params() == kern.to_dict() and kernel_from_params is kernel_from_dict
+    assert not hasattr(kern, "get_params")     # serialisation is to_dict; get_params is the estimators' contract
     X = np.random.default_rng(14).uniform(size=(5, 3))
     X = X if kern.dim in (None, 3) else X[:, :kern.dim]
     np.testing.assert_array_equal(rebuilt.gram(X), kern.gram(X))

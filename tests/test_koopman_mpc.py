@@ -5,7 +5,7 @@ import pytest
 from kncontrol import InputStateKoopman, NotFittedError, QuadraticCost, SolverError, sample_open_loop
 from kncontrol.control.koopman_mpc import KoopmanMPC, box_qp
 from kncontrol.control.koopman_ocp import LiftedOCP, ReliftOCP
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.learning.surrogate import SurrogateModel
 from models import cstr
 

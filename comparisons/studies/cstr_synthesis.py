@@ -81,7 +81,7 @@ def synthesize_family(n_params: int, m: int = 1000, seed: int = 0, n_candidates:
         "true_optimum": {"params": v_opt, "cost": J_opt},
         "paper": {"params": PAPER_PARAMS[_key(n_params)], "true_cost": J_of(PAPER_PARAMS[_key(n_params)]),
                   "regret": J_of(PAPER_PARAMS[_key(n_params)]) / J_opt - 1.0},
-        "model": {"state_kernel": model.state_kernel_.get_params(), "policy_kernel": model.policy_kernel_.get_params(),
+        "model": {"state_kernel": model.state_kernel_.to_dict(), "policy_kernel": model.policy_kernel_.to_dict(),
                   "regularization": model.regularization_, "loo_rmse": model.fit_info_.loo_rmse,
                   "condition_number": model.fit_info_.condition_number, "m": m, "data_hash": model.data_hash_},
         "n_candidates": n_candidates, "seconds": {"fit": t_fit, **res.seconds},

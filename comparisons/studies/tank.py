@@ -15,7 +15,7 @@ import numpy as np
 
 from kncontrol.systems.cost import QuadraticCost
 from kncontrol.learning.diagnostics import cost_prediction_errors, multistep_errors, sector_bound, single_step_rmse
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.learning.koopman_nemytskii import KoopmanNemytskii
 from kncontrol.data.snapshots import sample_box, sample_snapshots
 from comparisons.studies._common import environment, prepare_out, pyplot, write_json
@@ -69,7 +69,7 @@ def run(out="results/tank", seed: int = 0, m: int = 1000, figures: bool = True, 
             "sector_bound_max": sb["max"], "sector_bound_p99": sb["p99"],
             "multistep": multi,
             "cost_prediction": {k: cp[k] for k in ("max_abs_error", "rmse", "max_rel_error")},
-            "kernels": {"state": model.state_kernel_.get_params(), "policy": model.policy_kernel_.get_params()},
+            "kernels": {"state": model.state_kernel_.to_dict(), "policy": model.policy_kernel_.to_dict()},
             "regularization": info.regularization, "gram_sparsity": info.gram_sparsity,
             "condition_number": info.condition_number, "fit_seconds": fit_s,
         }

@@ -4,7 +4,6 @@ Modules: :mod:`~kncontrol.kernels.wendland` (the profiles), :mod:`~kncontrol.ker
 (:class:`RadialKernel`, :class:`LinearRadialKernel`), :mod:`~kncontrol.kernels.product`
 (:class:`ProductKernel`), :mod:`~kncontrol.kernels.scales` (support radii). Every kernel has
 ``to_dict()`` and the classmethod ``from_dict(d)``; :func:`kernel_from_dict` rebuilds any of them.
-``get_params`` and :func:`kernel_from_params` are aliases of ``to_dict`` and :func:`kernel_from_dict`.
 """
 from __future__ import annotations
 
@@ -15,9 +14,6 @@ from kncontrol.kernels.product import ProductKernel
 from kncontrol.kernels.scales import (kernel_ridge_loo_residuals, loo_scale_search, pairwise_distance_quantile,
                                       scale_for_sparsity, sparsity)
 
-#: Alias of :func:`kernel_from_dict` (the former name), kept for callers.
-kernel_from_params = kernel_from_dict
-
 __all__ = ["KernelBase", "LinearRadialKernel", "ProductKernel", "RadialKernel", "Wendland", "kernel_from_dict",
-           "kernel_from_params", "kernel_ridge_loo_residuals", "loo_scale_search", "pairwise_distance_quantile",
+           "kernel_ridge_loo_residuals", "loo_scale_search", "pairwise_distance_quantile",
            "scale_for_sparsity", "sparsity", "wendland_by_recursion", "wendland_profile"]

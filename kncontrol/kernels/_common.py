@@ -189,10 +189,6 @@ class KernelBase:
         """JSON-able description: ``{"type": class name, <constructor arguments>}``."""
         raise NotImplementedError(f"{type(self).__name__} does not define to_dict")
 
-    def get_params(self) -> dict[str, Any]:
-        """Alias of :meth:`to_dict` (the former name of the serialisation; kept for callers)."""
-        return self.to_dict()
-
     @classmethod
     def from_dict(cls, d: dict, *, name: str = "kernel parameters"):
         """Rebuild a kernel of this class (or a subclass) from :meth:`to_dict` output.

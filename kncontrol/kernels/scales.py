@@ -141,7 +141,7 @@ def scale_for_sparsity(X, target: float = 0.5, *, per_dimension: bool = False,
 
     Examples
     --------
-    >>> from kncontrol.kernels.wendland import RadialKernel
+    >>> from kncontrol.kernels import RadialKernel
     >>> X = np.random.default_rng(0).uniform(-1, 1, size=(200, 2))
     >>> s = scale_for_sparsity(X, target=0.3)
     >>> round(sparsity(RadialKernel(dim=2, k=1, scale=s).gram(X), off_diagonal=True), 2)
@@ -312,7 +312,7 @@ def loo_scale_search(make_gram: Callable[[float], np.ndarray], Y, ridge: float,
 
     Examples
     --------
-    >>> from kncontrol.kernels.wendland import RadialKernel
+    >>> from kncontrol.kernels import RadialKernel
     >>> X = np.linspace(-1, 1, 40)
     >>> Y = np.sin(3 * X)
     >>> best, scores = loo_scale_search(

@@ -270,19 +270,3 @@ def wendland_profile(dim: int, k: int) -> Wendland:
     (True, True)
     """
     return Wendland(dim, k)
-
-
-# Transitional: the kernels moved to kncontrol.kernels.radial and .product; ``from
-# kncontrol.kernels.wendland import RadialKernel`` keeps working until the callers import
-# them from kncontrol.kernels. Lazy, since those modules import this one.
-_MOVED = {"RadialKernel": "radial", "LinearRadialKernel": "radial", "ProductKernel": "product",
-          "kernel_from_params": "_common"}
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        import importlib
-
-        module = importlib.import_module(f"kncontrol.kernels.{_MOVED[name]}")
-        return getattr(module, "kernel_from_dict" if name == "kernel_from_params" else name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

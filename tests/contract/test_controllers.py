@@ -24,7 +24,7 @@ from scipy.optimize import minimize
 
 from kncontrol import InputStateKoopman, PolicyFamily, QuadraticCost, sample_open_loop
 from kncontrol.control import KoopmanMPC, LinearMPC, NonlinearMPC, lqr
-from kncontrol.kernels.wendland import RadialKernel
+from kncontrol.kernels import RadialKernel
 from kncontrol.protocols import Controller, ControllerStats
 from models import cstr
 

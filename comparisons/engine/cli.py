@@ -1,0 +1,137 @@
+"""What ``kncontrol compare`` and ``kncontrol suite`` run (``kncontrol/cli.py`` imports this lazily).
+
+Every argument is checked before any work starts; a bad one raises
+:class:`UsageError` naming it (the CLI prints it as a usage error, exit status 2).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from kncontrol._validation import check_writable_folder
+
+__all__ = ["UsageError", "run_from_cli", "run_suite_from_cli", "list_benchmarks"]
+
+
+class UsageError(ValueError):
+    """A command-line argument that cannot be run; the CLI turns it into a usage message."""
+
+
+def list_benchmarks() -> str:
+    """``kncontrol compare --list``: the registered benchmarks, one a line."""
+    from comparisons.engine.registry import BENCHMARKS
+
+    lines = [f"{name:16s} {BENCHMARKS.description(name)}" for name in BENCHMARKS]
+    lines.append("or path/to/file.py:function — a function of yours that returns a comparisons.Benchmark")
+    return "\n".join(lines)
+
+
+def _keys(args):
+    """The ``--strategies`` / ``--only`` keys and the flag that gave them."""
+    given = [(f, v) for f, v in (("--strategies", args.strategies), ("--only", args.only)) if v is not None]
+    if len(given) > 1:
+        raise UsageError("--only is an alias of --strategies: give one of them")
+    if not given:
+        return None, None
+    flag, text = given[0]
+    keys = [k.strip() for k in text.split(",") if k.strip()]
+    return flag, keys
+
+
+def _check_common(args):
+    if getattr(args, "dask", None) is not None and not args.dask.strip():
+        raise UsageError(f"--dask: expected a scheduler address (e.g. tcp://host:8786); got {args.dask!r}")
+    for flag, folder in (("--out", args.out), ("--cache", args.cache)):
+        if folder is not None:
+            try:
+                check_writable_folder(folder, flag)
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
+
+
+def run_from_cli(args) -> int:
+    """Run ``kncontrol compare`` from parsed arguments.
+
+    A bad argument raises :class:`UsageError` naming it: a target that is not a registered
+    name or a loadable ``file.py:function`` returning a Benchmark; an empty or unknown
+    ``--strategies``/``--only``; ``--extended`` with a key list; a malformed ``--sweep``; an
+    empty ``--dask`` address; an ``--out``/``--cache`` folder that cannot be written.
+    """
+    from comparisons.engine.benchmark import BenchmarkTargetError, load_target
+    from comparisons.engine.outputs import parse_sweep
+    from comparisons.engine.strategies import strategy_set
+
+    if args.list:
+        print(list_benchmarks())
+        return 0
+    if args.model is None:
+        raise UsageError("benchmark: expected a registered name (see --list) or path/to/file.py:function")
+    flag, keys = _keys(args)
+    if flag is not None and not keys:
+        given = args.strategies if flag == "--strategies" else args.only
+        raise UsageError(f"{flag}: expected a comma-separated list of strategy keys; got {given!r}")
+    if keys and args.extended:
+        raise UsageError(f"--extended adds the extended (relift) rows to the default table; with {flag}, list "
+                         "the rows you want instead")
+    if args.sweep is not None:
+        try:
+            parse_sweep(args.sweep)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    _check_common(args)
+    try:
+        bench = load_target(args.model)
+    except BenchmarkTargetError as exc:
+        raise UsageError(str(exc)) from None
+    if keys:
+        known = [s.key for s in strategy_set(bench)]
+        bad = sorted(set(keys) - set(known))
+        if bad:
+            raise UsageError(f"{flag}: unknown strategy key(s) {bad}; expected a comma-separated subset of {known}")
+    out = args.out if args.out is not None else f"results/compare-{bench.name}"
+    if args.out is None:
+        try:
+            check_writable_folder(out, "--out")
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    kwargs = dict(strategies="default" if keys is None else keys, workers=args.workers, dask=args.dask,
+                  cache=args.cache, peers=args.peers, extended=args.extended, orbits=args.orbits, steps=args.steps,
+                  m=args.m, n_candidates=args.candidates, figures=not args.no_figures)
+    if args.sweep is not None:
+        from comparisons.engine.outputs import sweep
+
+        sweep(parse_sweep(args.sweep), out, bench, **kwargs)
+        return 0
+    from comparisons.engine.api import compare
+
+    res = compare(bench, out=out, seed=args.seed, **kwargs)
+    print(res.to_markdown())
+    print(f"[compare] wrote {Path(out) / 'table.md'}, table.csv, results.json, "
+          f"{'' if args.no_figures else 'orbits.png, '}run.log ({res.seconds['total']:.1f} s)")
+    return 0
+
+
+def run_suite_from_cli(args) -> int:
+    """Run ``kncontrol suite`` from parsed arguments (``--benchmarks`` checked before any work)."""
+    from comparisons.engine.benchmark import BenchmarkTargetError, load_target
+    from comparisons.engine.suite import run_suite
+
+    _check_common(args)
+    names = None
+    if args.benchmarks is not None:
+        names = [n.strip() for n in args.benchmarks.split(",") if n.strip()]
+        if not names:
+            raise UsageError(f"--benchmarks: expected a comma-separated list of benchmark names; got "
+                             f"{args.benchmarks!r}")
+        for n in names:
+            try:
+                load_target(n)
+            except BenchmarkTargetError as exc:
+                raise UsageError(f"--benchmarks: {exc}") from None
+    out = args.out
+    res = run_suite(names, out=out, workers=args.workers, dask=args.dask, cache=args.cache,
+                    figures=not args.no_figures, orbits=args.orbits, steps=args.steps, m=args.m,
+                    n_candidates=args.candidates)
+    print(res.to_markdown())
+    print(f"[suite] wrote {Path(out) / 'suite.md'}, suite.csv, suite.json, "
+          f"{'' if args.no_figures else 'suite.png, '}and one folder per benchmark ({res.seconds['total']:.1f} s)")
+    return 0

@@ -1,0 +1,197 @@
+"""One typed row per strategy, and the table in Markdown, CSV and JSON from one column list.
+
+:class:`ComparisonRow` keeps the fields of ``results.json`` as the CSTR job wrote
+them (``key``, ``name``, ``cost``, ``cost_vs_lqr``, ``time_per_step_s``,
+``max_time_per_step_s``, ``failures``, ``params``, ``paper``, ``error``) and adds
+``cost_vs_best``, ``regret``, ``data``, ``skipped`` and ``reason``.
+:data:`COLUMNS` says, for each column, its header in Markdown and CSV and how it
+is formatted; :func:`to_markdown`, :func:`write_csv` and :func:`row_json` read it.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["ComparisonRow", "Column", "COLUMNS", "to_markdown", "write_csv", "row_json", "fmt_time", "fmt"]
+
+
+@dataclass(frozen=True)
+class ComparisonRow:
+    """One strategy's result.
+
+    ``cost`` is the geometric mean over the orbits of the orbit cost; ``cost_vs_lqr``
+    its ratio to the LQR row (the continuous-time one, else the discrete one);
+    ``cost_vs_best`` to the cheapest row; ``regret`` is ``mean orbit cost / best_cost - 1``
+    against :func:`kncontrol.best_in_family` of ``family`` on the same initial states and
+    cost (``None`` without a family). A failed row has ``error`` and no cost; a skipped
+    row has ``skipped=True`` and the ``reason``.
+    """
+
+    key: str
+    name: str
+    cost: float | None = None
+    cost_vs_lqr: float | None = None
+    cost_vs_best: float | None = None
+    regret: float | None = None
+    time_per_step_s: float | None = None
+    max_time_per_step_s: float | None = None
+    failures: int | None = None
+    params: list | None = None
+    data: str | None = None
+    paper: dict | None = None
+    error: str | None = None
+    skipped: bool = False
+    reason: str | None = None
+    family: str | None = None
+    note: str | None = None
+    orbit_costs: list | None = None
+    failure_messages: list = field(default_factory=list)
+
+    @property
+    def status(self) -> str:
+        """``"ok"``, ``"skipped"`` or ``"failed"``."""
+        return "skipped" if self.skipped else ("failed" if self.error is not None else "ok")
+
+    def __getitem__(self, name):
+        """``row["cost"]``: the field (as the CSTR job's row dicts read)."""
+        if name not in self.__dataclass_fields__:
+            raise KeyError(f"ComparisonRow has no field {name!r}")
+        return getattr(self, name)
+
+    def get(self, name, default=None):
+        return getattr(self, name, default) if name in self.__dataclass_fields__ else default
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> str:
+        if self.skipped:
+            return f"{self.key}: skipped ({self.reason})"
+        if self.error is not None:
+            return f"{self.key}: FAILED ({self.error})"
+        reg = "" if self.regret is None else f", regret {100 * self.regret:.3g}%"
+        return f"{self.key}: cost {fmt(self.cost)}{reg}, {fmt_time(self.time_per_step_s)}/step"
+
+
+# ------------------------------------------------------------------ formatting
+def fmt_time(t) -> str:
+    if t is None or not np.isfinite(t):
+        return "—"
+    if t >= 1:
+        return f"{t:.3g} s"
+    if t >= 1e-3:
+        return f"{t * 1e3:.3g} ms"
+    return f"{t * 1e6:.3g} µs"
+
+
+def fmt(x, spec=".4f") -> str:
+    return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
+
+
+def fmt_pct(x) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return f"{100 * x:.3g}%"
+
+
+def _md_cost(r: ComparisonRow) -> str:
+    if r.skipped:
+        return f"skipped: {(r.reason or '')[:60]}"
+    if r.error is not None:
+        return f"FAILED: {r.error[:60]}"
+    return fmt(r.cost)
+
+
+def _md_params(p) -> str:
+    return "—" if p is None else "(" + ", ".join(f"{v:.4f}" for v in p) + ")"
+
+
+def _csv_params(p) -> str:
+    return "" if p is None else " ".join(f"{v:.6g}" for v in p)
+
+
+def _paper(name):
+    return lambda r: (r.paper or {}).get(name)
+
+
+@dataclass(frozen=True)
+class Column:
+    """A table column: its field (or ``get(row)``), its Markdown and CSV headers and formats.
+
+    ``md=None``: not in the Markdown table; ``csv=None``: not in the CSV; ``paper``: only for
+    benchmarks with reference numbers.
+    """
+
+    field: str
+    md: str | None
+    csv: str | None
+    md_fmt: Callable = str
+    csv_fmt: Callable = lambda v: v
+    get: Callable | None = None
+    paper: bool = False
+
+    def value(self, r: ComparisonRow):
+        return self.get(r) if self.get is not None else getattr(r, self.field)
+
+
+def _none_dash(f):
+    return lambda v: "—" if v is None else f(v)
+
+
+COLUMNS = (
+    Column("name", "Strategy", "name"),
+    Column("key", "key", "key", md_fmt=lambda v: f"`{v}`"),
+    Column("cost", "cost", "cost", get=lambda r: r),
+    Column("cost_vs_lqr", "cost / LQR", "cost_vs_lqr", md_fmt=lambda v: fmt(v, ".3f")),
+    Column("regret", "regret", "regret", md_fmt=fmt_pct),
+    Column("cost_vs_best", None, "cost_vs_best"),
+    Column("time_per_step_s", "time/step (mean)", "time_per_step_s", md_fmt=fmt_time),
+    Column("max_time_per_step_s", "time/step (max)", "max_time_per_step_s", md_fmt=fmt_time),
+    Column("failures", "failures", "failures", md_fmt=_none_dash(str)),
+    Column("params", "parameters", "params", md_fmt=_md_params, csv_fmt=_csv_params),
+    Column("data", "data", "data", md_fmt=_none_dash(str), csv_fmt=lambda v: v or ""),
+    Column("paper_cost", "paper cost", "paper_cost", md_fmt=lambda v: fmt(v, ".3f"), get=_paper("cost"),
+           paper=True),
+    Column("paper_time_per_step_s", "paper time", "paper_time_per_step_s", md_fmt=fmt_time,
+           get=_paper("time_per_step_s"), paper=True),
+    Column("paper_cost_vs_paper_lqr", "paper cost / paper LQR", "paper_cost_vs_paper_lqr",
+           md_fmt=lambda v: fmt(v, ".2f"), get=_paper("cost_vs_paper_lqr"), paper=True),
+    Column("error", None, "error", csv_fmt=lambda v: v or ""),
+    Column("status", None, "status", get=lambda r: r.status),
+    Column("reason", None, "reason", csv_fmt=lambda v: v or ""),
+)
+# the per-row fields of results.json, in order (the CSTR job's, then the new ones)
+JSON_FIELDS = ("key", "name", "cost", "cost_vs_lqr", "time_per_step_s", "max_time_per_step_s", "failures", "params",
+               "paper", "error", "cost_vs_best", "regret", "family", "data", "skipped", "reason", "note")
+
+
+def _columns(paper: bool):
+    return [c for c in COLUMNS if paper or not c.paper]
+
+
+def to_markdown(rows, paper: bool = False) -> str:
+    """The rows as a Markdown table (with the paper's columns when ``paper``)."""
+    cols = [c for c in _columns(paper) if c.md is not None]
+    head = "| " + " | ".join(c.md for c in cols) + " |\n|" + "---|" * len(cols) + "\n"
+    body = []
+    for r in rows:
+        cells = [_md_cost(r) if c.field == "cost" else c.md_fmt(c.value(r)) for c in cols]
+        body.append("| " + " | ".join(cells) + " |")
+    return head + "\n".join(body) + "\n"
+
+
+def write_csv(fh, rows, paper: bool = False) -> None:
+    cols = sorted((c for c in _columns(paper) if c.csv is not None), key=lambda c: c.field != "key")
+    w = csv.writer(fh)
+    w.writerow([c.csv for c in cols])
+    for r in rows:
+        w.writerow([c.csv_fmt(r.cost if c.field == "cost" else c.value(r)) for c in cols])
+
+
+def row_json(r: ComparisonRow) -> dict:
+    """The row's entry of ``results.json``."""
+    return {k: getattr(r, k) for k in JSON_FIELDS}

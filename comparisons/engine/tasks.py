@@ -1,0 +1,344 @@
+"""Learning tasks as objects, and what a task or a row does when it runs.
+
+A :class:`LearnTask` has a ``key``, its dependencies (other tasks), a ``run``
+function ``run(benchmark, settings, deps, cached) -> (value, info)`` and a
+scheduling weight. The tasks of the default strategies:
+
+- ``kn_synthesis_<family>``: the KN operator on ``m`` closed-loop snapshots of the
+  family (seed ``seed + n_params``), then :func:`kncontrol.synthesize`;
+- ``ol_radial``, ``ol_linear_radial``: input–state models on ``m`` open-loop
+  snapshots (seed ``seed + 7``), with the lifted spectral radius as a diagnostic;
+- ``ol_synthesis_<family>[_relift]``: open-loop synthesis on ``ol_linear_radial``;
+- ``best_<family>`` (a *reference* task): :func:`kncontrol.best_in_family` on the
+  orbits' initial states and the orbit cost, for the rows' regret.
+
+:func:`run_orbits` simulates one row on the true plant from every initial state.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import traceback
+import warnings
+from dataclasses import dataclass
+from functools import partial
+from typing import Callable
+
+import numpy as np
+
+from kncontrol.exceptions import KNControlError
+
+__all__ = ["LearnTask", "Artefacts", "StrategyNotApplicable", "kn_task", "input_state_task", "ol_synthesis_task",
+           "best_task", "run_learning", "run_orbits", "orbit_costs", "geomean", "KERNELS"]
+
+KERNELS = ("radial", "linear_radial")
+
+
+class StrategyNotApplicable(KNControlError, ValueError):
+    """Raised by a strategy's ``build`` when it finds that it cannot apply: the row is skipped with the reason."""
+
+
+class Artefacts(dict):
+    """The learned artefacts a row or a learning task receives: ``task key -> value``;
+    :attr:`info` holds each task's diagnostics (``task key -> dict``)."""
+
+    def __init__(self, values=(), info=None):
+        super().__init__(values)
+        self.info = dict(info or {})
+
+
+def as_controller_and_info(built):
+    """A strategy build's answer as ``(controller, info)``."""
+    if isinstance(built, tuple) and len(built) == 2 and isinstance(built[1], dict):
+        return built
+    return built, {}
+
+
+def array_or_none(v):
+    return None if v is None else [float(p) for p in np.ravel(v)]
+
+
+@dataclass(frozen=True)
+class LearnTask:
+    """One unit of learning (or of reference computation, ``kind="reference"``).
+
+    ``run(benchmark, settings, deps, cached) -> (value, info)``: ``deps`` are the
+    :class:`~comparisons.engine.strategies.Artefacts` of the tasks in ``deps``;
+    ``cached(data_hash, compute, context)`` returns ``(compute(), False)`` or the stored value
+    ``(value, True)`` when an artefact cache is in use.
+    """
+
+    key: str
+    run: Callable
+    deps: tuple = ()
+    weight: float = 1.0
+    kind: str = "learn"
+
+
+def _summary(res, model) -> dict:
+    return {"params": res.params, "predicted_cost": res.predicted_cost, "data_hash": model.data_hash_,
+            "sos_params": res.sos_params}
+
+
+def _context(*parts) -> str:
+    """A short hash of what, besides the data, changes a task's result (family, cost, states)."""
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(np.ascontiguousarray(p, float).tobytes())
+        else:
+            h.update(json.dumps(p, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]
+
+
+def _cost_id(cost) -> list:
+    return [np.asarray(cost.Q).tolist(), np.asarray(cost.R).tolist(), np.asarray(cost.Qf).tolist(),
+            int(cost.horizon), float(cost.discount)]
+
+
+def _family_id(fam) -> list:
+    return [fam.name, np.asarray(fam.bounds).tolist(), int(fam.n_params)]
+
+
+# ------------------------------------------------------------------ the tasks
+def learn_kn(bench, settings, deps, cached, *, family):
+    from kncontrol.data.snapshots import sample_snapshots
+    from kncontrol.learning.koopman_nemytskii import KoopmanNemytskii
+    from kncontrol.synthesis.synthesizer import synthesize
+
+    fam = bench.families[family]
+    X0_syn = bench.synthesis_states(settings.seed)
+    data = sample_snapshots(bench.plant, fam, settings.m, method="uniform", seed=settings.seed + fam.n_params)
+
+    def compute():
+        model = KoopmanNemytskii().fit(data, family=fam)
+        res = synthesize(model, fam, bench.cost, X0_syn, n_candidates=settings.n_candidates, seed=settings.seed)
+        return _summary(res, model)
+
+    out, hit = cached(data.data_hash(), compute, _context(_family_id(fam), _cost_id(bench.cost), X0_syn))
+    return out, {}, hit
+
+
+def learn_input_state(bench, settings, deps, cached, *, kernel):
+    from kncontrol.data.snapshots import sample_open_loop
+    from kncontrol.kernels import LinearRadialKernel, RadialKernel
+    from kncontrol.learning.diagnostics import lifted_spectral_radius
+    from kncontrol.learning.input_state import InputStateKoopman
+
+    data = sample_open_loop(bench.plant, settings.m, method="uniform", seed=settings.seed + 7)
+    k = RadialKernel(k=2) if kernel == "radial" else LinearRadialKernel(k=2)
+    out, hit = cached(data.data_hash(), lambda: InputStateKoopman(state_kernel=k).fit(data), _context(kernel))
+    # spurious growing modes of the lifted recursion (the plant's sampled linearisation has its own radius);
+    # a diagnostic: if it fails, the model is still good
+    try:
+        info = {"lifted_spectral_radius": lifted_spectral_radius(out),
+                "plant_spectral_radius": float(np.abs(np.linalg.eigvals(bench.plant.linearize().A)).max())}
+    except Exception as exc:  # noqa: BLE001
+        info = {"lifted_spectral_radius": None, "diagnostic_error": f"{type(exc).__name__}: {exc}"}
+    return out, info, hit
+
+
+def learn_ol_synthesis(bench, settings, deps, cached, *, family, formulation, model="ol_linear_radial"):
+    from kncontrol.synthesis.synthesizer import synthesize
+
+    mdl = deps.get(model)
+    if mdl is None:
+        raise ValueError(f"ol_synthesis_{family} needs the fitted {model} model in deps")
+    fam = bench.families[family]
+    X0_syn = bench.synthesis_states(settings.seed)
+    info = {}
+    if formulation == "auto":
+        rho = deps.info.get(model, {}).get("lifted_spectral_radius")
+        formulation = "lifted" if rho is not None and rho < 1.0 else "relift"
+        info["formulation"] = formulation
+    # the lifted composition costs ~100x a KN evaluation (2 m^2 flops per policy, state and step): a smaller
+    # candidate set and a 4-iteration polish; relift gets the same budget, so the two differ only there
+    options = {"formulation": "relift"} if formulation == "relift" else None
+
+    def compute():
+        budget = settings.n_candidates_open_loop
+        res = synthesize(mdl, fam, bench.cost, X0_syn, n_candidates=budget, seed=settings.seed,
+                         polish_evaluations=budget, polish_iterations=4, evaluate_options=options)
+        return _summary(res, mdl)
+
+    ctx = _context(_family_id(fam), _cost_id(bench.cost), X0_syn, formulation)
+    out, hit = cached(mdl.data_hash_, compute, ctx)
+    return out, info, hit
+
+
+def reference_best(bench, settings, deps, cached, *, family):
+    """The family's optimum on the orbits' initial states and the orbit cost (the regret's yardstick)."""
+    from kncontrol.synthesis.family_optimum import best_in_family
+
+    fam = bench.families[family]
+    X0 = bench.initial_states(settings.orbits, settings.seed)
+    cost = bench.reference_cost(settings.steps)
+
+    def compute():
+        r = best_in_family(bench.plant, fam, cost, X0, seed=settings.seed)
+        return {"params": r.params, "cost": float(r.cost), "n_evaluations": int(r.n_evaluations),
+                "n_rollouts": int(r.n_rollouts), "message": r.message}
+
+    out, hit = cached(_context(X0, settings.steps), compute, _context(_family_id(fam), _cost_id(cost)))
+    return out, {}, hit
+
+
+def peer_snapshots(bench, settings):
+    """The peers' data: the ``m`` closed-loop snapshots of the KN row of the first family (same seed),
+    or ``m`` open-loop snapshots (seed ``seed + 7``) for a benchmark without a family."""
+    from kncontrol.data.snapshots import sample_open_loop, sample_snapshots
+
+    fam = next(iter(bench.families.values()), None)
+    if fam is None:
+        return sample_open_loop(bench.plant, settings.m, method="uniform", seed=settings.seed + 7)
+    return sample_snapshots(bench.plant, fam, settings.m, method="uniform", seed=settings.seed + fam.n_params)
+
+
+def learn_peer_model(bench, settings, deps, cached, *, fit):
+    """A peer's model (``comparisons.peers.fit_sindy`` or ``fit_edmdc``), fitted once for its rows."""
+    import comparisons.peers as peers
+
+    data = peer_snapshots(bench, settings)
+    out, hit = cached(data.data_hash(), lambda: getattr(peers, fit)(bench.plant, data, seed=settings.seed),
+                      _context(fit))
+    return out, {"data": f"{data.n} snapshots"}, hit
+
+
+def kn_task(family: str, weight: float = 10.0) -> LearnTask:
+    return LearnTask(f"kn_synthesis_{family}", partial(learn_kn, family=family), weight=weight)
+
+
+def input_state_task(kernel: str, weight: float = 2.0) -> LearnTask:
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}; got {kernel!r}")
+    return LearnTask(f"ol_{kernel}", partial(learn_input_state, kernel=kernel), weight=weight)
+
+
+def ol_synthesis_task(family: str, formulation: str = "auto", key: str | None = None,
+                      weight: float = 20.0) -> LearnTask:
+    key = key or f"ol_synthesis_{family}"
+    return LearnTask(key, partial(learn_ol_synthesis, family=family, formulation=formulation),
+                     deps=(input_state_task("linear_radial"),), weight=weight)
+
+
+def best_task(family: str, weight: float = 3.0) -> LearnTask:
+    return LearnTask(f"best_{family}", partial(reference_best, family=family), weight=weight, kind="reference")
+
+
+# ------------------------------------------------------------------ running
+def run_learning(task: LearnTask, bench, settings, deps) -> dict:
+    """Run one task (with the artefact cache of ``settings.cache``, if any)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    cache = None
+    if settings.cache:
+        from comparisons.cache import ArtefactCache
+
+        cache = ArtefactCache(settings.cache)
+
+    def cached(data_hash: str, compute, context: str = ""):
+        """``compute()``, or its stored value for this task, data hash and settings."""
+        if cache is None:
+            return compute(), False
+        key = cache.key(task.key, data_hash, {"m": settings.m, "seed": settings.seed,
+                                              "n_candidates": settings.n_candidates,
+                                              "n_candidates_open_loop": settings.n_candidates_open_loop,
+                                              "n_x0_synthesis": settings.n_x0_synthesis,
+                                              "benchmark": bench.name, "context": context})
+        hit = cache.get(key)
+        if hit is not None:
+            return hit, True
+        value = compute()
+        try:
+            cache.put(key, value)
+        except Exception as exc:  # noqa: BLE001 - the cache is an optimisation: keep the result
+            warnings.warn(f"could not store {task.key} in the cache {cache.folder} ({type(exc).__name__}: {exc})",
+                          RuntimeWarning, stacklevel=2)
+        return value, False
+
+    value, info, hit = task.run(bench, settings, deps, cached)
+    return {"task": task.key, "kind": task.kind, "value": value, "seconds": time.perf_counter() - t0,
+            "cpu_s": time.process_time() - c0, "cached": hit, "info": info}
+
+
+def _solve_failures(ctrl) -> int:
+    """Failed solves recorded in a Controller's ``stats`` (a ControllerStats or a list of record dicts)."""
+    from kncontrol.protocols import ControllerStats
+
+    stats = ctrl.stats
+    if isinstance(stats, ControllerStats):
+        return int(stats.failures)
+    return sum(1 for r in stats if not r.get("success", True))
+
+
+def run_orbits(strategy, bench, art, settings, X0: np.ndarray, controller=None) -> dict:
+    """Simulate one strategy on the true plant from each initial state.
+
+    Runs ``steps + 1`` controller calls per orbit so that the orbit cost
+    ``sum_{t=0}^{steps} x_t'Q x_t + a_t'R a_t`` has its final action. A build that raises
+    is a failed row; a build that raises :class:`StrategyNotApplicable` a skipped one.
+    """
+    from kncontrol.policies.explicit import ExplicitController
+    from kncontrol.protocols import Controller
+
+    key = strategy if isinstance(strategy, str) else strategy.key
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        built = controller if controller is not None else strategy.build(art, bench, settings)
+        ctrl, info = as_controller_and_info(built)
+    except StrategyNotApplicable as exc:
+        return {"key": key, "skipped": True, "reason": str(exc)}
+    except Exception as exc:  # noqa: BLE001 - a strategy that cannot be built is a table row
+        return {"key": key, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
+    build_s = time.perf_counter() - t0
+    protocol = isinstance(ctrl, Controller)
+    plant = bench.plant
+    states, actions, times, failures, messages = [], [], [], 0, []
+    for x0 in X0:
+        if protocol:
+            ctrl.reset()
+        sim = plant.simulate(x0, ctrl, settings.steps + 1, on_error="record", batch=False)
+        states.append(sim.states[0, : settings.steps + 1])
+        actions.append(sim.actions[0])
+        times.append(sim.compute_times[0])
+        failures += sim.failures
+        messages += sim.messages
+        if protocol:
+            failures += _solve_failures(ctrl)
+    params = info.get("params")
+    if params is None and isinstance(ctrl, ExplicitController):
+        params = ctrl.params
+    return {"key": key, "states": np.array(states), "actions": np.array(actions), "times": np.array(times),
+            "failures": failures, "messages": messages[:20], "params": array_or_none(params),
+            "data": info.get("data"), "learn_s": info.get("learn_s"), "name": info.get("name"),
+            "note": info.get("note"), "build_s": build_s, "cpu_s": time.process_time() - c0}
+
+
+# ------------------------------------------------------------------ costs
+def orbit_costs(r: dict, weights=None) -> np.ndarray:
+    """``sum_t x_t'Q x_t + a_t'R a_t`` per orbit; ``weights = (Lq, Lr)`` with ``Q = Lq Lq'`` (None: identity)."""
+    x, a = r["states"], r["actions"]
+    if weights is not None:
+        Lq, Lr = weights
+        x = x if Lq is None else x @ Lq
+        a = a if Lr is None else a @ Lr
+    return np.einsum("oti,oti->o", x, x) + np.einsum("oti,oti->o", a, a)
+
+
+def weight_factor(W: np.ndarray):
+    """``L`` with ``W = L L'`` (``None`` for the identity: the sums are then taken on the raw states)."""
+    W = np.asarray(W, float)
+    if np.array_equal(W, np.eye(W.shape[0])):
+        return None
+    if np.array_equal(W, np.diag(np.diag(W))):
+        return np.diag(np.sqrt(np.diag(W)))
+    ev, V = np.linalg.eigh(0.5 * (W + W.T))
+    return V * np.sqrt(np.clip(ev, 0.0, None))
+
+
+def geomean(c) -> float:
+    c = np.asarray(c, float)
+    if np.any(c <= 0) or not np.all(np.isfinite(c)):
+        return float("nan")
+    return float(np.exp(np.mean(np.log(c))))
+
