@@ -23,7 +23,7 @@ import numpy as np
 
 from kncontrol.exceptions import NotFittedError
 
-__all__ = ["Interval", "Options", "ParamsMixin", "check_is_fitted", "clone", "validate_params"]
+__all__ = ["Interval", "Options", "ParamsMixin", "check_is_fitted", "clone", "store_params", "validate_params"]
 
 
 @dataclass(frozen=True)
@@ -239,3 +239,15 @@ def clone(estimator):
         raise TypeError(f"estimator must follow the estimator contract (get_params/set_params); "
                         f"got {type(estimator).__name__}")
     return type(estimator)(**estimator.get_params(deep=False))
+
+
+def store_params(estimator, arguments: dict) -> None:
+    """The whole body of an estimator's ``__init__``: store each argument under its own name.
+
+    Call it as ``store_params(self, locals())`` first thing in ``__init__``, so that the
+    constructor only stores its arguments (scikit-learn's contract) and
+    :meth:`ParamsMixin.get_params` finds each one by the signature's name.
+    """
+    for name, value in arguments.items():
+        if name not in ("self", "__class__"):
+            setattr(estimator, name, value)

@@ -33,9 +33,7 @@ def resolve_batch_size(batch_size, default: int) -> int:
     """``batch_size`` of ``evaluate``: ``None`` means the estimator's own block size."""
     if batch_size is None:
         return default
-    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-        raise ValueError(f"batch_size must be a positive integer or None; got {batch_size!r}")
-    return int(batch_size)
+    return int(check_positive(batch_size, "batch_size", integer=True))
 
 
 

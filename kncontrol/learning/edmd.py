@@ -25,22 +25,16 @@ import numpy as np
 import scipy.linalg as sla
 
 from kncontrol._linalg import NotPositiveDefiniteError, cholesky_with_jitter
-from kncontrol._params import Interval, Options, ParamsMixin, check_is_fitted
+from kncontrol._params import Interval, Options, ParamsMixin, check_is_fitted, store_params
 from kncontrol._validation import as_batch, check_finite
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.kernels.scales import pairwise_distance_quantile
-from kncontrol.learning.nystrom import nystrom_coefficients, nystrom_fit, nystrom_readout
+from kncontrol.learning.nystrom import SOLVERS, NystromSolver
 
 __all__ = ["KernelEDMD", "FitInfo"]
 
 SCALE_RULES = ("auto", "sparsity", "fixed")
 SELECTION_RULES = ("auto", "loo", "multistep")
-SOLVERS = ("dense", "nystrom", "auto")
-#: solver="auto" uses the Nyström estimate above this many samples (the dense fit is O(m^3) time and
-#: O(m^2) memory: 29 s and 1.9 GB at m = 5000; see comparisons/benchmarks/scale.py)
-AUTO_NYSTROM_ABOVE = 5000
-#: centres of the Nyström estimate when n_centers is None (fit O(m M^2), evaluation O(M^2) per policy-step)
-DEFAULT_N_CENTERS = 1000
 
 
 def _check_spread(arr: np.ndarray, name: str) -> None:
@@ -165,14 +159,15 @@ class _ShapedScale:
         return self.kernel.with_scale(s if self.shape is None else s * self.shape)
 
 
-class KernelEDMD(ParamsMixin):
+class KernelEDMD(NystromSolver, ParamsMixin):
     """Kernel EDMD of ``(x, w) -> y`` with a product kernel; base of both operators.
 
     Parameters
     ----------
     state_kernel : kernel on states (default: linear–radial Wendland, ``k = 2``).
     input_kernel : kernel on the second variable (default: radial Wendland, ``k = 2``).
-    regularization : ``beta`` in :math:`\\Theta = (G + m \\beta I)^{-1}`, or ``"auto"``
+    regularization : float or "auto"
+        ``beta`` in :math:`\\Theta = (G + m \\beta I)^{-1}`, or ``"auto"``
         (chosen with the scales by leave-one-out error, relative to the mean
         Gram diagonal).
     rank : ``None`` for the full estimate, or ``r``: a rank-``r`` compression of
@@ -188,12 +183,16 @@ class KernelEDMD(ParamsMixin):
     solver : ``"dense"`` (default: the ``m x m`` estimate above), ``"nystrom"``
         (:mod:`kncontrol.learning.nystrom`: ``n_centers`` centres chosen among the data by
         greedy pivoted Cholesky; ``O(m M^2)`` time, ``O(M^2)`` memory) or ``"auto"``
-        (``"nystrom"`` above ``AUTO_NYSTROM_ABOVE`` samples). With ``"nystrom"``, ``X_``,
+        (``"nystrom"`` above ``AUTO_NYSTROM_ABOVE = 5000`` samples). With ``"nystrom"``, ``X_``,
         ``W_``, ``Y_`` hold the centres' snapshots, ``C_`` and ``P_`` are over the centres,
         ``A_`` and ``nystrom_`` replace ``Theta_`` and ``GXY_`` (which are not formed), and
         the reference (``m x m``) evaluation paths are not available. Scales and
-        regularisation are selected as for ``"dense"`` (on ``selection_subsample`` samples).
-    n_centers : ``None`` (``min(m, DEFAULT_N_CENTERS)``) or the number ``M`` of Nyström centres.
+        regularisation are selected as for ``"dense"`` (on ``selection_subsample`` samples),
+        over ``scale_factors`` extended by 2x and 4x its largest factor: the leave-one-out
+        optimum often lies beyond it (wide, low-rank kernels), where the ``m x m`` Gram is too
+        ill-conditioned for a stable lifted recursion but the pivoted-Cholesky centres keep the
+        Nyström system well posed (CSTR: factor 32, and 10x lower cost errors at ``M = 1000``).
+    n_centers : ``None`` (``min(m, DEFAULT_N_CENTERS)``, 1000) or the number ``M`` of Nyström centres.
     """
 
     _input_name = "w"
@@ -221,20 +220,7 @@ class KernelEDMD(ParamsMixin):
                  scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
                  regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
                  seed=0, selection="auto", solver="dense", n_centers=None):
-        self.state_kernel = state_kernel
-        self.input_kernel = input_kernel
-        self.regularization = regularization
-        self.rank = rank
-        self.scales = scales
-        self.sparsity_target = sparsity_target
-        self.scale_factors = scale_factors
-        self.regularization_grid = regularization_grid
-        self.drop_origin = drop_origin
-        self.selection_subsample = selection_subsample
-        self.seed = seed
-        self.selection = selection
-        self.solver = solver
-        self.n_centers = n_centers
+        store_params(self, locals())
 
     # ------------------------------------------------------------ helpers
     @property
@@ -281,6 +267,7 @@ class KernelEDMD(ParamsMixin):
             # Wendland kernel is exactly 0: the Gram matrix is diagonal at every searched scale
             raise ValueError(f"snapshots must hold at least 3 usable samples to select the kernel scales "
                              f"(scales={self.scales!r}); got {m}. Give more data, or scales='fixed'")
+        self.solver_ = self._resolve_solver(m)
         self._extra_fit(snapshots, kwargs)
         self._validation_batch = self._validation_orbits(kwargs.get("validation"), X.shape[1], W.shape[1])
         if self.selection == "multistep" and self._validation_batch is None:
@@ -384,7 +371,7 @@ class KernelEDMD(ParamsMixin):
             X, W, Y = X[idx], W[idx], Y[idx]
             m = X.shape[0]
         regs = self.regularization_grid if auto_reg else (float(self.regularization),)
-        selection = []
+        selection = self._selection_rows = []           # solver="nystrom" reads the ridges tried
 
         def score(kx, kw):
             G = kx.gram(X) * kw.gram(W)
@@ -415,10 +402,11 @@ class KernelEDMD(ParamsMixin):
             sx0, sw0 = base
             results = []
             kw0 = skw.with_scale(sw0)
-            for f in self.scale_factors:
+            factors = self._search_factors()
+            for f in factors:
                 results.append((score(skx.with_scale(f * sx0), kw0), skx.with_scale(f * sx0), kw0))
             (_, _), kx_best, _ = min(results, key=lambda r: r[0][0])
-            for f in self.scale_factors:
+            for f in factors:
                 if f == 1.0:
                     continue
                 kw = skw.with_scale(f * sw0)
@@ -426,7 +414,7 @@ class KernelEDMD(ParamsMixin):
             # one more pass over the state scale at the chosen input scale
             (_, _), _, kw_best = min(results, key=lambda r: r[0][0])
             if kw_best is not kw0:
-                for f in self.scale_factors:
+                for f in factors:
                     kx = skx.with_scale(f * sx0)
                     results.append((score(kx, kw_best), kx, kw_best))
         (loo, beta), kx, kw = min(results, key=lambda r: r[0][0])
@@ -437,8 +425,6 @@ class KernelEDMD(ParamsMixin):
 
     def _finish_fit(self, X, W, Y, kx, kw, beta):
         m = X.shape[0]
-        self.solver_ = "nystrom" if self.solver == "nystrom" or (self.solver == "auto" and m > AUTO_NYSTROM_ABOVE) \
-            else "dense"
         if self.solver_ == "nystrom":
             return self._finish_fit_nystrom(X, W, Y, kx, kw, beta)
         KX = kx.gram(X)
@@ -485,67 +471,6 @@ class KernelEDMD(ParamsMixin):
             warnings.warn(f"{type(self).__name__}: the regularised Gram matrix is ill-conditioned "
                           f"(condition number {self._cond:.2e}); consider a larger regularization",
                           RuntimeWarning, stacklevel=3)
-
-    def _finish_fit_nystrom(self, X, W, Y, kx, kw, beta):
-        """The Nyström estimate (:func:`~kncontrol.learning.nystrom.nystrom_fit`) with the centres as the data."""
-        m = X.shape[0]
-        M = min(m, DEFAULT_N_CENTERS if self.n_centers is None else int(self.n_centers))
-        family = getattr(self, "family_", None)
-        # the readout of the family's basis (the observable action cost) in the same pass over the data
-        basis = family.basis_values(Y) if family is not None and family.linear_in_params else None
-        fit = nystrom_fit(X, W, Y, kx, kw, beta, n_centers=M, seed=0 if self.seed is None else self.seed,
-                          observables=None if basis is None else basis.reshape(m, -1))
-        idx = fit.center_indices
-        self._jitter = fit.jitter + fit.kcc_jitter
-        self._sparsity = fit.kmc_sparsity
-        self._cond = fit.condition_system
-        if fit.jitter > 0 or fit.kcc_jitter > 0:
-            warnings.warn(f"{type(self).__name__} (solver='nystrom'): jitter {fit.kcc_jitter:.3g} on K_CC and "
-                          f"{fit.jitter:.3g} on Phi^T Phi + m beta I were needed to factorise them",
-                          RuntimeWarning, stacklevel=3)
-        self.state_kernel_, self.input_kernel_ = kx, kw
-        self._readout_cache = None if basis is None else (family, None, fit.readouts.reshape((idx.size,) + basis.shape[1:]))
-        self._nystrom_data = (X, W, Y)
-        self.X_, self.W_, self.Y_ = X[idx], W[idx], Y[idx]
-        self.center_indices_ = idx
-        self.n_centers_ = int(idx.size)
-        self.nystrom_ = fit
-        self.regularization_ = beta + fit.jitter / m
-        self.jitter_ = self._jitter
-        self.A_ = fit.A
-        self.C_ = fit.C
-        self.P_ = fit.P
-        if self.rank is not None:
-            # G_{X_C Y} ~= Phi_C Phi_Y^T, so P ~= Phi_C (A K_mC^T Phi_Y)^T (one more pass over the data)
-            Phi, self.rank_residual_ = _pivoted_cholesky(kx, np.vstack([self.X_, Y]), int(min(self.rank, m + idx.size)))
-            self.propagator_factors_ = (Phi[: idx.size], self._observable_readout(Phi[idx.size:]), None)
-        self.n_states_ = X.shape[1]
-        self.n_inputs_ = W.shape[1]
-        self.n_samples_ = m
-        if self._cond > 1e12:
-            warnings.warn(f"{type(self).__name__}: the Nyström system Phi^T Phi + m beta I is ill-conditioned "
-                          f"(condition number {self._cond:.2e}); consider a larger regularization",
-                          RuntimeWarning, stacklevel=3)
-
-    @property
-    def _is_nystrom(self) -> bool:
-        return getattr(self, "solver_", "dense") == "nystrom"
-
-    def _successors(self) -> np.ndarray:
-        """The data's successors ``y_i`` (all ``m``; on the Nyström path ``Y_`` holds only the centres')."""
-        return self._nystrom_data[2] if self._is_nystrom else self.Y_
-
-    def _observable_readout(self, values: np.ndarray) -> np.ndarray:
-        """``Theta g(Y)`` (dense) or ``A K_mC^T g(Y)`` (Nyström) for values ``g(y_i)`` on :meth:`_successors`."""
-        if not self._is_nystrom:
-            return self.Theta_ @ values
-        X, W, _ = self._nystrom_data
-        return nystrom_readout(self.nystrom_, X, W, values, self.state_kernel_, self.input_kernel_)
-
-    def _reference_only_dense(self, what: str) -> None:
-        if self._is_nystrom:
-            raise ValueError(f"{what} is the plain m x m recursion on Theta; this {type(self).__name__} was fitted "
-                             "with solver='nystrom', which forms no m x m matrix: use the default method")
 
     # -------------------------------------------------------- prediction
     def _state_batch(self, x, name="x"):
@@ -599,10 +524,7 @@ class KernelEDMD(ParamsMixin):
         self._check_fitted()
         X, _ = self._state_batch(x)
         Wq = self._input_batch(w, X.shape[0], self._input_name)
-        if self._is_nystrom:
-            Xd, Wd, _ = self._nystrom_data
-            return nystrom_coefficients(self.nystrom_, Xd, Wd, X, Wq, self.state_kernel_, self.input_kernel_)
-        return self._features(X, Wq) @ self.Theta_
+        return self._nystrom_coefficients(X, Wq) if self._is_nystrom else self._features(X, Wq) @ self.Theta_
 
     def _accumulate(self, cost, family, Vc, X0, Xhat, Ahat, action_cost):
         """Cost from predicted states ``Xhat (n_p, T, n_x0, n_x)`` for ``t = 1..T`` and

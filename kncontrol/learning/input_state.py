@@ -31,10 +31,11 @@ import functools
 
 import numpy as np
 
-from kncontrol._params import Options
+from kncontrol._params import Options, store_params
 from kncontrol._validation import as_array, as_batch, check_finite, check_positive
 from kncontrol.learning.edmd import KernelEDMD
-from kncontrol.kernels.wendland import LinearRadialKernel, RadialKernel
+from kncontrol.learning.surrogate import SurrogateModel
+from kncontrol.kernels import LinearRadialKernel, RadialKernel
 
 __all__ = ["InputStateKoopman", "kernel_derivatives"]
 
@@ -140,7 +141,7 @@ def kernel_derivatives(kernel, centres: np.ndarray, A: np.ndarray, order: int = 
     return K, dK, d2K
 
 
-class InputStateKoopman(KernelEDMD):
+class InputStateKoopman(SurrogateModel, KernelEDMD):
     r"""Kernel-EDMD estimate of the open-loop (input–state) Koopman operator.
 
     Parameters
@@ -168,12 +169,15 @@ class InputStateKoopman(KernelEDMD):
     seed : see :class:`~kncontrol.learning.edmd.KernelEDMD`.
     selection : {"auto", "loo"}
         Leave-one-out one-step selection (open-loop data has no validation orbits).
+    solver, n_centers : ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres, or
+        ``"auto"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
 
     Attributes
     ----------
     X_, W_, Y_ : the data used (``W_`` holds the actions), including the
-        equilibrium datum if it was added.
-    Theta_, C_, P_, GXY_ : fitted matrices (see the module docstring).
+        equilibrium datum if it was added (``solver="nystrom"``: the centres' rows).
+    Theta_, C_, P_, GXY_ : fitted matrices (see the module docstring); with
+        ``solver="nystrom"`` only ``C_`` and ``P_`` (over the centres), and ``A_``, ``nystrom_``.
     equilibrium_index_ : int or None
         Row of ``X_`` holding the ``(0, 0) -> 0`` datum, or ``None``.
     x_bounds_, a_bounds_ : (n, 2) arrays
@@ -184,7 +188,7 @@ class InputStateKoopman(KernelEDMD):
     Examples
     --------
     >>> from kncontrol import sample_open_loop
-    >>> from kncontrol.kernels.wendland import RadialKernel
+    >>> from kncontrol.kernels import RadialKernel
     >>> from models import cstr
     >>> p = cstr.plant()
     >>> data = sample_open_loop(p, 300, method="sobol", seed=0)
@@ -218,20 +222,8 @@ class InputStateKoopman(KernelEDMD):
     def __init__(self, *, state_kernel=None, action_kernel=None, regularization="auto", rank=None,
                  scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
                  regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
-                 seed=0, selection="auto", add_equilibrium=None):
-        self.state_kernel = state_kernel
-        self.action_kernel = action_kernel
-        self.regularization = regularization
-        self.rank = rank
-        self.scales = scales
-        self.sparsity_target = sparsity_target
-        self.scale_factors = scale_factors
-        self.regularization_grid = regularization_grid
-        self.drop_origin = drop_origin
-        self.selection_subsample = selection_subsample
-        self.seed = seed
-        self.selection = selection
-        self.add_equilibrium = add_equilibrium
+                 seed=0, selection="auto", add_equilibrium=None, solver="dense", n_centers=None):
+        store_params(self, locals())
 
     @property
     def action_kernel_(self):
@@ -542,7 +534,7 @@ class InputStateKoopman(KernelEDMD):
         import casadi as ca
 
         self._check_fitted()
-        m = self.n_samples_
+        m = self.X_.shape[0]                   # the samples (solver="nystrom": the centres) the model runs on
         x = ca.MX.sym("x", self.n_states_)
         lift = ca.Function(f"{name}_lift", [x], [self.state_kernel_.casadi(x, self.X_)], ["x"], ["b"])
         b, a = ca.MX.sym("b", m), ca.MX.sym("a", self.n_inputs_)
@@ -705,8 +697,14 @@ class InputStateKoopman(KernelEDMD):
         Ahat = np.zeros((n_p, max(T - 1, 0), n0, self.n_inputs_))
         ThU = None
         if action_cost == "observable" and T > 1:
-            UY = family.outer_unchecked(self.Y_, Vc)                     # (n_p, m, n_a)
-            ThU = np.einsum("ij,pja->pia", self.Theta_, UY)             # Theta u(Y | v)
+            if self._is_nystrom:                                         # A K_mC^T u(Y | v), one pass over the data
+                UY = family.outer_unchecked(self._successors(), Vc)
+                n_d, na = UY.shape[1], UY.shape[2]
+                ThU = self._observable_readout(UY.transpose(1, 0, 2).reshape(n_d, -1))
+                ThU = ThU.reshape(-1, n_p, na).transpose(1, 0, 2)
+            else:
+                UY = family.outer_unchecked(self.Y_, Vc)                 # (n_p, m, n_a)
+                ThU = np.einsum("ij,pja->pia", self.Theta_, UY)         # Theta u(Y | v)
         for t in range(T):
             A = family.eval_unchecked(Xh, Vr)
             c = self.input_kernel_.gram(self.W_, A) * b
@@ -721,6 +719,7 @@ class InputStateKoopman(KernelEDMD):
 
     def _evaluate_loop(self, cost, v, X0, family, action_cost):
         """The literal composed recursion on ``alpha``, one initial state at a time (a reference)."""
+        self._reference_only_dense("evaluate(method='reference')")
         T = cost.horizon
         w = cost.weights()
         out = np.empty(X0.shape[0])

@@ -20,6 +20,7 @@ import numpy as np
 
 from kncontrol.learning._common import (ACTION_COST_READINGS, EVALUATE_METHODS, FORMULATIONS,  # noqa: F401
                                         RELIFT_BLOCK, check_steps, values_of)
+from kncontrol._params import store_params
 from kncontrol.learning.edmd import KernelEDMD
 from kncontrol.learning.policy_evaluation import PolicyEvaluation
 
@@ -44,6 +45,8 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
     scales : ``"auto"`` (leave-one-out), ``"sparsity"`` (paper) or ``"fixed"``.
     sparsity_target, scale_factors, regularization_grid, drop_origin,
     selection_subsample, seed, selection : see :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    solver, n_centers : ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres, or
+        ``"auto"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
 
     Examples
     --------
@@ -70,19 +73,8 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
     def __init__(self, *, state_kernel=None, policy_kernel=None, regularization="auto", rank=None,
                  scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
                  regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
-                 seed=0, selection="auto"):
-        self.state_kernel = state_kernel
-        self.policy_kernel = policy_kernel
-        self.regularization = regularization
-        self.rank = rank
-        self.scales = scales
-        self.sparsity_target = sparsity_target
-        self.scale_factors = scale_factors
-        self.regularization_grid = regularization_grid
-        self.drop_origin = drop_origin
-        self.selection_subsample = selection_subsample
-        self.seed = seed
-        self.selection = selection
+                 seed=0, selection="auto", solver="dense", n_centers=None):
+        store_params(self, locals())
 
     def fit(self, snapshots, *, family=None, validation=None):
         """Learn the operator from closed-loop snapshots; returns ``self``.
@@ -382,13 +374,13 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         """
         self._check_fitted()
         X0, _ = self._state_batch(x0, "x0")
-        gY = values_of(g, self.Y_)
+        gY = values_of(g, self._successors())
         if steps is None:
             return self.predict_observable_values(gY, X0, v)
         steps = check_steps(steps)
         # (g(Y)^T Theta)^T, the same operations as the state readout C = Y^T Theta: for the
         # identity observable the recursion is then bit for bit that of rollout.
-        readout = (gY.T @ self.Theta_).T
+        readout = self._observable_readout(gY) if self._is_nystrom else (gY.T @ self.Theta_).T
         uniq, inv = self._groups(X0, v)
         out = np.empty((X0.shape[0], steps + 1, gY.shape[1]))
         out[:, 0] = values_of(g, X0)

@@ -17,8 +17,9 @@ among the data. With the product kernel :math:`\bar k = \kappa \varkappa`,
 The recursion :math:`b^{t+1} = P_{SS}(k_S \circ b^t)`, :math:`\hat x = C_{:,S}(k_S \circ b^t)`
 is then the dense one with the centres in the place of the data.
 
-Numerics (as Falkon and kooplearn do it): with :math:`K_{CC} = L L^\top` (Cholesky, jitter
-fallback) the Nyström features are :math:`\Phi = K_{mC} L^{-\top}` (``m x M``), and
+Numerics: with :math:`K_{CC} = L L^\top` (Cholesky, jitter fallback; the factor Falkon uses in
+its preconditioner, Rudi et al. 2017, here for a direct solve instead of conjugate gradients) the
+Nyström features are :math:`\Phi = K_{mC} L^{-\top}` (``m x M``), and
 
 .. math:: A = L^{-\top} S^{-1} L^{-1}, \qquad S = \Phi^\top \Phi + m\beta I,
 
@@ -27,7 +28,10 @@ so :math:`C^\top = L^{-\top} S^{-1} \Phi^\top Y` and
 only :math:`\Phi^\top\Phi`, :math:`\Phi^\top Y` and :math:`G_{X_C Y}\Phi` (all ``M x M`` or
 ``M x n``) are accumulated, so memory is :math:`O(M^2 + bM)` for blocks of ``b`` rows and no
 ``m x m`` (nor ``m x M``) array is formed. Time: :math:`O(mM^2 + M^3)` flops and ``3 m M``
-kernel evaluations. At ``M = m`` this is the dense estimate (:math:`K_{mC} A = \Theta`).
+kernel evaluations. Solving with :math:`S` (condition at most :math:`1 + \lambda_{\max}(G)/(m\beta)`,
+as :math:`\Phi\Phi^\top \preceq G`) avoids the explicit inverse the dense path multiplies by;
+kooplearn's Nyström estimators (Meanti et al. 2023) take eigen-decompositions instead. At
+``M = m`` this is the dense estimate (:math:`K_{mC} A = \Theta`).
 
 Centres come from a pivoted Cholesky factorisation of the product kernel on a seeded
 candidate subsample: ``"greedy"`` (largest residual first: quasi-uniform centres and a
@@ -37,6 +41,7 @@ pivots drawn with probability proportional to the residual diagonal) or ``"unifo
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,14 +50,25 @@ import scipy.linalg as sla
 from kncontrol._linalg import cholesky_with_jitter
 from kncontrol._validation import as_array, check_finite, check_positive
 
-__all__ = ["NystromFit", "CENTER_METHODS", "select_centers", "nystrom_fit", "nystrom_readout",
-           "nystrom_coefficients"]
+__all__ = ["NystromFit", "NystromSolver", "CENTER_METHODS", "SOLVERS", "pivoted_cholesky", "select_centers",
+           "nystrom_fit", "nystrom_readout", "nystrom_coefficients"]
 
 CENTER_METHODS = ("greedy", "rpcholesky", "uniform")
 #: entries of one ``(rows x M)`` block of the streaming pass (2 MB of float64)
 BLOCK_ELEMENTS = 1 << 18
 #: a pivot whose residual falls below this share of the largest diagonal ends the factorisation
 PIVOT_RTOL = 1e-13
+#: default candidate pool of the pivoted Cholesky, per centre (see :func:`select_centers`)
+CANDIDATES_PER_CENTER = 10
+#: the ``solver`` options of the kernel-EDMD estimators
+SOLVERS = ("dense", "nystrom", "auto")
+#: solver="auto" uses the Nyström estimate above this many samples (the dense fit is O(m^3) time and
+#: O(m^2) memory: 29 s and 1.9 GB at m = 5000; see comparisons/benchmarks/scale.py)
+AUTO_NYSTROM_ABOVE = 5000
+#: centres when n_centers is None (fit O(m M^2), evaluation O(M^2) per policy and step)
+DEFAULT_N_CENTERS = 1000
+#: solver="nystrom" also searches 2x and 4x the largest scale factor (see KernelEDMD, ``solver``)
+NYSTROM_EXTRA_DOUBLINGS = 2
 
 
 @dataclass(frozen=True)
@@ -88,6 +104,10 @@ class NystromFit:
         The same over all data: :math:`1 - \\|\\Phi\\|_F^2 / \\operatorname{tr} G`.
     condition_kcc, condition_system : float
         1-norm condition estimates (LAPACK ``pocon``) of :math:`K_{CC}` and ``S``.
+    kmc_sparsity : float
+        Share of exact zeros in :math:`K_{mC}` (compact supports).
+    validation : dict
+        Held-out one-step RMSE of each candidate ridge (``betas`` of :func:`nystrom_fit`), or empty.
     n_samples : int
         ``m``.
     method : str
@@ -112,9 +132,11 @@ class NystromFit:
     trace_residual: float = float("nan")
     condition_kcc: float = float("nan")
     condition_system: float = float("nan")
+    kmc_sparsity: float = float("nan")
     n_samples: int = 0
     method: str = "greedy"
     timings: dict = field(default_factory=dict)
+    validation: dict = field(default_factory=dict)
 
     @property
     def n_centers(self) -> int:
@@ -127,7 +149,8 @@ class NystromFit:
                 "regularization": float(self.regularization), "jitter": float(self.jitter),
                 "kcc_jitter": float(self.kcc_jitter), "pivot_residual": float(self.pivot_residual),
                 "trace_residual": float(self.trace_residual), "condition_kcc": float(self.condition_kcc),
-                "condition_system": float(self.condition_system),
+                "condition_system": float(self.condition_system), "kmc_sparsity": float(self.kmc_sparsity),
+                "validation": {f"{b:.6g}": float(e) for b, e in self.validation.items()},
                 "timings": {k: float(v) for k, v in self.timings.items()}}
 
     def summary(self) -> str:
@@ -188,7 +211,10 @@ def select_centers(X, W, kx, kw, n_centers: int, method: str = "greedy", n_candi
     method : ``"greedy"``, ``"rpcholesky"`` or ``"uniform"``.
     n_candidates : int, optional
         Size of the seeded candidate subsample the factorisation runs on (default
-        ``min(m, max(4 M, 4000))``); the cost is ``O(n_candidates M^2)``.
+        ``min(m, max(CANDIDATES_PER_CENTER M, 4000))``); the cost is ``O(n_candidates M^2)``.
+        Greedy pivots from a pool of ``4 M`` gave 3x larger lifted cost errors than from ``10 M``
+        on the CSTR (``m = 10^5``, ``M = 1000``: ``3.8e-5`` against ``1.2e-5``; ``20 M`` and ``40 M``
+        gave ``1.2e-5`` too).
     seed : int
         Seeds the candidate subsample and the random pivots.
 
@@ -221,31 +247,57 @@ def select_centers(X, W, kx, kw, n_centers: int, method: str = "greedy", n_candi
     rng = np.random.default_rng(seed)
     if method == "uniform":
         return np.sort(rng.choice(m, M, replace=False)), float("nan")
-    nc = m if n_candidates is None and m <= max(4 * M, 4000) else (
-        min(m, max(4 * M, 4000)) if n_candidates is None else int(check_positive(n_candidates, "n_candidates",
-                                                                                integer=True)))
+    pool = max(CANDIDATES_PER_CENTER * M, 4000)
+    nc = min(m, pool) if n_candidates is None else int(check_positive(n_candidates, "n_candidates", integer=True))
     if nc < M:
         raise ValueError(f"n_candidates must be at least n_centers ({M}); got {nc}")
     cand = np.arange(m) if nc >= m else np.sort(rng.choice(m, nc, replace=False))
     Xc, Wc = X[cand], W[cand]
-    d = np.asarray(kx.diag(Xc), float) * np.asarray(kw.diag(Wc), float)
+    diag = np.asarray(kx.diag(Xc), float) * np.asarray(kw.diag(Wc), float)
+    _, piv, residual = pivoted_cholesky(diag, lambda p: _product_column(kx, kw, Xc, Wc, p), M, method, rng)
+    return cand[piv], residual
+
+
+def pivoted_cholesky(diag, column, r: int, method: str = "greedy", rng=None, rtol: float = PIVOT_RTOL):
+    r"""Pivoted Cholesky ``K ~= L L^T`` of a PSD matrix given by its diagonal and a column oracle.
+
+    Parameters
+    ----------
+    diag : ndarray, shape ``(n,)``
+        ``K_ii``.
+    column : callable ``p -> K[:, p]`` (shape ``(n,)``); only the ``r`` pivot columns are formed.
+    r : int
+        Largest rank; the factorisation stops early when the next pivot's residual is at
+        most ``rtol`` times the largest diagonal entry.
+    method : ``"greedy"`` (largest residual) or ``"rpcholesky"`` (residual-proportional draws from ``rng``).
+
+    Returns
+    -------
+    LT : ndarray, shape ``(r', n)``
+        ``L^T`` (rows are the factor's columns, contiguous for the ``O(n r)`` updates).
+    pivots : ndarray of int, shape ``(r',)``
+    residual : float
+        Relative trace residual :math:`\operatorname{tr}(K - L L^\top) / \operatorname{tr} K`.
+    """
+    d = np.array(diag, dtype=float)
+    n = d.size
     total = float(d.sum())
-    floor = PIVOT_RTOL * float(d.max()) if d.size else 0.0
-    LT = np.zeros((M, cand.size))                 # rows: the factor's columns (contiguous GEMV)
-    piv = np.empty(M, dtype=np.intp)
-    chosen = np.zeros(cand.size, dtype=bool)
-    r = M
-    for i in range(M):
+    floor = rtol * float(d.max()) if n else 0.0
+    LT = np.zeros((min(r, n), n))
+    piv = np.empty(LT.shape[0], dtype=np.intp)
+    chosen = np.zeros(n, dtype=bool)
+    k = LT.shape[0]
+    for i in range(LT.shape[0]):
         if method == "greedy":
             p = int(np.argmax(np.where(chosen, -np.inf, d)))
         else:
             w = np.where(chosen, 0.0, d)
             s = w.sum()
-            p = int(rng.choice(cand.size, p=w / s)) if s > 0 else int(np.argmax(w))
+            p = int(rng.choice(n, p=w / s)) if s > 0 else int(np.argmax(w))
         if not d[p] > floor:
-            r = i
+            k = i
             break
-        col = _product_column(kx, kw, Xc, Wc, p)
+        col = np.array(column(p), dtype=float)
         if i:
             col -= LT[:i, p] @ LT[:i]
         LT[i] = col / np.sqrt(d[p])
@@ -254,13 +306,14 @@ def select_centers(X, W, kx, kw, n_centers: int, method: str = "greedy", n_candi
         d[p] = 0.0
         chosen[p] = True
         piv[i] = p
-    return cand[piv[:r]], float(d[~chosen].sum() / max(total, 1e-300))
+    return LT[:k], piv[:k], float(d[~chosen].sum() / max(total, 1e-300))
 
 
 # ------------------------------------------------------------------- fit
 def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed: int = 0,
                 method: str = "greedy", centers=None, n_candidates: int | None = None,
-                observables=None, block_elements: int = BLOCK_ELEMENTS) -> NystromFit:
+                observables=None, block_elements: int = BLOCK_ELEMENTS, betas=None,
+                validation_fraction: float = 0.1) -> NystromFit:
     """Nyström estimate of the one-step regression ``(x, w) -> y`` and of its propagator.
 
     Parameters
@@ -285,6 +338,14 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
         :math:`A K_{mC}^\\top g(Y)` are returned in ``readouts``.
     block_elements : int
         Entries of one ``(rows x M)`` block of the streaming pass.
+    betas : sequence of float, optional
+        Candidate ridges: each is fitted on the data without a seeded hold-out share
+        ``validation_fraction`` (rows ``np.random.default_rng([seed, 1]).choice(m, round(fraction m),
+        replace=False)``; from the same pass, ``F`` and ``B`` of the two parts kept apart) and
+        scored by its one-step RMSE on the held-out rows (a second pass over those rows only); the
+        best is refitted on all data (``beta`` is then not used). The scores are in ``validation``.
+    validation_fraction : float
+        Held-out share for ``betas``.
 
     Returns
     -------
@@ -337,26 +398,46 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
     cond_kcc = _condition(L, KCC + kcc_jitter * np.eye(M))
     del KCC
 
-    # streaming pass: F = Phi^T Phi, B = Phi^T [Y, g(Y)], Q = G_{X_C Y} Phi
+    # streaming pass: F = Phi^T Phi, B = Phi^T [Y, g(Y)], Q = G_{X_C Y} Phi (F, B of held-out rows apart)
+    grid = None if betas is None else [float(check_positive(b, "betas", strict=False)) for b in betas]
+    held = np.zeros(m, dtype=bool)
+    if grid is not None and len(grid) > 1:
+        n_v = int(round(float(validation_fraction) * m))
+        if not 0 < n_v < m:
+            raise ValueError(f"validation_fraction must leave 1 to {m - 1} of the {m} samples held out; "
+                             f"got {validation_fraction!r}")
+        held[np.random.default_rng([seed, 1]).choice(m, n_v, replace=False)] = True
     V = Y if Gv is None else np.hstack([Y, Gv])
-    F = np.zeros((M, M), order="F")
-    B = np.zeros((M, V.shape[1]))
+    F = [np.zeros((M, M), order="F"), np.zeros((M, M), order="F")]          # [fit rows, held-out rows]
+    B = [np.zeros((M, V.shape[1])), np.zeros((M, V.shape[1]))]
     Q = np.zeros((M, M))
     tr_g = tr_phi = 0.0
+    n_zero = 0
     rows = _rows_per_block(M, block_elements)
     for s in range(0, m, rows):
         sl = slice(s, s + rows)
-        PhiT = sla.solve_triangular(L, _product_gram(kx, kw, XC, WC, X[sl], W[sl]), lower=True,
-                                    check_finite=False)                       # (M, b) = L^{-1} K_Cb
-        F = sla.blas.dsyrk(1.0, PhiT, beta=1.0, c=F, lower=1, overwrite_c=1)
-        B += PhiT @ V[sl]
+        K = _product_gram(kx, kw, XC, WC, X[sl], W[sl])                       # (M, b) = K_Cb
+        n_zero += K.size - int(np.count_nonzero(K))
+        PhiT = sla.solve_triangular(L, K, lower=True, check_finite=False)     # L^{-1} K_Cb
+        h = held[sl]
+        for part, cols in ((0, ~h), (1, h)) if h.any() else ((0, slice(None)),):
+            Pc = PhiT[:, cols]
+            if Pc.shape[1]:
+                F[part] = sla.blas.dsyrk(1.0, Pc, beta=1.0, c=F[part], lower=1, overwrite_c=1)
+                B[part] += Pc @ V[sl][cols]
         Q += kx.gram(XC, Y[sl]) @ PhiT.T
         tr_g += float(np.sum(np.asarray(kx.diag(X[sl])) * np.asarray(kw.diag(W[sl]))))
         tr_phi += float(np.einsum("ij,ij->", PhiT, PhiT))
+    F = [np.tril(f) + np.tril(f, -1).T for f in F]
+    validation = {}
+    if held.any():
+        beta, validation = _hold_out_beta(F[0], B[0][:, : Y.shape[1]], m - int(held.sum()), grid, L, kx, kw,
+                                          XC, WC, X[held], W[held], Y[held], block_elements)
+    elif grid is not None:
+        beta = grid[0]
+    F, B = F[0] + F[1], B[0] + B[1]
     t2 = time.perf_counter()
 
-    F = np.tril(F)
-    F = F + np.tril(F, -1).T
     S = F
     S[np.diag_indices(M)] += m * beta
     (Ls, _), jitter = cholesky_with_jitter(S, what="the Nyström system Phi^T Phi + m beta I")
@@ -375,8 +456,35 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
         P=np.ascontiguousarray(PT.T), A=A, readouts=None if Gv is None else np.ascontiguousarray(R[:, n_y:]),
         kcc_factor=L, system_factor=Ls, regularization=beta, jitter=float(jitter), kcc_jitter=float(kcc_jitter),
         pivot_residual=p_res, trace_residual=float(1.0 - tr_phi / tr_g) if tr_g > 0 else float("nan"),
-        condition_kcc=cond_kcc, condition_system=cond_s, n_samples=m, method=method,
+        condition_kcc=cond_kcc, condition_system=cond_s, kmc_sparsity=n_zero / float(m * M), n_samples=m,
+        method=method, validation=validation,
         timings={"centers_s": t1 - t0, "pass_s": t2 - t1, "solve_s": t3 - t2, "total_s": t3 - t0})
+
+
+def _hold_out_beta(F, B, m_fit, grid, L, kx, kw, XC, WC, Xh, Wh, Yh, block_elements):
+    """The ridge of ``grid`` with the smallest one-step RMSE on the held-out rows, and every score.
+
+    Fitted on the other ``m_fit`` rows (``F``, ``B``): ``c = (F + m_fit beta I)^{-1} B`` predicts
+    ``Phi_h c``; the held-out features are recomputed in one pass over those rows only.
+    """
+    M, n_y = F.shape[0], B.shape[1]
+    coefs = []
+    for b in grid:
+        S = F.copy()
+        S[np.diag_indices(M)] += m_fit * b
+        (Ls, _), _ = cholesky_with_jitter(S, what="the Nyström system of the hold-out fit")
+        coefs.append(sla.cho_solve((Ls, True), B, check_finite=False))
+    Cs = np.hstack(coefs)                                                     # (M, n_y * len(grid))
+    sq = np.zeros(len(grid))
+    rows = _rows_per_block(M, block_elements)
+    for s in range(0, Xh.shape[0], rows):
+        sl = slice(s, s + rows)
+        PhiT = sla.solve_triangular(L, _product_gram(kx, kw, XC, WC, Xh[sl], Wh[sl]), lower=True,
+                                    check_finite=False)
+        pred = (PhiT.T @ Cs).reshape(-1, len(grid), n_y)
+        sq += np.sum((pred - Yh[sl][:, None, :]) ** 2, axis=(0, 2))
+    rmse = np.sqrt(sq / max(Xh.shape[0], 1))
+    return float(grid[int(np.argmin(rmse))]), {float(b): float(e) for b, e in zip(grid, rmse)}
 
 
 # ---------------------------------------------------- after the fit
@@ -422,3 +530,110 @@ def nystrom_coefficients(fit: NystromFit, X, W, Xq, Wq, kx, kw,
                                                                  X[sl], W[sl]), lower=True, check_finite=False)
         out[:, sl] = U.T @ PhiT
     return out
+
+
+# ------------------------------------------------ the estimators' solver="nystrom" path
+class NystromSolver:
+    """Mixin of :class:`~kncontrol.learning.edmd.KernelEDMD`: the ``solver="nystrom"`` fit, with the
+    centres in the place of the data, and the paths that must still read all the data.
+
+    Fitted state: ``X_``, ``W_``, ``Y_`` (the centres' snapshots), ``C_``, ``P_``, ``A_`` (over the
+    centres), ``nystrom_`` (the :class:`NystromFit`), ``center_indices_``, ``n_centers_``;
+    ``n_samples_`` stays ``m``. No ``Theta_`` or ``GXY_`` (``m x m``) is formed.
+    """
+
+    def _resolve_solver(self, m: int) -> str:
+        """The solver for ``m`` samples; forgets the fitted state only the other solver has."""
+        solver = "nystrom" if self.solver == "nystrom" or (self.solver == "auto" and m > AUTO_NYSTROM_ABOVE) \
+            else "dense"
+        stale = ("Theta_", "GXY_") if solver == "nystrom" else ("A_", "nystrom_", "_nystrom_data",
+                                                                   "center_indices_", "n_centers_")
+        for name in stale:
+            self.__dict__.pop(name, None)
+        return solver
+
+    @property
+    def _is_nystrom(self) -> bool:
+        return getattr(self, "solver_", "dense") == "nystrom"
+
+    def _search_factors(self):
+        """Scale factors of the search: ``scale_factors``, and for the Nyström solver 2x, 4x its largest."""
+        if not self._is_nystrom:
+            return self.scale_factors
+        top = max(float(f) for f in self.scale_factors)
+        extra = [top * 2.0 ** k for k in range(1, NYSTROM_EXTRA_DOUBLINGS + 1)]
+        return tuple(self.scale_factors) + tuple(f for f in extra if f not in self.scale_factors)
+
+    def _successors(self) -> np.ndarray:
+        """The data's successors ``y_i`` (all ``m``; on the Nyström path ``Y_`` holds only the centres')."""
+        return self._nystrom_data[2] if self._is_nystrom else self.Y_
+
+    def _observable_readout(self, values: np.ndarray) -> np.ndarray:
+        """``Theta g(Y)`` (dense) or ``A K_mC^T g(Y)`` (Nyström) for values ``g(y_i)`` on :meth:`_successors`."""
+        if not self._is_nystrom:
+            return self.Theta_ @ values
+        X, W, _ = self._nystrom_data
+        return nystrom_readout(self.nystrom_, X, W, values, self.state_kernel_, self.input_kernel_)
+
+    def _nystrom_coefficients(self, X, Wq) -> np.ndarray:
+        Xd, Wd, _ = self._nystrom_data
+        return nystrom_coefficients(self.nystrom_, Xd, Wd, X, Wq, self.state_kernel_, self.input_kernel_)
+
+    def _reference_only_dense(self, what: str) -> None:
+        if self._is_nystrom:
+            raise ValueError(f"{what} is the plain m x m recursion on Theta; this {type(self).__name__} was fitted "
+                             "with solver='nystrom', which forms no m x m matrix: use the default method")
+
+    def _nystrom_betas(self, kx, kw):
+        """With ``regularization="auto"``: the ridges the subsample search tried at the chosen scales.
+
+        The search (``selection_subsample`` samples) picks the scales; the ridge is then chosen again
+        among the same candidates on all the data (a hold-out in the same pass, :func:`nystrom_fit`):
+        a ridge that suits a few hundred samples is a bias at ``10^5`` (quadruple tank, ``m = 3 10^4``:
+        ``1.9e-6`` from the subsample, cost error ``1.9e-3``; ``1.9e-9``, ``1.2e-3``).
+        """
+        if not (isinstance(self.regularization, str) and self.regularization == "auto"):
+            return None
+        sx, sw = float(np.max(kx.scale)), float(np.max(kw.scale))
+        grid = sorted({r["regularization"] for r in getattr(self, "_selection_rows", ())
+                       if r.get("state_scale") == sx and r.get("input_scale") == sw})
+        return grid if len(grid) > 1 else None
+
+    def _finish_fit_nystrom(self, X, W, Y, kx, kw, beta):
+        """:func:`nystrom_fit` on the selected kernels; the centres become the model's data."""
+        m = X.shape[0]
+        M = min(m, DEFAULT_N_CENTERS if self.n_centers is None else int(self.n_centers))
+        family = getattr(self, "family_", None)
+        # the readout of the family's basis (the observable action cost) in the same pass over the data
+        basis = family.basis_values(Y) if family is not None and family.linear_in_params else None
+        fit = nystrom_fit(X, W, Y, kx, kw, beta, n_centers=M, seed=0 if self.seed is None else self.seed,
+                          observables=None if basis is None else basis.reshape(m, -1),
+                          betas=self._nystrom_betas(kx, kw))
+        idx = fit.center_indices
+        self._jitter, self._sparsity, self._cond = fit.jitter + fit.kcc_jitter, fit.kmc_sparsity, fit.condition_system
+        if fit.jitter > 0 or fit.kcc_jitter > 0:
+            warnings.warn(f"{type(self).__name__} (solver='nystrom'): jitter {fit.kcc_jitter:.3g} on K_CC and "
+                          f"{fit.jitter:.3g} on Phi^T Phi + m beta I were needed to factorise them",
+                          RuntimeWarning, stacklevel=4)
+        self.state_kernel_, self.input_kernel_ = kx, kw
+        self._readout_cache = None if basis is None else (family, None,
+                                                          fit.readouts.reshape((idx.size,) + basis.shape[1:]))
+        self._nystrom_data = (X, W, Y)
+        self.X_, self.W_, self.Y_ = X[idx], W[idx], Y[idx]
+        self.center_indices_, self.n_centers_, self.nystrom_ = idx, int(idx.size), fit
+        self.regularization_ = fit.regularization + fit.jitter / m
+        self.jitter_ = self._jitter
+        self.A_, self.C_, self.P_ = fit.A, fit.C, fit.P
+        if self.rank is not None:
+            # G_{X_C Y} ~= Phi_C Phi_Y^T (pivoted Cholesky of the state kernel on the centres and all
+            # successors), so P ~= Phi_C (A K_mC^T Phi_Y)^T: one more pass over the data
+            Z = np.vstack([self.X_, Y])
+            LT, _, self.rank_residual_ = pivoted_cholesky(kx.diag(Z), lambda p: kx.gram(Z, Z[p:p + 1])[:, 0],
+                                                          int(min(self.rank, Z.shape[0])), rtol=0.0)
+            self.propagator_factors_ = (np.ascontiguousarray(LT[:, : idx.size].T),
+                                        self._observable_readout(np.ascontiguousarray(LT[:, idx.size:].T)), None)
+        self.n_states_, self.n_inputs_, self.n_samples_ = X.shape[1], W.shape[1], m
+        if self._cond > 1e12:
+            warnings.warn(f"{type(self).__name__}: the Nyström system Phi^T Phi + m beta I is ill-conditioned "
+                          f"(condition number {self._cond:.2e}); consider a larger regularization",
+                          RuntimeWarning, stacklevel=4)

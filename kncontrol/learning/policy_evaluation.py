@@ -198,9 +198,11 @@ class PolicyEvaluation:
 
     def _formulation_check(self, horizon, n_policies, n_states, tolerance) -> dict:
         rng = np.random.default_rng(self.seed)
-        m = self.n_samples_
-        Vp = self.W_[rng.choice(m, min(n_policies, m), replace=False)]
-        Xp = self.X_[rng.choice(m, min(n_states, m), replace=False)]
+        # probes from the training data (solver="nystrom": all of it, not only the centres)
+        Xd, Wd = (self._nystrom_data[0], self._nystrom_data[1]) if self._is_nystrom else (self.X_, self.W_)
+        m = Xd.shape[0]
+        Vp = Wd[rng.choice(m, min(n_policies, m), replace=False)]
+        Xp = Xd[rng.choice(m, min(n_states, m), replace=False)]
         gaps = []
         with np.errstate(over="ignore", invalid="ignore"):
             for v in Vp:
@@ -253,15 +255,22 @@ class PolicyEvaluation:
             # u = Psi(x) v: Theta u(Y | v) = (Theta Psi(Y)) v, with Theta Psi(Y) computed once
             cache = getattr(self, "_readout_cache", None)
             if cache is None or cache[0] is not family:
-                psi = family.basis_values(self.Y_)                        # (m, n_a, n_params)
-                th = (self.Theta_ @ psi.reshape(psi.shape[0], -1)).reshape(psi.shape)
+                if self._is_nystrom:                                      # A K_mC^T Psi(Y), one pass over the data
+                    psi = family.basis_values(self._successors())
+                    th = self._observable_readout(psi.reshape(psi.shape[0], -1)).reshape((-1,) + psi.shape[1:])
+                    psi = None
+                else:
+                    psi = family.basis_values(self.Y_)                    # (m, n_a, n_params)
+                    th = (self.Theta_ @ psi.reshape(psi.shape[0], -1)).reshape(psi.shape)
                 cache = self._readout_cache = (family, psi, th)
             _, psi, th = cache
-            return np.einsum("jap,vp->vja", th, Vc), np.einsum("jap,vp->vja", psi, Vc)
-        UY = family.outer_unchecked(self.Y_, Vc)                        # (n_p, m, n_a)
+            # solver="nystrom": the readout is over the centres and u(Y | v) (over the data) is not kept
+            return np.einsum("jap,vp->vja", th, Vc), None if psi is None else np.einsum("jap,vp->vja", psi, Vc)
+        UY = family.outer_unchecked(self._successors(), Vc)             # (n_p, m, n_a)
         n_p, m, na = UY.shape
         flat = UY.transpose(1, 0, 2).reshape(m, n_p * na)
-        return (self.Theta_ @ flat).reshape(m, n_p, na).transpose(1, 0, 2), UY
+        th = self._observable_readout(flat) if self._is_nystrom else self.Theta_ @ flat
+        return th.reshape(-1, n_p, na).transpose(1, 0, 2), UY
 
     def _evaluate_reduced(self, cost, Vc, X0, KX0, family, action_cost):
         """Exact reduced recursion, run as an adjoint sweep on the readout rows.
@@ -344,6 +353,7 @@ class PolicyEvaluation:
 
     def _evaluate_dense(self, cost, Vb, X0, family, action_cost):
         """Plain ``alpha^{t+1} = Theta (k_V ∘ (G_XY alpha^t))``, one policy at a time (a reference)."""
+        self._reference_only_dense("evaluate(method='reference')")
         T = cost.horizon
         KX0 = self.state_kernel_.gram(self.X_, X0)
         KV = self.input_kernel_.gram(Vb, self.W_)
