@@ -1,5 +1,7 @@
 """The CSTR job through the benchmark engine: the pre-move table, schema, determinism, failures, bad arguments."""
 import json
+import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -15,17 +17,26 @@ REFERENCE = Path(__file__).parent / "data" / "compare_cstr_small.json"
 TIME_FIELDS = ("time_per_step_s", "max_time_per_step_s")
 
 
-def run_cli(*args, check=True):
+def run_cli(*args, check=True, env=None):
     return subprocess.run([sys.executable, "-m", "kncontrol.cli", *args], capture_output=True, text=True,
-                          check=check, timeout=900)
+                          check=check, timeout=900, env=None if env is None else {**os.environ, **env})
 
 
+# The reference was written under OpenBLAS's generic Prescott kernel, which every x86-64 CPU runs: the job
+# under the same kernel is the same operations on any machine, so floats can be compared bit for bit
+# (under the machine's own kernel, BLAS sums in another order and the last bits differ).
+REFERENCE_BLAS = {"OPENBLAS_CORETYPE": "Prescott", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"),
+                    reason="the reference is pinned to OpenBLAS's x86-64 Prescott kernel")
 def test_cli_table_identical_to_the_pre_move_job_and_schema(tmp_path):
     """``kncontrol compare cstr`` at small size gives, apart from times, exactly the rows of the CSTR job
     before it became the engine (tests/data/compare_cstr_small.json, written by the pre-move code with
     these settings): every shared field equal, floats bit for bit."""
     out = tmp_path / "cmp"
-    r = run_cli("compare", "cstr", "--out", str(out), "--cache", str(tmp_path / "cache"), *TINY[:-1])
+    r = run_cli("compare", "cstr", "--out", str(out), "--cache", str(tmp_path / "cache"), *TINY[:-1], "--workers", "1",
+                env=REFERENCE_BLAS)
     assert "| Strategy |" in r.stdout
     assert "Lifted recursion: the spectral radius of the propagator" in (out / "table.md").read_text()
     # 2 KN laws, 2 models, 2 open-loop laws, 2 family optima (the regret's reference)
