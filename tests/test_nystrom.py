@@ -282,7 +282,7 @@ def test_nystrom_model_refuses_the_dense_reference(kn_pair):
 
 
 @pytest.mark.parametrize("params, exc, match", [
-    ({"solver": "sparse"}, ValueError, "solver must be one of 'dense', 'nystrom', 'auto'; got 'sparse'"),
+    ({"solver": "cholesky"}, ValueError, "solver must be one of 'dense', 'nystrom', 'sparse', 'auto'; got 'cholesky'"),
     ({"solver": "nystrom", "n_centers": 0}, ValueError, "n_centers must be None or a positive integer; got 0"),
     ({"solver": "nystrom", "n_centers": 2.0}, ValueError, "n_centers must be None or a positive integer"),
 ])
@@ -343,3 +343,22 @@ def test_estimator_rechooses_the_ridge_among_the_searched_ones(kn_pair):
     assert set(model.nystrom_.validation) == tried and len(tried) == 3
     assert model.regularization_ == model.nystrom_.regularization == min(model.nystrom_.validation,
                                                                           key=model.nystrom_.validation.get)
+    # and fit_info_ reports that ridge, not the subsample search's (it differed: 1.98e-12 against 1.98e-6)
+    assert model.fit_info_.regularization == model.nystrom_.regularization
+
+
+def test_fit_info_reports_the_ridge_the_nystrom_fit_used(kn_pair, monkeypatch):
+    """The full-data hold-out may pick another ridge than the subsample search (quadruple tank,
+    m = 10^5: 1.85e-9 against 1.85e-6); fit_info_ must report the one used. Forced here."""
+    _, data, _, _ = kn_pair
+    real = nystrom._hold_out_beta
+
+    def largest(*args, **kwargs):
+        _, scores = real(*args, **kwargs)
+        return max(scores), scores
+
+    monkeypatch.setattr(nystrom, "_hold_out_beta", largest)
+    model = KoopmanNemytskii(solver="nystrom", n_centers=60, scale_factors=(1.0, 4.0)).fit(data)
+    subsample = min(model.fit_info_.selection, key=lambda r: r["loo_rmse"])["regularization"]
+    assert model.nystrom_.regularization == max(model.nystrom_.validation) != subsample
+    assert model.fit_info_.regularization == model.nystrom_.regularization

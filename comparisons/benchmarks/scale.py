@@ -1,4 +1,4 @@
-"""Benchmark: dense against Nyström Koopman–Nemytskii estimates from 10^3 to 10^5 snapshots.
+"""Benchmark: dense against Nyström and sparse Koopman–Nemytskii estimates from 10^3 to 10^5 snapshots.
 
 For each plant (the CSTR with its 2-parameter family and the quadruple tank with its 8-parameter
 family, set up as in :mod:`comparisons.benchmarks.synthesis_suite`), each solver and each ``m``:
@@ -15,14 +15,22 @@ otherwise), then
 - ``regret``: ``synthesize`` (defaults) on 50 states, its law's true cost on 50 other states over the
   family's optimum there (:func:`kncontrol.best_in_family`, computed once per plant), minus 1.
 
+Sparse rows (``solver="sparse"``, default ``n_neighbors``): ``sparse`` holds the fit's
+:class:`~kncontrol.learning.sparse_gram.SparseFit` (backend ``cholmod`` or ``cg`` and why, Gram and
+factor nonzeros, fill); their evaluation is relift (the lifted recursion is a sparse solve per step,
+so ``cost_rel_error_lifted`` is measured only up to ``--sparse-lifted-max`` snapshots). A row that
+fails (a CG solve that does not converge, a time-out after ``--row-timeout`` seconds) is recorded
+with its ``error``.
+
 The evaluation's arithmetic: the lifted recursion runs, per chunk of 48 policies sharing the union
 ``U`` of their policy-kernel supports, ``L <- L P_UU`` with ``48 (n_x + n_a)`` rows, and ``L B^0``
 for the ``n_0`` states: ``2 (n_x + n_a)(|U|^2 / n_0 + |U|)`` flops per (policy, state, step)
 (``lifted_flops_per_pss``), compared with a measured single-thread GEMM rate (``gemm_gflops``).
 
 Usage: ``python comparisons/benchmarks/scale.py [--json] [--plants cstr,quadruple_tank]
-[--sizes 1000,10000,30000,100000] [--solvers dense,nystrom] [--n-centers 1000] [--figure PATH]
-[--save-json PATH] [--from-json PATH] [--no-regret]``
+[--sizes 1000,10000,30000,100000] [--solvers dense,nystrom,sparse] [--n-centers 1000] [--figure PATH]
+[--save-json PATH] [--from-json PATH] [--no-regret] [--row-timeout 1800] [--sparse-lifted-max 3000]
+[--reduced-rank R]``
 """
 from __future__ import annotations
 
@@ -39,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 PLANTS = ("cstr", "quadruple_tank")
-SOLVERS = ("dense", "nystrom")
+SOLVERS = ("dense", "nystrom", "sparse")
 SIZES = (1000, 10_000, 30_000, 100_000)
 DENSE_MAX = 10_000                      # dense rows only up to here (m^2 memory, m^3 time)
 N_POLICIES, N_STATES, EVAL_STEPS = 1000, 50, 25
@@ -106,7 +114,7 @@ def _union_sizes(model, V) -> float:
 
 
 def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool, best: float | None,
-            seed: int = 0) -> dict:
+            seed: int = 0, lifted_max: int | None = None, reduced_rank: int | None = None) -> dict:
     """One row, in this process (the parent runs each in its own subprocess)."""
     from kncontrol import KoopmanNemytskii, QuadraticCost, regret as regret_of, sample_snapshots, synthesize
     from kncontrol.data.snapshots import sample_box
@@ -121,7 +129,9 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     data = sample_snapshots(p, f, m, seed=seed)
     row["sample_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    model = KoopmanNemytskii(solver=solver, n_centers=n_centers).fit(data, family=f)
+    rr = {} if reduced_rank is None else {"rank": int(reduced_rank), "reduced_rank": True}
+    model = KoopmanNemytskii(solver=solver, n_centers=n_centers, **rr).fit(data, family=f)
+    row["reduced_rank"] = reduced_rank
     row["fit_s"] = time.perf_counter() - t
     row["fit_peak_rss_mb"] = _rss_mb()
     fi = model.fit_info_
@@ -130,6 +140,9 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
                smoothness=float(model.state_kernel_.smoothness))
     if solver == "nystrom":
         row["nystrom"] = model.nystrom_.to_dict()
+    if solver == "sparse":
+        row["sparse"] = model.sparse_.to_dict()
+        row["factor_nnz"] = row["sparse"]["factor_nnz"]
     test = sample_snapshots(p, f, 2000, seed=seed + 7)
     err = model.predict(test.x, test.v) - test.y
     row["one_step_rmse"] = float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))
@@ -148,7 +161,7 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     n_out = p.n_states + p.n_actions
     row["union_support"] = U
     row["lifted_flops_per_pss"] = 2.0 * n_out * (U * U / N_STATES + U)
-    row["eval_gflops"] = (row["lifted_flops_per_pss"] * N_POLICIES * N_STATES * EVAL_STEPS / row["eval_s"] / 1e9
+    row["eval_gflops"] = None if solver == "sparse" else (row["lifted_flops_per_pss"] * N_POLICIES * N_STATES * EVAL_STEPS / row["eval_s"] / 1e9
                           if row["formulation"] == "lifted" else None)
     row["gemm_gflops"] = gemm_gflops()
 
@@ -158,6 +171,9 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     row["cost_formulation"] = model.formulation_for(cost.horizon)
     for name, kw in (("cost_rel_error", {}), ("cost_rel_error_lifted", {"formulation": "lifted"}),
                      ("cost_rel_error_relift", {"formulation": "relift"})):
+        if solver == "sparse" and name.endswith("lifted") and m > (lifted_max or 0):
+            row[name] = None                     # a sparse solve per lifted step: hours at this size
+            continue
         Jh = model.evaluate(cost, Vh, Xh, **kw)
         row[name] = float(np.median(np.abs(Jh - J) / J))
     if regret and best is not None:
@@ -174,10 +190,13 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     return row
 
 
-def _child(args: list[str]) -> dict:
+def _child(args: list[str], timeout: float | None = None) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    out = subprocess.run([sys.executable, str(Path(__file__).resolve())] + args, capture_output=True, text=True,
-                         env=env)
+    try:
+        out = subprocess.run([sys.executable, str(Path(__file__).resolve())] + args, capture_output=True, text=True,
+                             env=env, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        raise TimeoutError(f"the row did not finish within {timeout:g} s") from None
     if out.returncode != 0:
         raise RuntimeError(out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"exit {out.returncode}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -194,7 +213,7 @@ def figure(rows: list[dict], path: str) -> None:
 
     ok = [r for r in rows if "error" not in r]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    styles = {"dense": ("o", "-"), "nystrom": ("s", "--")}
+    styles = {"dense": ("o", "-"), "nystrom": ("s", "--"), "sparse": ("^", "-.")}
     for ip, plant in enumerate(sorted({r["plant"] for r in ok})):
         col = f"C{ip}"
         for solver in SOLVERS:
@@ -247,6 +266,11 @@ def main(argv=None) -> int:
     ap.add_argument("--figure", metavar="PATH", help="write the log-log figure (PNG)")
     ap.add_argument("--save-json", metavar="PATH", help="also write the JSON to PATH (after every row)")
     ap.add_argument("--from-json", metavar="PATH", help="only draw --figure from saved results")
+    ap.add_argument("--row-timeout", type=float, default=1800.0, help="seconds a row may take (then its error)")
+    ap.add_argument("--sparse-lifted-max", type=int, default=3000,
+                    help="largest m of a sparse row whose lifted cost error is measured")
+    ap.add_argument("--reduced-rank", type=int, metavar="R",
+                    help="rank=R, reduced_rank=True: the reduced-rank regression (dense and nystrom rows)")
     ap.add_argument("--row", help=argparse.SUPPRESS)
     ap.add_argument("--best", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -285,10 +309,11 @@ def main(argv=None) -> int:
                 if solver == "dense" and m > args.dense_max:
                     continue
                 spec = {"plant": plant, "solver": solver, "m": m, "n_centers": args.n_centers,
-                        "regret": not args.no_regret, "best": best}
+                        "regret": not args.no_regret, "best": best, "lifted_max": args.sparse_lifted_max,
+                        "reduced_rank": args.reduced_rank}
                 t = time.perf_counter()
                 try:
-                    row = _child(["--row", json.dumps(spec)])
+                    row = _child(["--row", json.dumps(spec)], timeout=args.row_timeout)
                 except Exception as exc:  # noqa: BLE001
                     row = {"plant": plant, "solver": solver, "m": m, "error": f"{type(exc).__name__}: {exc}"}
                 row["row_s"] = time.perf_counter() - t

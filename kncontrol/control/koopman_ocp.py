@@ -79,6 +79,18 @@ class LiftedOCP(CondensedOCP):
         super().__init__(model, cost, N)
         self.P, self.C = model.P_, model.C_
         self.m = self.P.shape[0]
+        self._scratch = None
+
+    def _buffers(self):
+        """The forward pass's scratch ``(M, R)``, column-major ``(m, 1 + n_var)``, made once.
+
+        They never leave :meth:`linearize` (everything returned is a fresh array), so every
+        call reuses them instead of allocating (and page-faulting) two ``m x (1 + n_var)`` arrays.
+        """
+        if self._scratch is None:
+            shape = (self.m, 1 + self.n_var)
+            self._scratch = (np.empty(shape, order="F"), np.empty(shape, order="F"))
+        return self._scratch
 
     def evaluate(self, x0, U):
         mdl, N = self.model, self.N
@@ -127,28 +139,35 @@ class LiftedOCP(CondensedOCP):
         mdl, N, na, m, nx = self.model, self.N, self.na, self.m, self.nx
         second = kind == "exact"
         K, dK = action_derivatives(mdl, U)
+        # stage t's kernel column and gradients as contiguous rows (the same numbers as K[:, t],
+        # dK[:, t, :]; the products below are elementwise, so their layout does not change them)
+        KT = np.ascontiguousarray(K.T)
+        dKT = np.ascontiguousarray(dK.transpose(1, 0, 2))
         X = np.empty((N + 1, nx))
         X[0] = x0
-        Bm = np.empty((m, N))
+        BT = np.empty((N, m))                 # b_t as rows; tr.B is its (m, N) view
         Gx = np.zeros((N, nx, self.n_var))
         # column-major buffers: R = [b_t | S_t], M = [c_t | dc_t/du]; column blocks are contiguous
-        M = np.empty((m, 1 + self.n_var), order="F")
-        R = np.empty((m, 1 + self.n_var), order="F")
+        M, R = self._buffers()
+        P, C = self.P, self.C
         cross_rows = [] if second else None
         R[:, 0] = mdl.state_kernel_.gram(mdl.X_, x0[None])[:, 0]
         for t in range(N):
             k = t * na
             cols = 1 + k + na
-            Bm[:, t] = R[:, 0]
+            BT[t] = R[:, 0]
             if second:
                 cross_rows.append(R[:, 1:1 + k].copy())
-            np.multiply(R[:, :1 + k], K[:, t, None], out=M[:, :1 + k])
-            np.multiply(dK[:, t, :], R[:, :1], out=M[:, 1 + k:cols])
-            out = self.C @ M[:, :cols]
+            np.multiply(R[:, :1 + k], KT[t, :, None], out=M[:, :1 + k])
+            np.multiply(dKT[t], R[:, :1], out=M[:, 1 + k:cols])
+            out = C @ M[:, :cols]
             X[t + 1] = out[:, 0]
             Gx[t, :, :k + na] = out[:, 1:]
             if t < N - 1:
-                np.matmul(self.P, M[:, :cols], out=R[:, :cols])
+                # the same product, with the same operands and column count, as ever: the rounding of
+                # each column depends on how many columns the BLAS call has (its kernel's remainders)
+                np.matmul(P, M[:, :cols], out=R[:, :cols])
+        Bm = BT.T
         tr = Trajectory(x0=x0, U=U, J=self._objective(x0, X, U), X=X, K=K, dK=dK, B=Bm)
         tr.jac = Gx
         g = np.concatenate([2.0 * self.Wa[t] @ U[t] for t in range(N)])

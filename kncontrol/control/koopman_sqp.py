@@ -96,6 +96,10 @@ class CondensedSQP:
         self.hessian = hessian
         self.max_iter = max_iter
         self.tol = tol
+        # eigenvalue floor: half the curvature of the action penalty alone (the Gauss-Newton
+        # Hessian is never below it); it only acts on an indefinite exact Hessian. The weights
+        # are fixed, so it is computed once, not per solve.
+        self.floor = min(float(np.linalg.eigvalsh(w)[0]) for w in problem.Wa)
 
     def reset(self):
         """Nothing to forget: every solve starts from the guess it is given."""
@@ -112,9 +116,7 @@ class CondensedSQP:
         tr, g, H = self._model(x0, u)
         n_f = n_h = 1
         status, ok, it = "iteration limit", True, 0
-        # eigenvalue floor: half the curvature of the action penalty alone (the Gauss-Newton
-        # Hessian is never below it); it only acts on an indefinite exact Hessian
-        floor = min(float(np.linalg.eigvalsh(w)[0]) for w in pb.Wa)
+        floor = self.floor
         noise = 1e-13 * (1.0 + abs(tr.J))
         states_valid = True
         for it in range(1, max_iter + 1):

@@ -160,6 +160,33 @@ class RadialKernel(KernelBase):
         Xa, Ya = as_point_pair(X, Y, self.dim)
         return Xa, Ya, wendland_profile(Xa.shape[1], self.k)
 
+    def pair_values(self, X, Y) -> np.ndarray:
+        """``k(X[i], Y[i])`` for paired rows (shape ``(n,)``): the entries of :meth:`gram` at those pairs.
+
+        The same operations as the dense :meth:`gram` (scaling, then the squared differences summed
+        coordinate by coordinate), so each value equals its Gram entry bit for bit; used to assemble
+        a sparse Gram on the pairs a k-d tree proposes (:mod:`kncontrol.learning.sparse_gram`).
+
+        Examples
+        --------
+        >>> kern = RadialKernel(dim=2, k=1, scale=[1.0, 0.6])
+        >>> X = np.array([[0.0, 0.0], [0.3, -0.2]]); Y = np.array([[0.5, 0.3], [0.1, 0.1]])
+        >>> bool(np.array_equal(kern.pair_values(X, Y), np.diag(kern.gram(X, Y))))
+        True
+        """
+        Xa, Ya, phi = self._validated(X, Y)
+        if Xa.shape[0] != Ya.shape[0]:
+            raise ValueError(f"X and Y must have one row per pair; got {Xa.shape[0]} and {Ya.shape[0]} rows")
+        Xs, Ys = self._scaled(Xa), self._scaled(Ya)
+        r2 = Xs[:, 0] - Ys[:, 0]
+        r2 *= r2
+        for k in range(1, Xs.shape[1]):
+            dk = Xs[:, k] - Ys[:, k]
+            dk *= dk
+            r2 += dk
+        np.sqrt(r2, out=r2)
+        return phi._eval(r2)
+
     def gram(self, X, Y=None, sparse=False):
         """Gram matrix ``G[i, j] = k(X[i], Y[j])``.
 
@@ -349,6 +376,25 @@ class LinearRadialKernel(KernelBase):
         vals = vals * np.einsum("ij,ij->i", Xa[rows], Yb[cols])
         keep = vals != 0.0
         return finish_sparse(rows[keep], cols[keep], vals[keep], (Xa.shape[0], Yb.shape[0]), sparse)
+
+    def pair_values(self, X, Y) -> np.ndarray:
+        """``kappa(X[i], Y[i])`` for paired rows: ``(x . y)`` summed coordinate by coordinate, times
+        :meth:`RadialKernel.pair_values` (the dense :meth:`gram` takes ``x . y`` from a matrix
+        product, which may round its last bit differently).
+
+        Examples
+        --------
+        >>> kern = LinearRadialKernel(dim=2, k=2, scale=1.5)
+        >>> X = np.array([[0.2, 0.1], [1.0, -0.5]]); Y = np.array([[0.5, 0.3], [0.4, 0.4]])
+        >>> bool(np.allclose(kern.pair_values(X, Y), np.diag(kern.gram(X, Y)), rtol=1e-15, atol=0))
+        True
+        """
+        rad = self.radial.pair_values(X, Y)
+        Xa, Ya = as_point_pair(X, Y, self.dim)
+        dot = Xa[:, 0] * Ya[:, 0]
+        for k in range(1, Xa.shape[1]):
+            dot += Xa[:, k] * Ya[:, k]
+        return dot * rad
 
     def diag(self, X) -> np.ndarray:
         """``kappa(x_i, x_i) = |x_i|^2``."""

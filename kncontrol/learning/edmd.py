@@ -30,6 +30,8 @@ from kncontrol._validation import as_batch, check_finite
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.kernels.scales import pairwise_distance_quantile
 from kncontrol.learning.nystrom import SOLVERS, NystromSolver
+from kncontrol.learning.reduced_rank import ReducedRankSolver, compress_kernel
+from kncontrol.learning.sparse import DEFAULT_N_NEIGHBORS, SparseSolver
 
 __all__ = ["KernelEDMD", "FitInfo"]
 
@@ -62,11 +64,13 @@ class FitInfo:
     seconds: float
     criterion: str = "loo"
     multistep_error: float | None = None
+    holdout_rmse: float | None = None
 
     def summary(self) -> str:
         """One line: the chosen scales and ridge, the selection criterion and its score, the fit time."""
         score = (f"multi-step error {self.multistep_error:.3g}" if self.multistep_error is not None
-                 else f"LOO RMSE {self.loo_rmse:.3g}" if self.loo_rmse is not None else "no score")
+                 else f"LOO RMSE {self.loo_rmse:.3g}" if self.loo_rmse is not None
+                 else f"held-out RMSE {self.holdout_rmse:.3g}" if self.holdout_rmse is not None else "no score")
         return (f"scales: state {self.state_scale:.4g}, input {self.input_scale:.4g}; regularization "
                 f"{self.regularization:.3g} (jitter {self.jitter:.3g}); selected by {self.criterion} ({score}) "
                 f"over {len(self.selection)} candidates; condition number {self.condition_number:.3g}; Gram "
@@ -79,10 +83,8 @@ class FitInfo:
 
 
 def _plain(value):
-    if isinstance(value, np.ndarray):
+    if isinstance(value, (np.ndarray, np.floating, np.integer)):
         return value.tolist()
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]
     if isinstance(value, dict):
@@ -159,7 +161,7 @@ class _ShapedScale:
         return self.kernel.with_scale(s if self.shape is None else s * self.shape)
 
 
-class KernelEDMD(NystromSolver, ParamsMixin):
+class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
     """Kernel EDMD of ``(x, w) -> y`` with a product kernel; base of both operators.
 
     Parameters
@@ -176,6 +178,11 @@ class KernelEDMD(NystromSolver, ParamsMixin):
         states and successors, :math:`G_{XY} \\approx \\Phi_X \\Phi_Y^\\top`, so
         :math:`P \\approx \\Phi_X (\\Theta\\Phi_Y)^\\top`. One-step predictions are
         unchanged; policy evaluation becomes an ``r x r`` recursion per policy.
+    reduced_rank : bool, default False
+        With ``rank=r``: the estimator itself is of rank ``r``, the reduced-rank regression of
+        Kostic et al. (:mod:`kncontrol.learning.reduced_rank`) instead of the compression above:
+        ``Theta_`` is the rank-``r`` minimiser of the regularised one-step risk (one-step
+        predictions change too) and ``P = U V^T`` exactly. ``solver="dense"`` or ``"nystrom"``.
     scales : ``"auto"`` (leave-one-out one-step error over a grid of support
         radii around the sparsity rule), ``"sparsity"`` (the paper's rule:
         Gram share of zeros = ``sparsity_target``) or ``"fixed"`` (the kernels'
@@ -192,7 +199,15 @@ class KernelEDMD(NystromSolver, ParamsMixin):
         optimum often lies beyond it (wide, low-rank kernels), where the ``m x m`` Gram is too
         ill-conditioned for a stable lifted recursion but the pivoted-Cholesky centres keep the
         Nyström system well posed (CSTR: factor 32, and 10x lower cost errors at ``M = 1000``).
+        ``"sparse"`` (:mod:`kncontrol.learning.sparse`): compactly supported kernels with radii for
+        ``n_neighbors``, a sparse Gram and a sparse Cholesky (CHOLMOD, from the ``sparse`` extra) or
+        conjugate gradients; the ridge by a 10% hold-out; relift is its evaluation path.
     n_centers : ``None`` (``min(m, DEFAULT_N_CENTERS)``, 1000) or the number ``M`` of Nyström centres.
+    n_neighbors : int, default 64 (``DEFAULT_N_NEIGHBORS``)
+        ``solver="sparse"`` only (unless ``scales="fixed"``): the state and second kernels' radii are the
+        sparsity rule's times one common factor for which a datum has on average ``n_neighbors`` data
+        points (itself included) inside the product kernel's support; the Gram then has about
+        ``n_neighbors m`` nonzeros. At most the number of samples.
     """
 
     _input_name = "w"
@@ -204,6 +219,7 @@ class KernelEDMD(NystromSolver, ParamsMixin):
         "input_kernel": [None, RadialKernel, LinearRadialKernel],
         "regularization": [Options(("auto",)), Interval(float, 0, None, closed="left")],
         "rank": [None, Interval(int, 1, None)],
+        "reduced_rank": ["boolean"],
         "scales": [Options(SCALE_RULES)],
         "sparsity_target": [Interval(float, 0, 1, closed="neither")],
         "scale_factors": ["positive sequence"],
@@ -214,12 +230,13 @@ class KernelEDMD(NystromSolver, ParamsMixin):
         "selection": [Options(SELECTION_RULES)],
         "solver": [Options(SOLVERS)],
         "n_centers": [None, Interval(int, 1, None)],
+        "n_neighbors": [Interval(int, 1, None)],
     }
 
     def __init__(self, *, state_kernel=None, input_kernel=None, regularization="auto", rank=None,
-                 scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
+                 reduced_rank=False, scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
                  regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
-                 seed=0, selection="auto", solver="dense", n_centers=None):
+                 seed=0, selection="auto", solver="dense", n_centers=None, n_neighbors=DEFAULT_N_NEIGHBORS):
         store_params(self, locals())
 
     # ------------------------------------------------------------ helpers
@@ -268,6 +285,7 @@ class KernelEDMD(NystromSolver, ParamsMixin):
             raise ValueError(f"snapshots must hold at least 3 usable samples to select the kernel scales "
                              f"(scales={self.scales!r}); got {m}. Give more data, or scales='fixed'")
         self.solver_ = self._resolve_solver(m)
+        self._check_reduced_rank()
         self._extra_fit(snapshots, kwargs)
         self._validation_batch = self._validation_orbits(kwargs.get("validation"), X.shape[1], W.shape[1])
         if self.selection == "multistep" and self._validation_batch is None:
@@ -302,18 +320,22 @@ class KernelEDMD(NystromSolver, ParamsMixin):
             else:
                 candidates = None
         auto_reg = isinstance(self.regularization, str)
-        if candidates is not None and len(candidates) == 1 and not auto_reg:
+        if self.solver_ == "sparse":
+            kx, kw, beta, loo, selection = self._sparse_select(X, W, Y, skx, skw, None if self.scales == "fixed"
+                                                               else (sx0, sw0), auto_reg)
+        elif candidates is not None and len(candidates) == 1 and not auto_reg:
             kx, kw = candidates[0]
             beta, loo = float(self.regularization), None
         else:
             kx, kw, beta, loo, selection = self._select(X, W, Y, skx, skw, candidates, auto_reg,
                                                         None if candidates is not None else (sx0, sw0))
-        self._finish_fit(X, W, Y, kx, kw, beta)
+        beta = self._finish_fit(X, W, Y, kx, kw, beta) or beta    # the Nyström fit re-selects it on all data
         self.fit_info_ = FitInfo(
             state_scale=float(np.max(kx.scale)), input_scale=float(np.max(kw.scale)),
-            regularization=beta, loo_rmse=None if self._multistep else loo,
-            multistep_error=loo if self._multistep else None,
-            criterion="multistep" if self._multistep else ("loo" if loo is not None else "none"),
+            regularization=beta, loo_rmse=None if self._multistep or self._is_sparse else loo,
+            multistep_error=loo if self._multistep else None, holdout_rmse=loo if self._is_sparse else None,
+            criterion="multistep" if self._multistep else ("none" if loo is None else
+                                                           "holdout" if self._is_sparse else "loo"),
             condition_number=self._cond, jitter=self._jitter,
             n_dropped_origin=n_drop, gram_sparsity=self._sparsity, selection=selection,
             seconds=time.perf_counter() - t0)
@@ -425,6 +447,9 @@ class KernelEDMD(NystromSolver, ParamsMixin):
 
     def _finish_fit(self, X, W, Y, kx, kw, beta):
         m = X.shape[0]
+        if self.solver_ == "sparse":
+            return self._finish_fit_sparse(X, W, Y, kx, kw, beta)
+        self._forget_sparse()
         if self.solver_ == "nystrom":
             return self._finish_fit_nystrom(X, W, Y, kx, kw, beta)
         KX = kx.gram(X)
@@ -448,25 +473,26 @@ class KernelEDMD(NystromSolver, ParamsMixin):
                           RuntimeWarning, stacklevel=3)
         Theta = sla.cho_solve(c, np.eye(m), check_finite=False)
         Theta = 0.5 * (Theta + Theta.T)
+        Theta_r, rr = self._reduced_rank_theta(G, kx.gram(Y), m * beta + self._jitter)
+        Theta = Theta if Theta_r is None else Theta_r
         self._cond = _condition_estimate(H, c)
         self.state_kernel_, self.input_kernel_ = kx, kw
         self._readout_cache = None
         self.X_, self.W_, self.Y_ = X, W, Y
-        self.regularization_ = beta + self._jitter / m     # the ridge actually factorised
-        self.jitter_ = self._jitter
+        self.regularization_, self.jitter_ = beta + self._jitter / m, self._jitter   # the ridge factorised
         self.Theta_ = Theta
         self.C_ = Y.T @ Theta                      # readout: x_hat = C (k_X ∘ k_W)
         self.GXY_ = kx.gram(X, Y)                  # G_XY[j, i] = kappa(x_j, y_i)
         self.P_ = self.GXY_ @ Theta
-        if self.rank is not None:
+        if rr is not None:
+            self.propagator_factors_, self.rank_residual_ = (self.GXY_ @ rr.left, rr.right, None), 0.0
+        elif self.rank is not None:
             # G_XY ~= Phi_X Phi_Y^T (pivoted Cholesky of the state kernel on X and Y),
             # so P ~= Phi_X (Theta Phi_Y)^T: the error is that of the state-kernel
             # approximation, not of the ill-conditioned Theta.
-            Phi, self.rank_residual_ = _pivoted_cholesky(kx, np.vstack([X, Y]), int(min(self.rank, 2 * m)))
+            Phi, self.rank_residual_ = compress_kernel(kx, np.vstack([X, Y]), int(min(self.rank, 2 * m)))
             self.propagator_factors_ = (Phi[:m], Theta @ Phi[m:], None)
-        self.n_states_ = X.shape[1]
-        self.n_inputs_ = W.shape[1]
-        self.n_samples_ = m
+        self.n_states_, self.n_inputs_, self.n_samples_ = X.shape[1], W.shape[1], m
         if self._cond > 1e12:
             warnings.warn(f"{type(self).__name__}: the regularised Gram matrix is ill-conditioned "
                           f"(condition number {self._cond:.2e}); consider a larger regularization",
@@ -486,7 +512,9 @@ class KernelEDMD(NystromSolver, ParamsMixin):
         return Wq
 
     def _features(self, X, Wq) -> np.ndarray:
-        """``k_X(x) ∘ k_W(w)`` for paired rows: shape ``(n, m)``."""
+        """``k_X(x) ∘ k_W(w)`` for paired rows: shape ``(n, m)`` (``solver="sparse"``: a CSR matrix)."""
+        if self._is_sparse:
+            return self._sparse_features(X, Wq)
         return self.state_kernel_.gram(X, self.X_) * self.input_kernel_.gram(Wq, self.W_)
 
     def _predict_pairs(self, x, w, name):
@@ -524,6 +552,8 @@ class KernelEDMD(NystromSolver, ParamsMixin):
         self._check_fitted()
         X, _ = self._state_batch(x)
         Wq = self._input_batch(w, X.shape[0], self._input_name)
+        if self._is_sparse:
+            return self._sparse_system.solve(self._features(X, Wq).T).T
         return self._nystrom_coefficients(X, Wq) if self._is_nystrom else self._features(X, Wq) @ self.Theta_
 
     def _accumulate(self, cost, family, Vc, X0, Xhat, Ahat, action_cost):
@@ -554,23 +584,3 @@ class KernelEDMD(NystromSolver, ParamsMixin):
         """``sum_i alpha_i g(y_i)`` for given values ``g(y_i)`` (shape ``(m, p)``)."""
         return self.coefficients(x, w) @ g_values
 
-
-def _pivoted_cholesky(kernel, Z: np.ndarray, r: int, tol: float = 0.0):
-    """Greedy pivoted Cholesky of ``kernel(Z, Z)``: ``K ~= L L^T`` with ``L`` of shape ``(n, r)``.
-
-    Only ``r`` kernel columns are formed. Returns ``(L, relative trace residual)``.
-    """
-    n = Z.shape[0]
-    d = np.asarray(kernel.diag(Z), dtype=float).copy()
-    total = float(d.sum())
-    L = np.zeros((n, r))
-    for i in range(r):
-        p = int(np.argmax(d))
-        if d[p] <= tol * max(total, 1e-300) or d[p] <= 0:
-            L = L[:, :i]
-            break
-        col = kernel.gram(Z, Z[p:p + 1])[:, 0] - L[:, :i] @ L[p, :i]
-        L[:, i] = col / np.sqrt(d[p])
-        d -= L[:, i] ** 2
-        np.maximum(d, 0.0, out=d)
-    return L, float(d.sum() / max(total, 1e-300))

@@ -34,6 +34,7 @@ import numpy as np
 from kncontrol._params import Options, store_params
 from kncontrol._validation import as_array, as_batch, check_finite, check_positive
 from kncontrol.learning.edmd import KernelEDMD
+from kncontrol.learning.sparse import DEFAULT_N_NEIGHBORS
 from kncontrol.learning.surrogate import SurrogateModel
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
 
@@ -169,8 +170,10 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
     seed : see :class:`~kncontrol.learning.edmd.KernelEDMD`.
     selection : {"auto", "loo"}
         Leave-one-out one-step selection (open-loop data has no validation orbits).
-    solver, n_centers : ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres, or
-        ``"auto"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    solver, n_centers, n_neighbors : ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
+        ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`; no
+        ``P_`` or ``Theta_``, so no :meth:`to_casadi_lifted`), or ``"auto"``; see
+        :class:`~kncontrol.learning.edmd.KernelEDMD`.
 
     Attributes
     ----------
@@ -220,9 +223,10 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
     _chunk_columns = 2048
 
     def __init__(self, *, state_kernel=None, action_kernel=None, regularization="auto", rank=None,
-                 scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
+                 reduced_rank=False, scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
                  regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
-                 seed=0, selection="auto", add_equilibrium=None, solver="dense", n_centers=None):
+                 seed=0, selection="auto", add_equilibrium=None, solver="dense", n_centers=None,
+                 n_neighbors=DEFAULT_N_NEIGHBORS):
         store_params(self, locals())
 
     @property
@@ -442,6 +446,9 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         n, T = A.shape[0], A.shape[1]
         out = np.empty((n, T + 1, self.n_states_))
         out[:, 0] = X0
+        if self._is_sparse:
+            out[:, 1:] = self._sparse_rollout_open_loop(X0, A)
+            return out
         for s in range(0, n, self._chunk_columns):
             sl = slice(s, s + self._chunk_columns)
             b = self.state_kernel_.gram(self.X_, X0[sl])
@@ -534,6 +541,9 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         import casadi as ca
 
         self._check_fitted()
+        if self._is_sparse:
+            raise ValueError("to_casadi_lifted needs the m x m propagator P = G_XY Theta, which solver='sparse' does "
+                             "not form; use to_casadi (the one-step surrogate) or solver='dense'/'nystrom'")
         m = self.X_.shape[0]                   # the samples (solver="nystrom": the centres) the model runs on
         x = ca.MX.sym("x", self.n_states_)
         lift = ca.Function(f"{name}_lift", [x], [self.state_kernel_.casadi(x, self.X_)], ["x"], ["b"])
@@ -637,7 +647,7 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         if formulation not in EVALUATE_FORMULATIONS:
             raise ValueError(f"formulation must be one of {EVALUATE_FORMULATIONS}; got {formulation!r}")
         if formulation == "auto":
-            formulation = "lifted"
+            formulation = "relift" if self._is_sparse else "lifted"    # sparse: a solve per lifted step
         if formulation == "relift" and (action_cost != "plugin" or method != "auto"):
             raise ValueError("formulation='relift' has no lifted coefficients to read: it takes "
                              f"action_cost='plugin' and method='auto'; got action_cost={action_cost!r}, "
@@ -652,11 +662,14 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
             from kncontrol._progress import progress_bar
 
             chunks = progress_bar(chunks, desc="policy evaluation (input-state)", unit="batch")
-        KX0 = self.state_kernel_.gram(self.X_, X0b)                     # (m, n_x0)
+        KX0 = None if self._is_sparse else self.state_kernel_.gram(self.X_, X0b)          # (m, n_x0)
         for s in chunks:
             Vc = Vb[s:s + int(batch_size)]
             if formulation == "relift":
-                out[s:s + Vc.shape[0]] = self._evaluate_relift(cost, Vc, X0b, family)
+                out[s:s + Vc.shape[0]] = self._evaluate_relift(cost, Vc, X0b, family,
+                                                               rows=8192 if self._is_sparse else 256)
+            elif self._is_sparse:
+                out[s:s + Vc.shape[0]] = self._sparse_lifted_costs(cost, Vc, X0b, family, action_cost, False)
             else:
                 out[s:s + Vc.shape[0]] = self._evaluate_batch(cost, Vc, X0b, KX0, family, action_cost)
         return out

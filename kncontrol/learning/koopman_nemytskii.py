@@ -23,6 +23,7 @@ from kncontrol.learning._common import (ACTION_COST_READINGS, EVALUATE_METHODS, 
 from kncontrol._params import store_params
 from kncontrol.learning.edmd import KernelEDMD
 from kncontrol.learning.policy_evaluation import PolicyEvaluation
+from kncontrol.learning.sparse import DEFAULT_N_NEIGHBORS
 
 __all__ = ["KoopmanNemytskii", "ACTION_COST_READINGS", "FORMULATIONS", "EVALUATE_METHODS"]
 
@@ -45,7 +46,8 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
     scales : ``"auto"`` (leave-one-out), ``"sparsity"`` (paper) or ``"fixed"``.
     sparsity_target, scale_factors, regularization_grid, drop_origin,
     selection_subsample, seed, selection : see :class:`~kncontrol.learning.edmd.KernelEDMD`.
-    solver, n_centers : ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres, or
+    solver, n_centers, n_neighbors : ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
+        ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`), or
         ``"auto"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
 
     Examples
@@ -71,9 +73,9 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
     _union_chunk = 48
 
     def __init__(self, *, state_kernel=None, policy_kernel=None, regularization="auto", rank=None,
-                 scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
+                 reduced_rank=False, scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
                  regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,
-                 seed=0, selection="auto", solver="dense", n_centers=None):
+                 seed=0, selection="auto", solver="dense", n_centers=None, n_neighbors=DEFAULT_N_NEIGHBORS):
         store_params(self, locals())
 
     def fit(self, snapshots, *, family=None, validation=None):
@@ -223,6 +225,8 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         ``readout`` is ``Theta @ g(Y)`` (``(m, q)``), so that the output at
         step ``t+1`` is ``readout[S].T @ (k_S ∘ b^t)``.
         """
+        if self._is_sparse:
+            return self._sparse_forward(X0, v_row, steps, readout)
         kv = self.input_kernel_.gram(v_row[None, :], self.W_)[0]
         S = np.flatnonzero(kv)
         out = np.zeros((X0.shape[0], steps, readout.shape[1]))
@@ -312,7 +316,8 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         Vq = self._input_batch(v, X0.shape[0], "v")
         out = np.empty((X0.shape[0], steps + 1, self.n_states_))
         out[:, 0] = X0
-        out[:, 1:] = self._relift(X0, self.input_kernel_.gram(Vq, self.W_), steps)
+        out[:, 1:] = (self._sparse_relift(X0, Vq, steps) if self._is_sparse
+                      else self._relift(X0, self.input_kernel_.gram(Vq, self.W_), steps))
         return out
 
     def _relift(self, X0: np.ndarray, KV: np.ndarray, steps: int) -> np.ndarray:
@@ -380,7 +385,7 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         steps = check_steps(steps)
         # (g(Y)^T Theta)^T, the same operations as the state readout C = Y^T Theta: for the
         # identity observable the recursion is then bit for bit that of rollout.
-        readout = self._observable_readout(gY) if self._is_nystrom else (gY.T @ self.Theta_).T
+        readout = self._observable_readout(gY) if self._is_nystrom or self._is_sparse else (gY.T @ self.Theta_).T
         uniq, inv = self._groups(X0, v)
         out = np.empty((X0.shape[0], steps + 1, gY.shape[1]))
         out[:, 0] = values_of(g, X0)

@@ -49,6 +49,7 @@ import scipy.linalg as sla
 
 from kncontrol._linalg import cholesky_with_jitter
 from kncontrol._validation import as_array, check_finite, check_positive
+from kncontrol.learning.reduced_rank import ReducedRankFit, check_rank, reduced_rank_nystrom
 
 __all__ = ["NystromFit", "NystromSolver", "CENTER_METHODS", "SOLVERS", "pivoted_cholesky", "select_centers",
            "nystrom_fit", "nystrom_readout", "nystrom_coefficients"]
@@ -61,14 +62,17 @@ PIVOT_RTOL = 1e-13
 #: default candidate pool of the pivoted Cholesky, per centre (see :func:`select_centers`)
 CANDIDATES_PER_CENTER = 10
 #: the ``solver`` options of the kernel-EDMD estimators
-SOLVERS = ("dense", "nystrom", "auto")
+SOLVERS = ("dense", "nystrom", "sparse", "auto")
 #: solver="auto" uses the Nyström estimate above this many samples (the dense fit is O(m^3) time and
 #: O(m^2) memory: 29 s and 1.9 GB at m = 5000; see comparisons/benchmarks/scale.py)
 AUTO_NYSTROM_ABOVE = 5000
 #: centres when n_centers is None (fit O(m M^2), evaluation O(M^2) per policy and step)
 DEFAULT_N_CENTERS = 1000
-#: solver="nystrom" also searches 2x and 4x the largest scale factor (see KernelEDMD, ``solver``)
-NYSTROM_EXTRA_DOUBLINGS = 2
+#: solver="nystrom" also searches 2x, 4x, 8x and 16x the largest scale factor (see KernelEDMD, ``solver``).
+#: Quadruple tank (8 gains), m = 10^4: with 2 doublings the policy radius stopped at 21.4 and the
+#: cost error was 1.95e-3 (dense: 1.2e-3); with 4 the search reaches 85.7 and the error is 1.09e-3
+#: (m = 10^5: 1.26e-3 -> 8.3e-4). The CSTR's choice is inside the old range and does not move.
+NYSTROM_EXTRA_DOUBLINGS = 4
 
 
 @dataclass(frozen=True)
@@ -108,6 +112,10 @@ class NystromFit:
         Share of exact zeros in :math:`K_{mC}` (compact supports).
     validation : dict
         Held-out one-step RMSE of each candidate ridge (``betas`` of :func:`nystrom_fit`), or empty.
+    reduced_rank : ReducedRankFit or None
+        With ``reduced_rank=r`` (:mod:`~kncontrol.learning.reduced_rank`): the kept singular values.
+    propagator_factors : tuple or None
+        ``(U, V)`` with ``P = U @ V.T`` exactly (``M x r`` each), with ``reduced_rank``.
     n_samples : int
         ``m``.
     method : str
@@ -137,6 +145,8 @@ class NystromFit:
     method: str = "greedy"
     timings: dict = field(default_factory=dict)
     validation: dict = field(default_factory=dict)
+    reduced_rank: ReducedRankFit | None = None
+    propagator_factors: tuple | None = field(default=None, repr=False)
 
     @property
     def n_centers(self) -> int:
@@ -151,6 +161,7 @@ class NystromFit:
                 "trace_residual": float(self.trace_residual), "condition_kcc": float(self.condition_kcc),
                 "condition_system": float(self.condition_system), "kmc_sparsity": float(self.kmc_sparsity),
                 "validation": {f"{b:.6g}": float(e) for b, e in self.validation.items()},
+                "reduced_rank": None if self.reduced_rank is None else self.reduced_rank.to_dict(),
                 "timings": {k: float(v) for k, v in self.timings.items()}}
 
     def summary(self) -> str:
@@ -313,7 +324,7 @@ def pivoted_cholesky(diag, column, r: int, method: str = "greedy", rng=None, rto
 def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed: int = 0,
                 method: str = "greedy", centers=None, n_candidates: int | None = None,
                 observables=None, block_elements: int = BLOCK_ELEMENTS, betas=None,
-                validation_fraction: float = 0.1) -> NystromFit:
+                validation_fraction: float = 0.1, reduced_rank: int | None = None) -> NystromFit:
     """Nyström estimate of the one-step regression ``(x, w) -> y`` and of its propagator.
 
     Parameters
@@ -346,6 +357,13 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
         best is refitted on all data (``beta`` is then not used). The scores are in ``validation``.
     validation_fraction : float
         Held-out share for ``betas``.
+    reduced_rank : int, optional
+        ``r``: the reduced-rank regression of Kostic et al. over the centres' span
+        (:func:`~kncontrol.learning.reduced_rank.reduced_rank_nystrom`, the output Gram sketched on
+        the centres' successors), instead of the ridge solution: ``S^{-1}`` becomes
+        :math:`V_r V_r^\top`, and ``P = U V^T`` exactly (``propagator_factors``). The ridge is chosen
+        (``betas``) by the ridge solution's hold-out score. At ``r = M`` with every sample a centre
+        it is the dense reduced-rank regression.
 
     Returns
     -------
@@ -371,6 +389,7 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
     m = X.shape[0]
     beta = float(check_positive(beta, "beta", strict=False))
     Gv = None
+    rr = None if reduced_rank is None else check_rank(reduced_rank, m, "reduced_rank")
     if observables is not None:
         Gv = check_finite(as_array(observables, "observables"), "observables")
         Gv = Gv[:, None] if Gv.ndim == 1 else Gv
@@ -411,6 +430,8 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
     F = [np.zeros((M, M), order="F"), np.zeros((M, M), order="F")]          # [fit rows, held-out rows]
     B = [np.zeros((M, V.shape[1])), np.zeros((M, V.shape[1]))]
     Q = np.zeros((M, M))
+    QY = None if rr is None else np.zeros((M, M))                          # G_{Y_C Y} Phi (reduced rank)
+    YC = Y[idx]
     tr_g = tr_phi = 0.0
     n_zero = 0
     rows = _rows_per_block(M, block_elements)
@@ -426,6 +447,8 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
                 F[part] = sla.blas.dsyrk(1.0, Pc, beta=1.0, c=F[part], lower=1, overwrite_c=1)
                 B[part] += Pc @ V[sl][cols]
         Q += kx.gram(XC, Y[sl]) @ PhiT.T
+        if QY is not None:
+            QY += kx.gram(YC, Y[sl]) @ PhiT.T
         tr_g += float(np.sum(np.asarray(kx.diag(X[sl])) * np.asarray(kw.diag(W[sl]))))
         tr_phi += float(np.einsum("ij,ij->", PhiT, PhiT))
     F = [np.tril(f) + np.tril(f, -1).T for f in F]
@@ -444,10 +467,18 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
     Ls = np.tril(Ls)
     cond_s = _condition(Ls, S + jitter * np.eye(M))
     Lt = lambda Z: sla.solve_triangular(L, Z, lower=True, trans="T", check_finite=False)  # noqa: E731
-    R = Lt(sla.cho_solve((Ls, True), B, check_finite=False))                 # A K_mC^T [Y, g(Y)]
-    PT = Lt(sla.cho_solve((Ls, True), Q.T, check_finite=False))              # (G_{X_C Y} K_mC A)^T
+    rr_fit, factors = None, None
+    if rr is None:
+        Sinv = lambda Z: sla.cho_solve((Ls, True), Z, check_finite=False)    # noqa: E731
+    else:
+        rr_fit = reduced_rank_nystrom(Ls, QY, kx.gram(YC), rr)
+        Vr = rr_fit.right
+        Sinv = lambda Z: Vr @ (Vr.T @ Z)                                       # noqa: E731
+        factors = (np.ascontiguousarray(Q @ Vr), np.ascontiguousarray(Lt(Vr)))  # P = (Q V_r)(L^{-T} V_r)^T
+    R = Lt(Sinv(B))                                                          # A K_mC^T [Y, g(Y)]
+    PT = Lt(Sinv(Q.T))                                                       # (G_{X_C Y} K_mC A)^T
     Linv = sla.solve_triangular(L, np.eye(M), lower=True, check_finite=False)
-    A = Lt(sla.cho_solve((Ls, True), Linv, check_finite=False))
+    A = Lt(Sinv(Linv))
     A = 0.5 * (A + A.T)
     t3 = time.perf_counter()
     n_y = Y.shape[1]
@@ -457,7 +488,7 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
         kcc_factor=L, system_factor=Ls, regularization=beta, jitter=float(jitter), kcc_jitter=float(kcc_jitter),
         pivot_residual=p_res, trace_residual=float(1.0 - tr_phi / tr_g) if tr_g > 0 else float("nan"),
         condition_kcc=cond_kcc, condition_system=cond_s, kmc_sparsity=n_zero / float(m * M), n_samples=m,
-        method=method, validation=validation,
+        method=method, validation=validation, reduced_rank=rr_fit, propagator_factors=factors,
         timings={"centers_s": t1 - t0, "pass_s": t2 - t1, "solve_s": t3 - t2, "total_s": t3 - t0})
 
 
@@ -544,6 +575,8 @@ class NystromSolver:
 
     def _resolve_solver(self, m: int) -> str:
         """The solver for ``m`` samples; forgets the fitted state only the other solver has."""
+        if self.solver == "sparse":
+            return "sparse"      # kncontrol.learning.sparse: its own fitted state, set by its fit
         solver = "nystrom" if self.solver == "nystrom" or (self.solver == "auto" and m > AUTO_NYSTROM_ABOVE) \
             else "dense"
         stale = ("Theta_", "GXY_") if solver == "nystrom" else ("A_", "nystrom_", "_nystrom_data",
@@ -557,7 +590,7 @@ class NystromSolver:
         return getattr(self, "solver_", "dense") == "nystrom"
 
     def _search_factors(self):
-        """Scale factors of the search: ``scale_factors``, and for the Nyström solver 2x, 4x its largest."""
+        """Scale factors of the search: ``scale_factors``, and for the Nyström solver 2x to 16x its largest."""
         if not self._is_nystrom:
             return self.scale_factors
         top = max(float(f) for f in self.scale_factors)
@@ -571,7 +604,8 @@ class NystromSolver:
     def _observable_readout(self, values: np.ndarray) -> np.ndarray:
         """``Theta g(Y)`` (dense) or ``A K_mC^T g(Y)`` (Nyström) for values ``g(y_i)`` on :meth:`_successors`."""
         if not self._is_nystrom:
-            return self.Theta_ @ values
+            # Theta^T g(Y): the reduced-rank Theta is not symmetric (the full one is, and keeps its product)
+            return (self.Theta_ if getattr(self, "reduced_rank_", None) is None else self.Theta_.T) @ values
         X, W, _ = self._nystrom_data
         return nystrom_readout(self.nystrom_, X, W, values, self.state_kernel_, self.input_kernel_)
 
@@ -606,9 +640,10 @@ class NystromSolver:
         family = getattr(self, "family_", None)
         # the readout of the family's basis (the observable action cost) in the same pass over the data
         basis = family.basis_values(Y) if family is not None and family.linear_in_params else None
+        rrr = self.rank if getattr(self, "reduced_rank", False) else None
         fit = nystrom_fit(X, W, Y, kx, kw, beta, n_centers=M, seed=0 if self.seed is None else self.seed,
                           observables=None if basis is None else basis.reshape(m, -1),
-                          betas=self._nystrom_betas(kx, kw))
+                          betas=self._nystrom_betas(kx, kw), reduced_rank=rrr)
         idx = fit.center_indices
         self._jitter, self._sparsity, self._cond = fit.jitter + fit.kcc_jitter, fit.kmc_sparsity, fit.condition_system
         if fit.jitter > 0 or fit.kcc_jitter > 0:
@@ -624,7 +659,11 @@ class NystromSolver:
         self.regularization_ = fit.regularization + fit.jitter / m
         self.jitter_ = self._jitter
         self.A_, self.C_, self.P_ = fit.A, fit.C, fit.P
-        if self.rank is not None:
+        self.reduced_rank_ = fit.reduced_rank
+        if fit.propagator_factors is not None:
+            # the reduced-rank estimate is of rank r itself: P = U V^T exactly
+            self.propagator_factors_, self.rank_residual_ = fit.propagator_factors + (None,), 0.0
+        elif self.rank is not None:
             # G_{X_C Y} ~= Phi_C Phi_Y^T (pivoted Cholesky of the state kernel on the centres and all
             # successors), so P ~= Phi_C (A K_mC^T Phi_Y)^T: one more pass over the data
             Z = np.vstack([self.X_, Y])
@@ -637,3 +676,4 @@ class NystromSolver:
             warnings.warn(f"{type(self).__name__}: the Nyström system Phi^T Phi + m beta I is ill-conditioned "
                           f"(condition number {self._cond:.2e}); consider a larger regularization",
                           RuntimeWarning, stacklevel=4)
+        return fit.regularization

@@ -126,6 +126,8 @@ class PolicyEvaluation:
                                  f"method={method!r}")
             return report_non_finite(self._evaluate_relift(cost, Vb, X0b, family, progress), "relift")
         action_cost = action_cost or "observable"
+        if self._is_sparse and method != "reference":           # sparse solves, batched within a memory budget
+            return report_non_finite(self._sparse_lifted_costs(cost, Vb, X0b, family, action_cost, True), "lifted")
         if method == "reference":
             return report_non_finite(self._evaluate_dense(cost, Vb, X0b, family, action_cost), "lifted")
         use_rank = self.rank is not None and method == "auto"
@@ -162,6 +164,10 @@ class PolicyEvaluation:
             chunks = progress_bar(chunks, desc="policy evaluation (relift)", unit="batch")
         for s in chunks:
             idx = order[s:s + per]
+            if self._is_sparse:
+                traj = self._sparse_relift(np.tile(X0, (idx.size, 1)), np.repeat(Vb[idx], n0, axis=0), T)
+                Xhat[idx] = traj.reshape(idx.size, n0, T, -1).transpose(0, 2, 1, 3)
+                continue
             KV = np.repeat(self.input_kernel_.gram(Vb[idx], self.W_), n0, axis=0)
             traj = self._relift(np.tile(X0, (idx.size, 1)), KV, T)        # (n_c * n0, T, nx)
             Xhat[idx] = traj.reshape(idx.size, n0, T, -1).transpose(0, 2, 1, 3)
@@ -187,7 +193,10 @@ class PolicyEvaluation:
         cache = self.__dict__.setdefault("formulation_checks_", {})
         if horizon not in cache:
             val = getattr(self, "validation_errors_", None)
-            if val is not None:
+            if self._is_sparse:
+                # the lifted recursion is a sparse solve per step: relift is the large-m path
+                cache[horizon] = {"formulation": "relift", "criterion": "solver='sparse'", "horizon": int(horizon)}
+            elif val is not None:
                 # measured against the truth: the formulation with the smaller multi-step error
                 # on the validation orbits given to fit
                 form = "lifted" if val["lifted"] <= val["relift"] else "relift"
@@ -231,6 +240,8 @@ class PolicyEvaluation:
         Vb, _ = as_batch(v, "v", self.n_inputs_, allow_1d_as="point")
         if Vb.shape[0] != 1:
             raise ValueError(f"v must be one policy parameter vector of length {self.n_inputs_}; got {Vb.shape[0]} rows")
+        if self._is_sparse:
+            return self._sparse_spectral_radius(Vb[0])
         kv = self.input_kernel_.gram(Vb, self.W_)[0]
         S = np.flatnonzero(kv)
         if S.size == 0:
@@ -261,7 +272,7 @@ class PolicyEvaluation:
                     psi = None
                 else:
                     psi = family.basis_values(self.Y_)                    # (m, n_a, n_params)
-                    th = (self.Theta_ @ psi.reshape(psi.shape[0], -1)).reshape(psi.shape)
+                    th = self._observable_readout(psi.reshape(psi.shape[0], -1)).reshape(psi.shape)
                 cache = self._readout_cache = (family, psi, th)
             _, psi, th = cache
             # solver="nystrom": the readout is over the centres and u(Y | v) (over the data) is not kept
@@ -269,7 +280,7 @@ class PolicyEvaluation:
         UY = family.outer_unchecked(self._successors(), Vc)             # (n_p, m, n_a)
         n_p, m, na = UY.shape
         flat = UY.transpose(1, 0, 2).reshape(m, n_p * na)
-        th = self._observable_readout(flat) if self._is_nystrom else self.Theta_ @ flat
+        th = self._observable_readout(flat)
         return th.reshape(-1, n_p, na).transpose(1, 0, 2), UY
 
     def _evaluate_reduced(self, cost, Vc, X0, KX0, family, action_cost):

@@ -91,9 +91,8 @@ class SurrogateModel:
         X, single = self._state_batch(x)
         A = self._input_batch(a, X.shape[0], "a")
         features = self._features(X, A)
-        if single:
-            return features[0] @ self.C_.T
-        return features @ self.C_.T
+        out = features @ self.C_.T           # (solver="sparse": a CSR feature matrix)
+        return out[0] if single else out
 
     def linearize(self) -> Linearization:
         """Jacobians ``A = dF/dx``, ``B = dF/da`` of the surrogate at the origin.
