@@ -265,3 +265,34 @@ def test_a_sparse_model_worse_than_a_bilinear_fit_warns():
         wide = KoopmanNemytskii(solver="sparse", scales="fixed", state_kernel=LinearRadialKernel(k=2, scale=5.0),
                                 policy_kernel=RadialKernel(k=2, scale=50.0)).fit(data, family=f)
     assert wide.fit_info_.holdout_rmse < wide.sparse_.linear_baseline_rmse
+
+
+def test_koopman_mpc_refuses_the_lifted_formulation_on_a_sparse_model_and_runs_relift():
+    from kncontrol.control import KoopmanMPC
+
+    p = cstr.plant()
+    model = InputStateKoopman(solver="sparse", n_neighbors=32, regularization=1e-8).fit(
+        sample_open_loop(p, 400, seed=0))
+    cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=5)
+    with pytest.raises(ValueError, match="formulation='lifted' needs the model's propagator P_"):
+        KoopmanMPC(model, cost, formulation="lifted")
+    from kncontrol.learning.diagnostics import lifted_spectral_radius
+
+    with pytest.raises(ValueError, match="needs the model's propagator P_, which an InputStateKoopman fitted with "
+                                         "solver='sparse' does not form"):
+        lifted_spectral_radius(model, [0.0])
+    mpc = KoopmanMPC(model, cost, formulation="relift", plant=p)
+    x = np.array([0.1, -0.1])
+    a = mpc(x)
+    plan = mpc.last_plan.actions
+    assert np.allclose(a, plan[0]) and mpc.stats[0]["success"]
+
+    def relift_cost(actions):           # the controller's objective, recomputed from the model's public rollout
+        return float(cost.of_trajectory(model.rollout_relift(x, actions)[0], actions))
+
+    J = relift_cost(plan)
+    assert mpc.stats[0]["objective"] == pytest.approx(J, rel=1e-8)
+    rng = np.random.default_rng(0)
+    lo, hi = p.a_bounds[:, 0], p.a_bounds[:, 1]
+    others = [np.zeros_like(plan)] + [np.clip(plan + 0.05 * rng.standard_normal(plan.shape), lo, hi) for _ in range(20)]
+    assert J <= min(relift_cost(u) for u in others) + 1e-10

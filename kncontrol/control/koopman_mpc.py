@@ -180,6 +180,10 @@ class KoopmanMPC(MPCController):
             raise ValueError(f"formulation must be one of {_FORMULATIONS}; got {formulation!r}")
         if solver not in _SOLVERS:
             raise ValueError(f"solver must be one of {_SOLVERS}; got {solver!r}")
+        if formulation == "lifted" and getattr(model, "solver_", "dense") == "sparse":
+            raise ValueError("formulation='lifted' needs the model's propagator P_, which an InputStateKoopman fitted "
+                             "with solver='sparse' does not form; use formulation='relift', or fit with "
+                             "solver='dense' or 'nystrom'")
         validate_options(options, f"KoopmanMPC(solver={solver!r})", _ALLOWED[solver])
         if plant is not None and not isinstance(plant, Plant):
             raise TypeError(f"plant must be a kncontrol.Plant or None; got {type(plant).__name__}")

@@ -210,8 +210,12 @@ def lifted_spectral_radius(model, action=None) -> float:
 
     if not isinstance(model, InputStateKoopman):
         raise TypeError(f"model must be an InputStateKoopman; got {type(model).__name__}")
-    if not hasattr(model, "P_"):
+    if not hasattr(model, "n_samples_"):
         raise NotFittedError("the InputStateKoopman model is not fitted yet; call fit(snapshots) first")
+    if not hasattr(model, "P_"):
+        raise ValueError("lifted_spectral_radius needs the model's propagator P_, which an InputStateKoopman "
+                         f"fitted with solver={getattr(model, 'solver_', '?')!r} does not form; fit with "
+                         "solver='dense' or 'nystrom'")
     a = np.zeros(model.n_inputs_) if action is None else np.asarray(action, dtype=float).ravel()
     if a.shape != (model.n_inputs_,) or not np.all(np.isfinite(a)):
         raise ValueError(f"action must be {model.n_inputs_} finite numbers; got {action!r}")
