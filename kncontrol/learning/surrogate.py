@@ -91,8 +91,12 @@ class SurrogateModel:
         X, single = self._state_batch(x)
         A = self._input_batch(a, X.shape[0], "a")
         features = self._features(X, A)
-        out = features @ self.C_.T           # (solver="sparse": a CSR feature matrix)
-        return out[0] if single else out
+        if hasattr(features, "tocsr"):                    # solver="sparse": a CSR feature matrix
+            out = features @ self.C_.T
+            return out[0] if single else out
+        if single:
+            return features[0] @ self.C_.T                # (the dense products as before, bit for bit)
+        return features @ self.C_.T
 
     def linearize(self) -> Linearization:
         """Jacobians ``A = dF/dx``, ``B = dF/da`` of the surrogate at the origin.
