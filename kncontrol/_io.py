@@ -1,14 +1,40 @@
-"""File output shared by the library: one home for atomic writes.
+"""File output shared by the library: one home for atomic writes and for JSON-ready values.
 
 Every file kncontrol writes (a controller's JSON, snapshots, tables) goes
-through :func:`atomic_write`, so that nothing half-written is ever left on disk.
+through :func:`atomic_write`, so that nothing half-written is ever left on disk;
+every result written as JSON goes through :func:`jsonable` first.
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-__all__ = ["atomic_write"]
+import numpy as np
+
+__all__ = ["atomic_write", "jsonable"]
+
+
+def jsonable(value):
+    """``value`` with arrays as lists, numpy scalars as Python ones and non-finite floats as ``None``.
+
+    Examples
+    --------
+    >>> jsonable({"a": np.array([1.0, np.nan]), 2: (np.int64(3), np.bool_(True), float("inf"))})
+    {'a': [1.0, None], '2': [3, True, None]}
+    """
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    return value
 
 
 def atomic_write(path, write, *, binary: bool = False) -> Path:

@@ -12,32 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from kncontrol._io import atomic_write
+from kncontrol._io import atomic_write, jsonable
 from kncontrol._progress import progress_bar
 from comparisons.engine.rows import fmt, write_csv
 from comparisons.studies._common import environment, prepare_out, pyplot
 
 __all__ = ["jsonable", "write_outputs", "orbit_figure", "write_text", "write_json", "parse_sweep", "sweep", "aggregate_sweep",
            "sweep_markdown"]
-
-
-def jsonable(obj):
-    """``obj`` with numpy values as Python numbers and lists, non-finite floats as ``None``."""
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, np.floating):
-        obj = float(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
 
 
 def write_text(path, text: str) -> Path:

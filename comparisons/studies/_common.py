@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kncontrol._io import atomic_write
+from kncontrol._io import atomic_write, jsonable
 
 
 def prepare_out(out) -> Path:
@@ -19,25 +19,10 @@ def prepare_out(out) -> Path:
     return out
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (np.floating,)):
-        return float(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
 
 def write_json(path, data) -> Path:
     """Write JSON atomically (:func:`comparisons.cache.atomic_write`): no half-written results, no temporary left."""
-    text = json.dumps(_jsonable(data), indent=2) + "\n"      # serialised first: a bad value writes nothing
+    text = json.dumps(jsonable(data), indent=2) + "\n"      # serialised first: a bad value writes nothing
     return atomic_write(path, lambda fh: fh.write(text))
 
 

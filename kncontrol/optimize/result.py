@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import lapack
 
+from kncontrol._io import jsonable
 from kncontrol.optimize.dual import pivoted_features
 from kncontrol.optimize.inputs import gram, kernel_function
 
@@ -347,10 +348,10 @@ class KernelSOSResult:
         >>> round(d["minimizer"][0], 2), d["outlier_fence"], d["bounds"]
         (0.3, 10.0, [[-1.0, 1.0]])
         """
-        out = {f.name: _jsonable(getattr(self, f.name)) for f in fields(self) if f.name != "kernel"}
+        out = {f.name: jsonable(getattr(self, f.name)) for f in fields(self) if f.name != "kernel"}
         to_dict = getattr(self.kernel, "to_dict", None)
         out["kernel"] = to_dict() if callable(to_dict) else repr(self.kernel)
-        out["checks"] = _jsonable(self.checks)
+        out["checks"] = jsonable(self.checks)
         out["failed_checks"] = list(self.failed_checks)
         return out
 
@@ -407,19 +408,3 @@ class KernelSOSResult:
             resid = resid - 0.5 * self.nu * np.sum(self.points ** 2, axis=1) + self.nu * self.points @ z
         return Phi, B, resid
 
-
-def _jsonable(value):
-    """``value`` with arrays as lists, numpy scalars as Python ones and non-finite floats as ``None``."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
-    return value
