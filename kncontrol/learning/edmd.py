@@ -473,7 +473,7 @@ class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
                           RuntimeWarning, stacklevel=3)
         Theta = sla.cho_solve(c, np.eye(m), check_finite=False)
         Theta = 0.5 * (Theta + Theta.T)
-        Theta_r, rr = self._reduced_rank_theta(G, kx.gram(Y), m * beta + self._jitter)
+        Theta_r, rr = self._reduced_rank_theta(G, kx, Y, m * beta + self._jitter)
         Theta = Theta if Theta_r is None else Theta_r
         self._cond = _condition_estimate(H, c)
         self.state_kernel_, self.input_kernel_ = kx, kw

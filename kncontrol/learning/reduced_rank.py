@@ -210,10 +210,11 @@ class ReducedRankSolver:
             raise ValueError(f"{type(self).__name__}: reduced_rank=True needs solver='dense' or 'nystrom'; got "
                              "solver='sparse' (its factorisation is of the full sparse Gram)")
 
-    def _reduced_rank_theta(self, G: np.ndarray, L: np.ndarray, ridge: float):
-        """``(Theta_r, fit)`` of :func:`reduced_rank_dense`, or ``(None, None)`` without ``reduced_rank``."""
+    def _reduced_rank_theta(self, G: np.ndarray, state_kernel, Y: np.ndarray, ridge: float):
+        """``(Theta_r, fit)`` of :func:`reduced_rank_dense`, or ``(None, None)`` without ``reduced_rank``
+        (then the successors' Gram ``L`` is not formed)."""
         self.reduced_rank_ = None
         if not getattr(self, "reduced_rank", False):
             return None, None
-        fit = self.reduced_rank_ = reduced_rank_dense(G, L, ridge, self.rank)
+        fit = self.reduced_rank_ = reduced_rank_dense(G, state_kernel.gram(Y), ridge, self.rank)
         return fit.left @ fit.right.T, fit
