@@ -446,18 +446,30 @@ def test_holdout_cost_error_against_hand_sums(tank_model):
         _holdout_cost_error(m, f, cost, short, {"formulation": "relift"})
 
 
-def test_own_validation_orbits_shorter_than_the_horizon_give_no_holdout_error(tank_data):
-    """``validation_orbits_`` from ``fit`` with ``horizon - 1`` steps: no held-out error (``None``).
+def test_own_validation_orbits_shorter_than_the_horizon_score_their_length(tank_data):
+    """``validation_orbits_`` from ``fit`` with ``horizon - 1`` steps: the held-out error of the cost
+    over those ``horizon - 1`` steps (no terminal weight), against hand sums along ``rollout_relift``.
 
-    Kills ``states.shape[1] - 1 < horizon`` -> ``states.shape[1] / 1 < horizon``.
+    Kills ``states.shape[1] - 1`` -> ``states.shape[1] / 1`` and a dropped length (``None`` as before).
     """
+    from kncontrol.synthesis.trust import holdout_steps
+
     p, f = tank.plant(), tank.policy_family()
     T = 5
     val = sample_trajectories(p, f, 4, T - 1, seed=4, x_bounds=[(-1.2, 1.2)], v_bounds=[(-0.4, 0.6)])
     m = _fixed_model(tank_data).fit(tank_data, family=f, validation=val)
     assert m.validation_orbits_.states.shape[1] == T
-    cost = QuadraticCost.create(1, 1, horizon=T)
-    assert _holdout_cost_error(m, f, cost, None, {"formulation": "relift"}) is None
+    cost = QuadraticCost.create(1, 1, Q=1.0, R=0.5, Qf=2.0, horizon=T)
+    b, L = m.validation_orbits_, T - 1
+    true = (b.states[:, :L, 0] ** 2).sum(1) + 0.5 * (b.actions[:, :L, 0] ** 2).sum(1)
+    pred = []
+    for x0, v in zip(b.x0, b.v):
+        xs = m.rollout_relift(x0[None], v, L)[0, :, 0]
+        us = f(xs[:L, None], v)[:, 0]
+        pred.append((xs[:L] ** 2).sum() + 0.5 * (us ** 2).sum())
+    ref = float(np.median(np.abs(np.array(pred) - true) / true))
+    assert holdout_steps(m, cost, None) == L
+    assert _holdout_cost_error(m, f, cost, None, {"formulation": "relift"}) == pytest.approx(ref, rel=1e-10)
 
 
 class _Boxed:

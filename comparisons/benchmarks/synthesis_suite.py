@@ -184,6 +184,8 @@ def run_problem(pb: Problem, refine: bool = True, seed: int = 0, sindy: bool = T
         "adaptive_snapshots": None if a_main is None else int(a_main["result"].rounds[-1]["n_snapshots"]),
         "adaptive_trust_warning": None if a_main is None else bool(a_main["trust"]),
         "adaptive_stage": None if a_main is None else a_main["result"].stage,
+        "adaptive_chosen_by": None if a_main is None else a_main["result"].rounds[-1].get("chosen_by"),
+        "adaptive_checks": None if a_main is None else len(a_main["result"].rounds[-1].get("checked", ())),
         "budgets": {str(B): {"regret": float(regret(mean_true(a["result"].params), best.cost)),
                              "seconds": a["seconds"], "snapshots": int(a["result"].rounds[-1]["n_snapshots"]),
                              "trust_warning": bool(a["trust"])} for B, a in adaptive.items()},

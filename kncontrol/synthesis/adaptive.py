@@ -1,72 +1,126 @@
 """Adaptive data at a fixed budget: :func:`~kncontrol.refine_synthesis` with ``budget=``.
 
-Every transition taken from the plant counts against the budget: the space-filling snapshots, the
-held-out orbits and the checks. The budget ``B`` is spent as
+Every transition taken from the plant counts against the budget ``B``: the space-filling snapshots,
+the held-out orbits and the checks. The refinement is a trust-region search in which the model
+proposes and the plant decides:
 
-1. **round 0** (about half): a scrambled Sobol design over the state box and the family's box;
+1. **round 0** (about 45%): a scrambled Sobol design over the state box and the family's box;
 2. **held-out orbits** (about 15%): closed-loop orbits from the synthesis states under Sobol
    policies. The model is fitted with them as ``validation``, so that the scales and ridge are
    chosen by the multi-step error over held-out policies (a one-step criterion cannot see a
    policy's effect when one step barely moves the state) and the std of the predicted cost is
    calibrated on them;
-3. **adaptive rounds** (the rest): orbits of the plant under the upper-bound optimum ``v*`` and under
-   the candidates whose lower confidence bound ``J - z std`` beats ``v*``'s upper bound (the
-   competitors the model cannot rule out), from synthesis states; the first round also checks the
-   family's box centre (its nominal design). What the orbits cannot use goes to Sobol snapshots in
-   small policy boxes about the same policies. They are on-policy data where the
-   optimum and its competitors lie, added to the training set before the next fit, and they are
-   checks: their true cost over the orbit length ``L`` is compared with the model's prediction at
-   horizon ``L``.
+3. **checks and trust-region rounds** (the rest). A *check* runs a policy on the plant over the
+   whole horizon from the same few *check states* (rows of ``x0`` spread by farthest-point
+   sampling; common to every check, so two checks differ by the policy only). The family's box
+   centre (its nominal design) and the model's upper-bound optimum are checked first. Each later
+   round samples Sobol snapshots in a box about the incumbent (the checked policy with the smallest
+   corrected cost, below), refits on all data (the check orbits included), synthesises inside that
+   box and checks the answer. The box keeps its size when the answer beat the incumbent and halves
+   when it did not.
 
-The answer is the checked policy with the smallest corrected cost: the final model's predicted
-horizon cost (mean over ``x0``) plus its measured error on that policy's orbits.
+The *corrected cost* of a checked policy is the model's predicted cost averaged over all of ``x0``
+plus its measured error on the check states (a control variate: it is the measured cost when the
+model is wrong by a constant, and the model's when the model is right). Checked policies are ranked
+by their corrected costs under the current model when its prediction is within
+``TRUST_LIMITS["holdout_cost_error"]`` of every check, and by their measured costs otherwise (a model
+far off makes the correction noise). The answer is the first of that ranking under the final model,
+so a law is never returned that the plant has not run. When the model's prediction at the answer is off by more than
+``TRUST_LIMITS["holdout_cost_error"]`` on the check states, a :class:`~kncontrol.TrustWarning` says so.
 """
 from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 
 import numpy as np
 
-__all__ = ["budgeted_refinement", "BUDGET_SHARES"]
+__all__ = ["budgeted_refinement", "BUDGET_SHARES", "check_states"]
 
-#: Shares of the budget: held-out orbits and adaptive rounds (round 0 takes the rest).
-BUDGET_SHARES = {"validation": 0.15, "adaptive": 0.35}
-#: Policies run per adaptive round (the incumbent and its strongest competitors).
-POLICIES_PER_ROUND = 4
+#: Shares of the budget: held-out orbits, and the checks with the trust-region rounds (round 0 takes the rest).
+BUDGET_SHARES = {"validation": 0.15, "adaptive": 0.4}
+#: Most check states (rows of ``x0``) a check runs from; fewer when the budget cannot pay for them.
+CHECK_STATES_MAX = 4
+#: Checks the adaptive share must pay for at ``n`` check states before ``2 n`` are used.
+CHECKS_PER_RUN = 6
+#: Most trust-region rounds after round 0 (each is a fit and a synthesis).
+MAX_ROUNDS = 4
+#: Half-width of the first trust region, relative to the family box's, and its factor on a failure.
+FIRST_RADIUS, SHRINK = 0.5, 0.5
+#: Two policies closer than this (relative to the family box, max-norm) are the same check.
+SAME_POLICY = 0.02
 
 
-def _orbit_snapshots(plant, family, V, X0, steps):
-    """Closed-loop orbits ``(x_t, v_i, a_t, x_{t+1})`` of each ``(v_i, x0_i)``, cut where they leave the box."""
+def check_states(X0, n):
+    """``n`` rows of ``X0`` spread by farthest-point sampling (standardised), the first farthest from the mean.
+
+    The most extreme state comes first: the mean cost over ``x0`` is carried by its large states, and a
+    law that fails there must not win its checks on small ones.
+
+    Examples
+    --------
+    >>> X0 = np.array([[0.0, 0.0], [1.0, 0.0], [-1.2, 0.0], [0.1, 0.0]])
+    >>> check_states(X0, 3).tolist()
+    [2, 1, 0]
+    """
+    X0 = np.asarray(X0, float)
+    sd = X0.std(axis=0)
+    Z = (X0 - X0.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
+    rows = [int(np.argmax(np.sum(Z ** 2, axis=1)))]
+    d = np.sum((Z - Z[rows[0]]) ** 2, axis=1)
+    while len(rows) < min(n, X0.shape[0]):
+        i = int(np.argmax(d))
+        rows.append(i)
+        d = np.minimum(d, np.sum((Z - Z[i]) ** 2, axis=1))
+    return np.array(rows)
+
+
+def _orbits(plant, family, V, X0, steps, cut_at_box=True):
+    """Closed-loop orbits of each ``(v_i, x0_i)``: the snapshots, the states and actions, the transitions taken.
+
+    Every orbit runs ``steps`` steps unless its state turns non-finite (a diverged orbit costs ``inf``).
+    With ``cut_at_box``, the snapshots keep only the part of an orbit inside the plant's box.
+    """
     from kncontrol._validation import as_box
     from kncontrol.data.snapshots import Snapshots
     from kncontrol.synthesis.plant_data import clip_actions as _clip, step_plant as _step
 
     xb = as_box(plant.x_bounds, "plant.x_bounds", plant.n_states)
     k = V.shape[0]
+    states = np.full((k, steps + 1, plant.n_states), np.nan)
+    actions = np.full((k, steps, plant.n_actions), np.nan)
+    states[:, 0] = X0
+    inbox = np.ones(k, dtype=bool)
+    finite = np.all(np.isfinite(X0), axis=1)
     xs, ys, as_, vs, orb = [], [], [], [], []
-    x, alive = np.array(X0, float), np.ones(k, dtype=bool)
-    for _ in range(steps):
-        alive &= np.all((x >= xb[:, 0]) & (x <= xb[:, 1]), axis=1) & np.all(np.isfinite(x), axis=1)
-        if not alive.any():
+    spent = 0
+    for t in range(steps):
+        idx = np.flatnonzero(finite)
+        if idx.size == 0:
             break
-        idx = np.flatnonzero(alive)                        # only live orbits are stepped (and counted)
-        xa = x[idx]
-        a = _clip(plant, family.eval_unchecked(xa, V[idx]))
+        x = states[idx, t]
+        a = _clip(plant, family.eval_unchecked(x, V[idx]))
         with np.errstate(all="ignore"):
-            y = _step(plant, xa, a)
-        xs.append(xa), ys.append(y), as_.append(a), vs.append(V[idx]), orb.append(idx)
-        x = x.copy()
-        x[idx] = y
-    if not xs:
-        return None
-    orbit = np.concatenate(orb)
-    order = np.argsort(orbit, kind="stable")               # orbit-major, time order within an orbit
-    cat = lambda parts: np.concatenate(parts)[order]  # noqa: E731
-    meta = {"plant": getattr(plant, "name", type(plant).__name__), "family": family.name, "steps": int(steps),
-            "orbits": int(k), "sampling": "checks", "box": np.vstack([xb, family.bounds]).tolist()}
-    return Snapshots(cat(xs), cat(vs), cat(as_), cat(ys), "closed-loop", meta, orbit=orbit[order],
-                     family=family)
+            y = _step(plant, x, a)
+        spent += idx.size
+        actions[idx, t], states[idx, t + 1] = a, y
+        inbox[idx] &= np.all((x >= xb[:, 0]) & (x <= xb[:, 1]), axis=1)
+        keep = inbox[idx] & np.all(np.isfinite(y), axis=1) if cut_at_box else np.all(np.isfinite(y), axis=1)
+        if keep.any():
+            xs.append(x[keep]), ys.append(y[keep]), as_.append(a[keep]), vs.append(V[idx][keep])
+            orb.append(idx[keep])
+        finite[idx] &= np.all(np.isfinite(y), axis=1)
+    snaps = None
+    if xs:
+        orbit = np.concatenate(orb)
+        order = np.argsort(orbit, kind="stable")           # orbit-major, time order within an orbit
+        cat = lambda parts: np.concatenate(parts)[order]  # noqa: E731
+        meta = {"plant": getattr(plant, "name", type(plant).__name__), "family": family.name, "steps": int(steps),
+                "orbits": int(k), "sampling": "checks", "box": np.vstack([xb, family.bounds]).tolist()}
+        snaps = Snapshots(cat(xs), cat(vs), cat(as_), cat(ys), "closed-loop", meta, orbit=orbit[order],
+                          family=family)
+    return snaps, states, actions, spent
 
 
 def _plain(s):
@@ -84,54 +138,24 @@ def _concat(parts, family, box):
                      family=family)
 
 
-def _competitors(model, family, cost, X0, res, k, confidence):
-    """``v*`` and up to ``k - 1`` candidates whose lower bound beats ``v*``'s upper bound (best first)."""
-    from scipy.stats import norm
+@dataclasses.dataclass(frozen=True)
+class _Check:
+    """One policy run on the plant from the check states over ``steps`` steps."""
 
-    from kncontrol.learning.uncertainty import calibrated_std
-
-    V, J = res.candidates, res.candidate_costs
-    ok = np.isfinite(J)
-    order = np.flatnonzero(ok)[np.argsort(J[ok], kind="stable")][:32]
-    pts = [res.params]
-    if order.size and model.solver_ != "sparse":
-        form = model.formulation_for(cost.horizon)
-        Jp = model.evaluate(cost, V[order], X0, family=family, formulation=form)
-        sd = calibrated_std(model.cost_ensemble(cost, formulation=form), Jp, cost, V[order], X0, family, form,
-                            mean_over_x0=True)
-        z = float(norm.ppf(confidence))
-        star_ub = res.upper_bound if res.upper_bound is not None else res.predicted_cost
-        lcb = Jp.mean(axis=1) - z * sd
-        width = family.bounds[:, 1] - family.bounds[:, 0]
-        for i in np.argsort(lcb, kind="stable"):
-            if len(pts) >= k or not lcb[i] < star_ub:
-                break
-            v = V[order[i]]
-            if all(np.max(np.abs(v - p) / width) > 0.05 for p in pts):
-                pts.append(v)
-    return np.array(pts)
+    params: np.ndarray
+    costs: np.ndarray            # (n_check_states,) measured accumulated costs (inf: diverged)
+    steps: int
+    label: str                   # "centre", "round r"
 
 
-#: Half-width of the policy boxes about the incumbent and its competitors, relative to the family's.
-LOCAL_WIDTH = 0.05
-
-
-def _local_snapshots(plant, family, pts, n, seed):
-    """``n`` Sobol snapshots, states over the plant's box, policies in small boxes about ``pts``."""
-    from kncontrol.synthesis.plant_data import box_snapshots as _snapshots
-
-    fb = np.asarray(family.bounds, float)
-    w = LOCAL_WIDTH * (fb[:, 1] - fb[:, 0])
-    per = [n // len(pts) + (1 if i < n % len(pts) else 0) for i in range(len(pts))]
-    parts = []
-    for i, (v, k) in enumerate(zip(pts, per)):
-        if k < 1:
-            continue
-        box = np.stack([np.maximum(v - w, fb[:, 0]), np.minimum(v + w, fb[:, 1])], axis=1)
-        parts.append(_snapshots(plant, family, k, box, seed + i, method="sobol"))
-    if not parts:
-        return None
-    return parts[0] if len(parts) == 1 else _concat(parts, family, np.vstack([plant.x_bounds, fb]))
+def _measure(plant, family, cost, v, Xc, steps, label):
+    """A check of ``v``: its measured costs from the check states, its in-box snapshots, the transitions."""
+    snaps, S, A, spent = _orbits(plant, family, np.repeat(v[None], Xc.shape[0], axis=0), Xc, steps)
+    c = cost if steps == cost.horizon else _partial_cost(cost, steps)
+    with np.errstate(all="ignore"):
+        J = c.of_trajectory(np.nan_to_num(S, nan=np.inf), np.nan_to_num(A, nan=0.0))
+    J = np.where(np.all(np.isfinite(S[:, -1]), axis=1) & np.isfinite(J), J, np.inf)
+    return _Check(np.asarray(v, float).copy(), J, int(steps), label), snaps, spent
 
 
 def _partial_cost(cost, L):
@@ -141,130 +165,186 @@ def _partial_cost(cost, L):
                                 discount=cost.discount)
 
 
-def _check_orbits(plant, family, V, X0, per_policy, L, rng):
-    """Orbits of every policy in ``V`` from the same ``per_policy`` seeded rows of ``X0``, ``L`` steps each.
-
-    The rows are common to the policies (common random numbers): their checks differ by the policy only.
-    """
-    rows = np.tile(rng.choice(X0.shape[0], per_policy, replace=per_policy > X0.shape[0]), (len(V), 1))
-    Vr, Xr = np.repeat(V, per_policy, axis=0), X0[rows.ravel()]
-    return _orbit_snapshots(plant, family, Vr, Xr, L)
-
-
-def _corrected_costs(model, family, cost, X0, checks):
-    """Per checked policy: ``(v, corrected cost, predicted cost, measured error)`` with the given model."""
+def _corrected(model, family, cost, X0, Xc, checks):
+    """Per check: ``(corrected cost, predicted cost on x0, predicted cost on the check states)``."""
     form = model.formulation_for(cost.horizon)
-    out = []
-    for snaps in checks:
-        if snaps is None:
-            continue
-        for o in snaps.orbits():
-            L = o.actions.shape[0]
-            if L < 1:
-                continue
-            cL = _partial_cost(cost, L)
-            true = float(cL.of_trajectory(o.states[None], o.actions[None])[0])
-            with np.errstate(all="ignore"):
-                pred = float(model.evaluate(cL, o.v[None], o.x0[None], family=family, formulation=form)[0, 0])
-            full_orbit = L == cost.horizon
-            out.append((tuple(o.v), true - pred, full_orbit))
-    by_v = {}
-    for v, err, _full in out:
-        by_v.setdefault(v, []).append(err)
+    V = np.array([c.params for c in checks])
     rows = []
-    if by_v:
-        Vc = np.array(list(by_v))
-        with np.errstate(all="ignore"):
-            Jc = model.evaluate(cost, Vc, X0, family=family, formulation=form).mean(axis=1)
-        for v, j in zip(Vc, Jc):
-            d = float(np.mean(by_v[tuple(v)]))
-            rows.append((v, float(j + d), float(j), d))
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        J_all = model.evaluate(cost, V, X0, family=family, formulation=form).mean(axis=1)
+        for c, j in zip(checks, J_all):
+            cc = cost if c.steps == cost.horizon else _partial_cost(cost, c.steps)
+            f = model.formulation_for(c.steps)
+            j_rows = float(model.evaluate(cc, c.params[None], Xc, family=family, formulation=f).mean())
+            measured = float(np.mean(c.costs))
+            corr = float(j + (measured - j_rows)) if np.isfinite(measured) else np.inf
+            rows.append((corr if np.isfinite(corr) else np.inf, float(j), j_rows))
     return rows
+
+
+#: Fewest candidates and polish evaluations of a trust-region round's synthesis.
+REGION_CANDIDATES_MIN = 32
+
+
+def _region_candidates(formulation, volume_share):
+    """Candidates for a region holding ``volume_share`` of the family's box: the whole box's ``"auto"``
+    count (256 with relift, 512 lifted) times the share, rounded up to a power of two (a balanced Sobol
+    design), at least :data:`REGION_CANDIDATES_MIN`.
+
+    Examples
+    --------
+    >>> _region_candidates("lifted", 0.125), _region_candidates("relift", 0.001), _region_candidates("lifted", 1.0)
+    (64, 32, 512)
+    """
+    whole = 256 if formulation == "relift" else 512
+    n = max(REGION_CANDIDATES_MIN, int(np.ceil(whole * float(volume_share))))
+    return int(min(whole, 2 ** int(np.ceil(np.log2(n)))))
+
+
+def _ranking(rows, checks, limit):
+    """What ranks the checked policies: their corrected costs where the model is within ``limit`` of every
+    check's measured cost, else the measured costs themselves (a model far off makes the correction noise).
+
+    Returns the key per check and ``"corrected"`` or ``"measured"``.
+    """
+    measured = np.array([float(np.mean(c.costs)) for c in checks])
+    on_rows = np.array([r[2] for r in rows])
+    with np.errstate(all="ignore"):
+        ok = np.all(np.isfinite(measured)) and np.all(np.abs(on_rows - measured) <= limit * np.abs(measured))
+    if ok:
+        return np.array([r[0] for r in rows]), "corrected"
+    return np.where(np.isfinite(measured), measured, np.inf), "measured"
+
+
+def _plan(B, T, n_x0, n_params, rounds):
+    """The budget's split: held-out orbits, check states and steps, round-0 snapshots, rounds, local snapshots."""
+    n_val = 8
+    L_val = int(min(T, max(5, BUDGET_SHARES["validation"] * B // n_val)))
+    adaptive = int(BUDGET_SHARES["adaptive"] * B)
+    # two check states at least (one is no sample of x0: it can rank policies at random), more when the
+    # adaptive share pays for CHECKS_PER_RUN checks from them
+    n_c = min(2, n_x0)
+    while 2 * n_c <= min(CHECK_STATES_MAX, n_x0) and CHECKS_PER_RUN * 2 * n_c * T <= adaptive:
+        n_c *= 2
+    steps = int(min(T, adaptive // (2 * n_c)))       # room for the centre and the first answer at least
+    check = n_c * steps
+    if rounds is None:           # as many rounds as each pay for a check; what is left goes to local snapshots
+        rounds = int(max(0, min(MAX_ROUNDS, (adaptive - 2 * check) // check)))
+    local = (adaptive - (2 + rounds) * check) // rounds if rounds else 0
+    m0 = B - n_val * L_val - adaptive
+    return n_val, L_val, n_c, steps, m0, int(rounds), int(max(0, local)), adaptive
 
 
 def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, progress, synthesize_options):
     """The budgeted refinement of :func:`~kncontrol.refine_synthesis` (see the module docstring)."""
     from kncontrol._params import clone
     from kncontrol._progress import progress_bar
+    from kncontrol._validation import TrustWarning
+    from kncontrol.data.snapshots import sample_box
     from kncontrol.synthesis.plant_data import box_snapshots as _snapshots
     from kncontrol.synthesis.synthesizer import synthesize
+    from kncontrol.synthesis.trust import TRUST_LIMITS
 
     t0 = time.perf_counter()
     B, T, n_x0 = int(budget), int(cost.horizon), X0.shape[0]
     rng = np.random.default_rng(seed)
-    n_val = 8
-    L_val = int(min(T, max(5, BUDGET_SHARES["validation"] * B // n_val)))
-    adaptive = int(BUDGET_SHARES["adaptive"] * B) if rounds != 0 else 0
-    m0 = B - n_val * L_val - adaptive
-    if m0 < max(50, 10 * family.n_params):
+    n_val, L_val, n_c, steps, m0, rounds, local, adaptive = _plan(B, T, n_x0, family.n_params, rounds)
+    floor = max(50, 10 * family.n_params)
+    if m0 < floor or steps < 1:
         raise ValueError(f"budget={B} is too small: round 0 would get {m0} snapshots after {n_val} held-out orbits "
-                         f"of {L_val} steps and {adaptive} adaptive transitions; give at least "
-                         f"{n_val * L_val + adaptive + max(50, 10 * family.n_params)}")
+                         f"of {L_val} steps and {adaptive} transitions of checks and rounds; give at least "
+                         f"{int(np.ceil((n_val * L_val + floor) / (1 - BUDGET_SHARES['adaptive'])))}")
     fb = np.asarray(family.bounds, float)
-    from kncontrol.data.snapshots import sample_box
-
-    val = _orbit_snapshots(plant, family, sample_box(fb, n_val, "sobol", seed + 100),
-                           X0[rng.choice(n_x0, n_val, replace=n_val > n_x0)], L_val)
+    width = fb[:, 1] - fb[:, 0]
+    Xc = X0[check_states(X0, n_c)]
+    val, _, _, spent_val = _orbits(plant, family, sample_box(fb, n_val, "sobol", seed + 100),
+                                   X0[rng.choice(n_x0, n_val, replace=n_val > n_x0)], L_val)
     parts = [_snapshots(plant, family, m0, fb, seed, method="sobol")]
-    used = parts[0].n + (0 if val is None else val.n)
-    history, checks = [], []
-    final_check = int(min(0.1 * B, min(n_x0, 4) * T)) if rounds != 0 else int(min(B - used, min(n_x0, 4) * T))
-    if rounds is None:       # as many rounds as can each run the round's policies over the whole horizon
-        rounds = int(max(1, min(3, (adaptive - final_check) // (POLICIES_PER_ROUND * T))))
-    per_round = (adaptive - final_check) // rounds if rounds else 0
-    bar = progress_bar(range(rounds + 1), desc="refine_synthesis", unit="round",
-                       **({} if progress is None else {"disable": not progress}))
-    res = est = None
-    for r in bar:
-        if r > 0:
-            left = min(per_round, B - used)
-            pts = _competitors(est, family, cost, X0, res, POLICIES_PER_ROUND,
-                               synthesize_options.get("confidence", 0.9))
-            if r == 1:      # the family's nominal design (its box centre) is checked once, as an engineer would
-                centre = fb.mean(axis=1)
-                if all(np.max(np.abs(centre - q) / (fb[:, 1] - fb[:, 0])) > 0.05 for q in pts):
-                    pts = np.vstack([pts[: POLICIES_PER_ROUND - 1], centre[None]])
-            per_policy = 2 if left // (len(pts) * 2) >= 5 else 1
-            L = int(min(T, left // (len(pts) * per_policy)))
-            spent = 0
-            if L >= 1:
-                snaps = _check_orbits(plant, family, pts, X0, per_policy, L, rng)
-                if snaps is not None:
-                    checks.append(snaps)
-                    parts.append(_plain(snaps))
-                    spent = snaps.n
-            # what the orbits could not use: space-filling snapshots in small boxes about the same policies
-            local = _local_snapshots(plant, family, pts, left - spent, seed + 1000 * r)
-            if local is not None:
-                parts.append(local)
-                spent += local.n
-            used += spent
+    used = parts[0].n + spent_val
+    checks, history = [], []
+    est = res = None
+
+    def run_check(v, label):
+        nonlocal used
+        if any(np.max(np.abs(v - c.params) / width) <= SAME_POLICY for c in checks):
+            return
+        if used + Xc.shape[0] * steps > B:
+            return
+        chk, snaps, spent = _measure(plant, family, cost, np.asarray(v, float), Xc, steps, label)
+        checks.append(chk)
+        used += spent
+        if snaps is not None:
+            parts.append(_plain(snaps))
+
+    def fit_and_synthesize(box):
         est = clone(model).fit(_concat(parts, family, np.vstack([plant.x_bounds, fb])), family=family,
                                validation=val)
-        res = synthesize(est, family, cost, X0, seed=seed, **synthesize_options)
+        fam, opts = family, dict(synthesize_options)
+        if box is not None:         # a trust region: as many candidates per volume as over the whole box
+            fam = family.with_bounds(box)
+            n = _region_candidates(est.formulation_for(T), np.prod((box[:, 1] - box[:, 0]) / width))
+            opts.setdefault("n_candidates", max(n, family.n_params + 2))
+            opts.setdefault("polish_evaluations", n)
+        return est, synthesize(est, fam, cost, X0, seed=seed, **opts)
+
+    def incumbent(est):
+        rows = _corrected(est, family, cost, X0, Xc, checks)
+        i = int(np.argmin(_ranking(rows, checks, TRUST_LIMITS["holdout_cost_error"])[0]))
+        return i, rows
+
+    bar = progress_bar(range(rounds + 1), desc="refine_synthesis", unit="round",
+                       **({} if progress is None else {"disable": not progress}))
+    radius, box = FIRST_RADIUS, None
+    check_cost = Xc.shape[0] * steps
+    for r in bar:
+        if r > 0:                   # Sobol snapshots in the trust region about the incumbent
+            left = rounds - r + 1   # this round and those after it each still pay for a check
+            n_loc = int((B - used - left * check_cost) // left)
+            if n_loc >= 1:
+                parts.append(_snapshots(plant, family, n_loc, box, seed + 1000 * r, method="sobol"))
+                used += n_loc
+        searched = fb if box is None else box
+        est, res = fit_and_synthesize(box)
+        if r == 0:                  # the family's nominal design (its box centre) is checked once
+            run_check(fb.mean(axis=1), "centre")
+        n_before = len(checks)
+        run_check(res.params, f"round {r}")
+        i, rows = incumbent(est)
+        new = len(checks) > n_before
+        if r > 0 and not (new and i == len(checks) - 1):
+            radius *= SHRINK        # the answer did not beat the incumbent: a smaller region about it
+        half = radius * 0.5 * width
+        box = np.stack([np.maximum(checks[i].params - half, fb[:, 0]),
+                        np.minimum(checks[i].params + half, fb[:, 1])], axis=1)
         history.append({"round": r, "params": res.params.copy(), "predicted_cost": float(res.predicted_cost),
-                        "true_cost": None, "n_snapshots": int(used), "box": fb.tolist(), "stage": res.stage,
+                        "true_cost": float(np.mean(checks[-1].costs)) if new else None,
+                        "n_snapshots": int(used), "box": searched.tolist(), "stage": res.stage,
                         "upper_bound": res.upper_bound, "predicted_std": res.predicted_std,
                         "trust_warnings": list(res.diagnostics.warnings) if res.diagnostics else []})
-    # a last check of the final answer with what is left, then the best corrected cost wins
-    left = B - used
-    if left >= 1:
-        per_policy = int(min(n_x0, max(1, left // T)))
-        snaps = _check_orbits(plant, family, res.params[None], X0, per_policy, int(min(T, left // per_policy)), rng)
-        if snaps is not None:
-            checks.append(snaps)
-            used += snaps.n
-    rows = _corrected_costs(est, family, cost, X0, checks)
+    i, rows = incumbent(est)
+    chk = checks[i]
+    history[-1]["checked"] = [{"params": c.params.tolist(), "label": c.label, "measured_cost": float(np.mean(c.costs)),
+                               "corrected_cost": a, "predicted_cost": b, "predicted_cost_check_states": d,
+                               "measured_error": float(np.mean(c.costs)) - d} for c, (a, b, d) in zip(checks, rows)]
+    history[-1]["check_states"] = Xc.tolist()
+    history[-1]["chosen_by"] = _ranking(rows, checks, TRUST_LIMITS["holdout_cost_error"])[1]
     final = res
-    if rows:
-        v, j_corr, j_pred, err = min(rows, key=lambda t: t[1])
-        history[-1]["checked"] = [{"params": np.asarray(a).tolist(), "corrected_cost": b, "predicted_cost": c,
-                                   "measured_error": d} for a, b, c, d in rows]
-        if not np.array_equal(v, res.params):
-            meta = dict(res.controller.metadata, stage="refinement-check", predicted_cost=j_pred)
-            final = dataclasses.replace(res, params=np.asarray(v, float), predicted_cost=j_pred,
-                                        controller=family.fixed(v, name=f"{family.name}-synthesised", metadata=meta),
-                                        stage="refinement-check", predicted_std=None, upper_bound=None)
+    if not np.array_equal(chk.params, res.params):
+        meta = dict(res.controller.metadata, stage="refinement-check", predicted_cost=rows[i][1])
+        final = dataclasses.replace(res, params=chk.params.copy(), predicted_cost=rows[i][1],
+                                    controller=family.fixed(chk.params, name=f"{family.name}-synthesised",
+                                                            metadata=meta),
+                                    stage="refinement-check", predicted_std=None, upper_bound=None)
+    measured, pred_rows = float(np.mean(chk.costs)), rows[i][2]
+    err = abs(pred_rows - measured) / abs(measured) if np.isfinite(measured) and measured != 0 else np.inf
+    if err > TRUST_LIMITS["holdout_cost_error"]:
+        warnings.warn(f"refine_synthesis: the model's cost at the returned law is off by {err:.0%} on the plant's "
+                      f"check orbits ({pred_rows:.4g} predicted, {measured:.4g} measured from {Xc.shape[0]} check "
+                      f"states); the law is the best of {len(checks)} policies the plant ran ({chk.label}), chosen "
+                      f"by their measured costs, and its regret to the family's optimum is not vouched for. remedy: "
+                      f"a larger budget (budget={2 * B}), or a family box about a better nominal design",
+                      TrustWarning, stacklevel=3)
     if used > B:                                           # the accounting above forbids it
         raise RuntimeError(f"refine_synthesis spent {used} plant transitions of a budget of {B}")
     history[-1]["n_snapshots"] = int(used)

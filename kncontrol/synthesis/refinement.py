@@ -76,9 +76,10 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
     """Synthesise, then refine the law by rounds of new data around it.
 
     With ``budget`` (the total number of plant transitions over all rounds, round 0, held-out orbits
-    and checks included; ``m_per_round`` and ``shrink`` are then unused) the data go where the
-    upper-bound optimum and its competitors lie (:mod:`kncontrol.synthesis.adaptive`); without it,
-    the rounds below.
+    and checks included; ``m_per_round`` and ``shrink`` are then unused) the model proposes and the
+    plant decides: every answer is run on the plant over the whole horizon from common check states,
+    and the next round's data go to a trust region about the best checked law
+    (:mod:`kncontrol.synthesis.adaptive`); without it, the rounds below.
 
     Round 0 samples ``m_per_round`` snapshots in the family's whole box, fits and
     synthesises (:func:`~kncontrol.synthesize`). Each later round
@@ -101,7 +102,8 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
     cost : QuadraticCost (its horizon is the synthesis horizon).
     x0 : (n_x0, n_states) synthesis states (and the states the incumbent is run from).
     rounds : refinement rounds after round 0 (``0``: one-shot synthesis). ``None`` (default): 3 without
-        ``budget``; with it, as many (1 to 3) as can each run four policies over the whole horizon.
+        ``budget``; with it, as many trust-region rounds (0 to 4) as the budget pays for, each a check
+        of the whole horizon from the check states and as many local snapshots.
     m_per_round : snapshots per round.
     seed : seed of every round's sampler (round ``r`` uses ``seed + r``) and of the synthesis.
     shrink : factor in ``(0, 1)`` of the trust region.
@@ -117,7 +119,11 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
         The final law with ``rounds``: one dict per round with ``round``, ``params``,
         ``predicted_cost``, ``true_cost`` (on the plant, from ``x0``), ``n_snapshots``
         (all snapshots so far, round 0 included), ``box`` (the region searched) and
-        ``stage``.
+        ``stage``. With ``budget``, ``true_cost`` is the round's answer measured from the check
+        states (``None`` if it repeated a policy already checked), and the last round also lists
+        ``check_states`` and ``checked``: per checked policy its ``label``, ``measured_cost``,
+        ``predicted_cost`` (mean over ``x0``), ``predicted_cost_check_states``, ``measured_error``
+        and ``corrected_cost`` (the smallest is the answer).
 
     Examples
     --------

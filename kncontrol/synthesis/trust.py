@@ -162,7 +162,10 @@ def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval
                        f"(limit {limits['relift_gap']:.0%})")
     if holdout is not None and holdout > limits["holdout_cost_error"]:
         kinds.add("holdout")
-        reasons.append(f"the held-out cost-prediction error is {holdout:.1%} (limit {limits['holdout_cost_error']:.0%})")
+        L = holdout_steps(model, cost, validation)
+        over = "" if L == cost.horizon else f" over the first {L} of the horizon's {cost.horizon} steps"
+        reasons.append(f"the held-out cost-prediction error is {holdout:.1%}{over} "
+                       f"(limit {limits['holdout_cost_error']:.0%})")
     if n_excluded > limits["excluded_share"] * n_candidates:
         kinds.add("excluded")
         reasons.append(f"{n_excluded} of {n_candidates} candidates had non-finite or absurd predicted costs")
@@ -193,8 +196,29 @@ def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval
                             unstable_share=unstable)
 
 
+def _over_steps(cost, L):
+    """``cost`` over its first ``L`` steps (no terminal weight when ``L`` is short of the horizon)."""
+    if L >= cost.horizon:
+        return cost
+    from kncontrol.systems.cost import QuadraticCost
+
+    return QuadraticCost.create(cost.n_states, cost.n_actions, Q=cost.Q, R=cost.R, Qf=0.0, horizon=int(L),
+                                discount=cost.discount)
+
+
+def holdout_steps(model, cost, validation):
+    """Steps the held-out cost error is measured over: the horizon, or the model's own shorter orbits."""
+    batch = getattr(model, "validation_orbits_", None)
+    if validation is None and batch is not None:
+        return int(min(cost.horizon, batch.states.shape[1] - 1))
+    return int(cost.horizon)
+
+
 def _holdout_cost_error(model, family, cost, validation, eval_kw):
-    """Median relative error of the predicted horizon cost over held-out orbits, or ``None``."""
+    """Median relative error of the predicted cost over held-out orbits, or ``None``.
+
+    Over the horizon; a model's own validation orbits shorter than it are scored over their length.
+    """
     batch = None
     if validation is not None:
         from kncontrol.data.snapshots import Snapshots
@@ -209,13 +233,20 @@ def _holdout_cost_error(model, family, cost, validation, eval_kw):
         batch = validation.orbit_batch(cost.horizon)
     else:
         batch = getattr(model, "validation_orbits_", None)
-        if batch is None or batch.states.shape[1] - 1 < cost.horizon:
+        if batch is None:
             return None
+        # the model's own orbits, shorter than the horizon: the error of the cost over their length
+        cost = _over_steps(cost, min(cost.horizon, batch.states.shape[1] - 1))
     T = cost.horizon
     states, actions = batch.states[:, : T + 1], batch.actions[:, :T]
     true = cost.of_trajectory(states, actions)
+    # the held-out policies may lie outside a search box cut from the family's (a trust region):
+    # the same laws over a box that holds them
+    fb = np.asarray(family.bounds, float)
+    held = family.with_bounds(np.stack([np.minimum(fb[:, 0], batch.v.min(axis=0)),
+                                        np.maximum(fb[:, 1], batch.v.max(axis=0))], axis=1))
     with np.errstate(all="ignore"):
-        pred = np.array([model.evaluate(cost, v[None], x0[None], family=family, **eval_kw)[0, 0]
+        pred = np.array([model.evaluate(cost, v[None], x0[None], family=held, **eval_kw)[0, 0]
                          for v, x0 in zip(batch.v, batch.x0)])
     rel = np.abs(pred - true) / np.maximum(np.abs(true), 1e-300)
     rel = np.where(np.isfinite(rel), rel, np.inf)
