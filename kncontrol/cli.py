@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="reuse learned models and laws stored in DIR, keyed by the data hash (default: learn "
                          "everything from scratch)")
     cp.add_argument("--sweep", default=None, metavar="seeds=A:B", help="aggregate tables over seeds A..B-1")
+    cp.add_argument("--full-propagator", action="store_true",
+                    help="Koopman MPC rows on the full m x m propagator: the paper's exact rows (default: its "
+                         "balanced truncation where the lifted recursion is stable)")
     cp.add_argument("--no-figures", action="store_true", help="skip the orbit figure")
     cp.set_defaults(command_parser=cp)
 

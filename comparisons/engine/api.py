@@ -153,7 +153,7 @@ def resolve(benchmark) -> Benchmark:
 
 def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, extended=False, orbits=None,
                 steps=None, m=None, seed=None, n_candidates=512, workers=1, dask=None, cache=None,
-                regret=True, peer_budget=None, name="strategies") -> tuple:
+                regret=True, peer_budget=None, full_propagator=False, name="strategies") -> tuple:
     """Check the arguments and plan one benchmark's run: ``(job, skipped rows)``."""
     bench = resolve(benchmark)
     orbits = bench.orbits if orbits is None else orbits
@@ -163,7 +163,7 @@ def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, exten
     for nm, val in (("orbits", orbits), ("steps", steps), ("m", m), ("n_candidates", n_candidates)):
         check_positive(val, nm, integer=True)
     check_positive(seed, "seed", strict=False, integer=True)
-    for nm, val in (("peers", peers), ("extended", extended), ("regret", regret)):
+    for nm, val in (("peers", peers), ("extended", extended), ("regret", regret), ("full_propagator", full_propagator)):
         check_bool(val, nm)
     if isinstance(strategies, str):
         if strategies != "default":
@@ -192,7 +192,7 @@ def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, exten
                         n_candidates_open_loop=max(16, n_candidates // 8), horizon=bench.cost.horizon,
                         workers=workers, only=tuple(s.key for s in selection), dask=dask,
                         cache=None if cache is None else str(cache), benchmark=bench.name, peers=peers,
-                        extended=extended, regret=regret, peer_budget=peer_budget)
+                        extended=extended, regret=regret, peer_budget=peer_budget, full_propagator=full_propagator)
     tasks = all_tasks(run)
     if regret:
         for f in sorted({reference_family(bench, s) for s in run} - {None}, key=list(bench.families).index):
@@ -207,7 +207,7 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
             peers: bool = False, extended: bool = False, orbits: int | None = None, steps: int | None = None,
             m: int | None = None, seed: int | None = None, n_candidates: int = 512, figures: bool = True,
             regret: bool = True, extra_strategies: dict | None = None, peer_budget: int | None = None,
-            _name: str = "strategies") -> ComparisonResult:
+            full_propagator: bool = False, _name: str = "strategies") -> ComparisonResult:
     """Run a benchmark's strategies side by side and return the table.
 
     Parameters
@@ -234,6 +234,9 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
         Candidate policies per KN synthesis (open-loop synthesis: an eighth, at least 16).
     figures, regret : bool
         Draw ``orbits.png``; compute the regret (one :func:`kncontrol.best_in_family` per family).
+    full_propagator : bool
+        Koopman MPC rows on the full ``m x m`` propagator (the paper's exact rows) instead of its
+        balanced truncation where the lifted recursion is stable (see ``build_koopman_mpc``).
     extra_strategies : dict, optional
         ``key -> (name, controller)``: extra rows run in this process after the graph.
     """
@@ -256,7 +259,7 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
     workers = default_workers() if workers is None else workers
     job, skipped = prepare_job(benchmark, strategies, peers=peers, extended=extended, orbits=orbits, steps=steps,
                                m=m, seed=seed, n_candidates=n_candidates, workers=workers, dask=dask, cache=cache,
-                               regret=regret, peer_budget=peer_budget, name=_name)
+                               regret=regret, peer_budget=peer_budget, full_propagator=full_propagator, name=_name)
     lines: list = []
     log = make_logger(lines, t_start, progress)
     s = job.settings

@@ -95,7 +95,8 @@ def run_from_cli(args) -> int:
             raise UsageError(str(exc)) from None
     kwargs = dict(strategies="default" if keys is None else keys, workers=args.workers, dask=args.dask,
                   cache=args.cache, peers=args.peers, extended=args.extended, orbits=args.orbits, steps=args.steps,
-                  m=args.m, n_candidates=args.candidates, figures=not args.no_figures)
+                  m=args.m, n_candidates=args.candidates, figures=not args.no_figures,
+                  full_propagator=args.full_propagator)
     if args.sweep is not None:
         from comparisons.engine.outputs import sweep
 

@@ -49,6 +49,7 @@ class Settings:
     extended: bool = False
     regret: bool = True
     peer_budget: int | None = None
+    full_propagator: bool = False
 
 
 @dataclass

@@ -107,6 +107,11 @@ def build_explicit(art, bench, settings, *, task, family):
 def build_koopman_mpc(art, bench, settings, *, model, formulation):
     """Koopman MPC on the learned input–state model ``art[model]``.
 
+    A lifted row runs on the balanced truncation of the lifted recursion (``propagator="reduced"``,
+    :mod:`kncontrol.control.koopman_reduced`) when that recursion is stable (lifted spectral radius
+    below 1: balanced truncation is defined for stable systems), else, and with
+    ``settings.full_propagator`` (``--full-propagator``), on the full ``m x m`` propagator.
+
     ``formulation="auto"``: lifted when the lifted recursion is stable (spectral radius below 1),
     relift otherwise, both as a real-time iteration (one Gauss–Newton QP per step from the
     shifted plan, three on a cold start: the lifted default). Iterating relift to convergence,
@@ -122,7 +127,14 @@ def build_koopman_mpc(art, bench, settings, *, model, formulation):
         txt = "not computed" if rho is None else f"{rho:.3f}"
         info["note"] = f"{formulation}, real-time iteration (lifted spectral radius {txt})"
         options = {"max_iter": 1, "cold_max_iter": 3}
+    rho = art.info.get(model, {}).get("lifted_spectral_radius")
+    if formulation == "lifted" and not getattr(settings, "full_propagator", False) and rho is not None and rho < 1.0:
+        options.update(propagator="reduced", reduction_seed=settings.seed)
     ctrl = KoopmanMPC(art[model], bench.cost, settings.horizon, formulation=formulation, **options)
+    if ctrl.reduction is not None:
+        red = ctrl.reduction
+        txt = f"reduced propagator: balanced truncation, order {red.order} of {red.V.shape[0]}"
+        info["note"] = f"{info['note']}; {txt}" if "note" in info else txt
     return (ctrl, info) if info else ctrl
 
 

@@ -75,6 +75,7 @@ from kncontrol._validation import as_box, check_bool, check_positive
 from kncontrol.control.checks import check_iterations, validate_options
 from kncontrol.control.koopman_ipopt import KoopmanIpopt
 from kncontrol.control.koopman_ocp import LiftedOCP, ReliftOCP
+from kncontrol.control.koopman_reduced import DEFAULT_HANKEL_TOL, OsqpBoxQP, ReducedLiftedOCP, balanced_reduction
 from kncontrol.control.koopman_sqp import CondensedSQP, box_qp
 from kncontrol.control.mpc_base import MPCController, SolveOutcome
 from kncontrol.learning.input_state import InputStateKoopman
@@ -86,6 +87,7 @@ _FORMULATIONS = ("lifted", "relift")
 _SOLVERS = ("sqp", "ipopt")
 _HESSIANS = ("gauss-newton", "exact")
 _GUESSES = ("lqr", "zero")
+_PROPAGATORS = ("full", "reduced")
 _ALLOWED = {"sqp": ("line_search",), "ipopt": ("ipopt_options", "hessian_approximation")}
 
 
@@ -133,6 +135,19 @@ class KoopmanMPC(MPCController):
         See :class:`MPCController`; the LQR fallback uses the learned
         surrogate's linearisation, not the plant's.
     name : str, optional
+    propagator : {"full", "reduced"}, default "full"
+        ``"reduced"`` (lifted formulation, SQP only): the lifted recursion's empirical balanced
+        truncation (:mod:`~kncontrol.control.koopman_reduced`), with its order ``r`` chosen by
+        ``hankel_tol``, and each condensed Gauss–Newton QP solved by OSQP
+        (:class:`~kncontrol.control.koopman_reduced.OsqpBoxQP`); ``"full"``: the ``m x m``
+        propagator and the exact active-set QP.
+    hankel_tol : float, default 1e-5
+        ``"reduced"``: keep the smallest order whose neglected Hankel singular values sum to at most
+        this share of their total (the same rule picks the action-kernel expansion's size).
+    snapshot_orbits : int, default 32
+        ``"reduced"``: sampled predictions behind the empirical Gramians.
+    reduction_seed : int, default 0
+        ``"reduced"``: seed of those samples.
     **options
         SQP: ``line_search``: ``"auto"`` (default) checks every step with an
         Armijo line search except the last step of a warm-started solve, which
@@ -154,6 +169,8 @@ class KoopmanMPC(MPCController):
         The plant given, if any; ``dt`` is its sampling time (else the model's).
     engine : CondensedSQP or KoopmanIpopt
         The solver back end.
+    reduction : BalancedReduction or None
+        ``propagator="reduced"``: the balancing bases, order and Hankel singular values.
 
     Examples
     --------
@@ -171,7 +188,8 @@ class KoopmanMPC(MPCController):
                  hessian: str | None = None, max_iter: int | None = None, cold_max_iter: int | None = None,
                  tol: float | None = None, warm_start: bool = True, initial_guess: str = "lqr", plant=None,
                  a_bounds=None, blas_threads: int | None = 1, fallback: str = "shift", name: str | None = None,
-                 **options):
+                 propagator: str = "full", hankel_tol: float = DEFAULT_HANKEL_TOL, snapshot_orbits: int = 32,
+                 reduction_seed: int = 0, **options):
         if not isinstance(model, InputStateKoopman):
             raise TypeError(f"model must be an InputStateKoopman; got {type(model).__name__}")
         predictor = model
@@ -185,6 +203,12 @@ class KoopmanMPC(MPCController):
                              "with solver='sparse' does not form; use formulation='relift', or fit with "
                              "solver='dense' or 'nystrom'")
         validate_options(options, f"KoopmanMPC(solver={solver!r})", _ALLOWED[solver])
+        if propagator not in _PROPAGATORS:
+            raise ValueError(f"propagator must be one of {_PROPAGATORS}; got {propagator!r}")
+        if propagator == "reduced" and (formulation, solver) != ("lifted", "sqp"):
+            raise ValueError("propagator='reduced' reduces the lifted recursion for the SQP: it needs "
+                             f"formulation='lifted' and solver='sqp'; got formulation={formulation!r}, "
+                             f"solver={solver!r}")
         if plant is not None and not isinstance(plant, Plant):
             raise TypeError(f"plant must be a kncontrol.Plant or None; got {type(plant).__name__}")
         if plant is not None and (plant.n_states, plant.n_actions) != (nx, na):
@@ -213,8 +237,18 @@ class KoopmanMPC(MPCController):
         self.tol, self.blas_threads = tol, blas_threads
         self._x_end = None
         N = self.horizon
+        self.propagator, self.reduction = propagator, None
+        qp = None
+        if propagator == "reduced":
+            self.reduction = balanced_reduction(self.model, self.cost, N, tol=hankel_tol, n_orbits=snapshot_orbits,
+                                                seed=reduction_seed)
+            problem = ReducedLiftedOCP(self.model, self.cost, N, self.reduction)
+            qp = OsqpBoxQP(N * na)
+            if hessian == "exact":
+                raise ValueError("hessian='exact' is not available with propagator='reduced'; use 'gauss-newton'")
         if solver == "sqp":
-            problem = (LiftedOCP if formulation == "lifted" else ReliftOCP)(self.model, self.cost, N)
+            if propagator == "full":
+                problem = (LiftedOCP if formulation == "lifted" else ReliftOCP)(self.model, self.cost, N)
             hessian = "gauss-newton" if hessian is None else hessian
             if hessian not in _HESSIANS:
                 raise ValueError(f"hessian must be one of {_HESSIANS}; got {hessian!r}")
@@ -231,7 +265,7 @@ class KoopmanMPC(MPCController):
                 raise ValueError(f"line_search must be True, False or 'auto'; got {ls!r}")
             self.line_search = ls
             self.engine = CondensedSQP(problem, np.tile(self.a_bounds[:, 0], N), np.tile(self.a_bounds[:, 1], N),
-                                       hessian, self.max_iter, tol)
+                                       hessian, self.max_iter, tol, qp=qp)
         else:
             if hessian is not None or cold_max_iter is not None:
                 raise ValueError("hessian= and cold_max_iter= are SQP options; for IPOPT use "
@@ -310,6 +344,8 @@ class KoopmanMPC(MPCController):
 
     def predict(self, x, actions) -> np.ndarray:
         """States ``(steps + 1, n_states)`` this controller's formulation predicts for a plan from ``x``."""
+        if self.propagator == "reduced":
+            return self.engine.problem.rollout(x, actions)
         if self.formulation == "lifted":
             return self.model.rollout(x, actions)[0]
         return self.model.rollout_relift(x, actions)[0]

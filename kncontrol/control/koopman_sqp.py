@@ -90,8 +90,9 @@ class CondensedSQP:
     is, without evaluating it (a pure real-time iteration).
     """
 
-    def __init__(self, problem, lo, hi, hessian, max_iter, tol):
+    def __init__(self, problem, lo, hi, hessian, max_iter, tol, qp=None):
         self.problem = problem
+        self.qp = box_qp if qp is None else qp          # qp(H, g, lo, hi) -> (d, iterations)
         self.lo, self.hi = lo, hi
         self.hessian = hessian
         self.max_iter = max_iter
@@ -121,7 +122,7 @@ class CondensedSQP:
         states_valid = True
         for it in range(1, max_iter + 1):
             H = positive_definite(H, floor)
-            d, _ = box_qp(H, g, self.lo - u, self.hi - u)
+            d, _ = self.qp(H, g, self.lo - u, self.hi - u)
             step = float(np.abs(d).max(initial=0.0))
             slope = float(g @ d)
             if step <= self.tol or -slope <= noise:
