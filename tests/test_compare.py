@@ -35,8 +35,10 @@ def test_cli_table_identical_to_the_pre_move_job_and_schema(tmp_path):
     before it became the engine (tests/data/compare_cstr_small.json, written by the pre-move code with
     these settings): every shared field equal, floats bit for bit."""
     out = tmp_path / "cmp"
+    # --full-propagator: the Koopman MPC rows on the full propagator, as the pre-move job ran them (the default
+    # reduced rows are checked against these in the next test)
     r = run_cli("compare", "cstr", "--out", str(out), "--cache", str(tmp_path / "cache"), *TINY[:-1], "--workers", "1",
-                env=REFERENCE_BLAS)
+                "--full-propagator", env=REFERENCE_BLAS)
     assert "| Strategy |" in r.stdout
     assert "Lifted recursion: the spectral radius of the propagator" in (out / "table.md").read_text()
     # 2 KN laws, 2 models, 2 open-loop laws, 2 family optima (the regret's reference)
@@ -65,6 +67,28 @@ def test_cli_table_identical_to_the_pre_move_job_and_schema(tmp_path):
     assert rows["kn_synthesis_3"]["family"] == "3" and rows["nmpc_casadi"]["family"] == "2"
     x0 = np.array(res["initial_states"])
     assert x0.shape == (2, 2) and np.all(np.abs(x0) <= 0.25)
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"),
+                    reason="the reference is pinned to OpenBLAS's x86-64 Prescott kernel")
+def test_default_koopman_mpc_rows_within_half_a_percent_of_the_full_propagator_rows(tmp_path):
+    """The default Koopman MPC rows run on the balanced truncation where the lifted recursion is stable:
+    their costs are within 0.5% of the ``--full-propagator`` rows (which the test above shows are the
+    pre-move job's, bit for bit); a row whose recursion is not stable keeps the full propagator."""
+    keys = ["koopman_mpc_radial", "koopman_mpc_linear_radial"]
+    args = [*TINY, "--m", "200", "--workers", "1", "--only", ",".join(keys)]   # m = 200: lin.-rad. radius 0.93
+    rows = {}
+    for flag in ((), ("--full-propagator",)):
+        out = tmp_path / f"cmp{len(flag)}"
+        run_cli("compare", "cstr", "--out", str(out), *args, *flag, env=REFERENCE_BLAS)
+        rows[bool(flag)] = {s["key"]: s for s in json.loads((out / "results.json").read_text())["strategies"]}
+    red, full = rows[False], rows[True]
+    assert "reduced propagator: balanced truncation" in red["koopman_mpc_linear_radial"]["note"]
+    assert full["koopman_mpc_linear_radial"]["note"] is None
+    for k in keys:
+        assert abs(red[k]["cost"] / full[k]["cost"] - 1.0) <= 5e-3, (k, red[k]["cost"], full[k]["cost"])
+        if red[k]["note"] is None:                     # not reduced: the same row
+            assert red[k]["cost"] == full[k]["cost"]
 
 
 def test_same_seed_same_results(tmp_path):

@@ -240,12 +240,12 @@ class KoopmanMPC(MPCController):
         self.propagator, self.reduction = propagator, None
         qp = None
         if propagator == "reduced":
+            if hessian == "exact":
+                raise ValueError("hessian='exact' is not available with propagator='reduced'; use 'gauss-newton'")
             self.reduction = balanced_reduction(self.model, self.cost, N, tol=hankel_tol, n_orbits=snapshot_orbits,
                                                 seed=reduction_seed)
             problem = ReducedLiftedOCP(self.model, self.cost, N, self.reduction)
             qp = OsqpBoxQP(N * na)
-            if hessian == "exact":
-                raise ValueError("hessian='exact' is not available with propagator='reduced'; use 'gauss-newton'")
         if solver == "sqp":
             if propagator == "full":
                 problem = (LiftedOCP if formulation == "lifted" else ReliftOCP)(self.model, self.cost, N)
