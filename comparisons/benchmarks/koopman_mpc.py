@@ -5,6 +5,7 @@ Usage (from the repository root)::
     python comparisons/benchmarks/koopman_mpc.py            # table
     python comparisons/benchmarks/koopman_mpc.py --json     # one JSON object
     python comparisons/benchmarks/koopman_mpc.py --kernel radial --m 500
+    python comparisons/benchmarks/koopman_mpc.py --reduced-only --json   # part C only
 
 Setup (paper §5.3): CSTR sampled at 0.2 (RK4, 4 substeps), ``m`` open-loop
 Sobol snapshots (seed 0), :class:`~kncontrol.InputStateKoopman` with default
@@ -31,6 +32,12 @@ Part B (``--orbits``, default 1): full 50-step orbits of ours against our own
 SQP run to convergence (exact Hessian, ``tol = 1e-10``; it agrees with IPOPT
 to 1e-9 in the tests and is much faster than IPOPT), with the paper's
 orbit cost ``sum_{t=0}^{50} (|x_t|^2 + a_t^2)``.
+
+Part C (``--reduced-orbits``, default 2): the reduced propagator (``propagator="reduced"``, the
+balanced truncation of the lifted recursion with its condensed QP in OSQP) against the full one
+(the defaults above), both real-time iterations, in the same run on the same ``steps``-step orbits:
+time per step of each and their ratio, the orbit costs' relative difference, the order kept, and
+the one-off time of the reduction. ``--reduced-only`` runs part C alone.
 
 BLAS runs on one thread in our controller (``blas_threads=1``): on this
 shared 2-core machine that is several times faster than two threads for the
@@ -97,8 +104,38 @@ def orbit_cost(plant, controller, xs, us):
     return float(np.sum(xs ** 2) + np.sum(us ** 2) + np.sum(aT ** 2))
 
 
+def reduced_part(plant, model, cost, fast, X0, steps, hankel_tol, say):
+    """Part C: reduced against full propagator on the same orbits, timed in the same run."""
+    t0 = time.perf_counter()
+    red = KoopmanMPC(model, cost, plant=plant, propagator="reduced", hankel_tol=hankel_tol)
+    build_s = time.perf_counter() - t0
+    out = {"full_times": [], "reduced_times": [], "full_cpu": [], "reduced_cpu": [], "costs": [], "cost_rel_diff": []}
+    for x0 in X0:
+        costs = []
+        for key, ctrl in (("full", fast), ("reduced", red)):
+            cpu = []
+            xs, us, t = closed_loop(plant, ctrl, x0, steps, cpu)
+            costs.append(orbit_cost(plant, ctrl, xs, us))
+            out[f"{key}_times"] += t
+            out[f"{key}_cpu"] += cpu
+        out["costs"].append(costs)
+        out["cost_rel_diff"].append(abs(costs[1] - costs[0]) / costs[0])
+        say(f"part C, x0 = {np.round(x0, 3).tolist()}: orbit cost {costs[0]:.6f} (full) vs {costs[1]:.6f} (reduced), "
+            f"{np.median(out['full_times'][-steps:]) * 1e3:.1f} vs {np.median(out['reduced_times'][-steps:]) * 1e3:.2f} "
+            "ms/step")
+    tf, tr = float(np.median(out["full_times"])), float(np.median(out["reduced_times"]))
+    R, pb = red.reduction, red.engine.problem
+    return {"order": int(R.order), "m": int(R.V.shape[0]), "action_terms": int(pb.q), "hankel_tol": float(hankel_tol),
+            "neglected_hankel_share": float(R.neglected), "build_s": build_s,
+            "full_time_per_step_s": tf, "reduced_time_per_step_s": tr, "speedup": tf / tr,
+            "full_cpu_per_step_s": float(np.median(out["full_cpu"])),
+            "reduced_cpu_per_step_s": float(np.median(out["reduced_cpu"])),
+            "orbit_costs": out["costs"], "cost_rel_diff": float(max(out["cost_rel_diff"])),
+            "reduced_failures": int(red.failures), "orbits": int(len(X0)), "steps": int(steps)}
+
+
 def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_steps=2, orbits=1, steps=50,
-              seed=0, ref_max_iter=60, progress=None):
+              seed=0, ref_max_iter=60, progress=None, reduced_orbits=2, reduced_only=False, hankel_tol=1e-5):
     say = progress or (lambda *a: None)
     plant = cstr.plant()
     cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=horizon)
@@ -110,7 +147,11 @@ def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_step
     say(f"fit: m = {model.n_samples_}, {fit_s:.1f} s, condition number {model.fit_info_.condition_number:.2e}")
     fast = KoopmanMPC(model, cost, plant=plant)
     rng = np.random.default_rng(seed)
-    X0 = rng.uniform(-0.25, 0.25, (max(ref_orbits, orbits), 2))
+    X0 = rng.uniform(-0.25, 0.25, (max(ref_orbits, orbits, reduced_orbits), 2))
+    C = reduced_part(plant, model, cost, fast, X0[:reduced_orbits], steps, hankel_tol, say) if reduced_orbits else None
+    if reduced_only:
+        return {"kernel": kernel, "m": int(model.n_samples_), "horizon": horizon, "fit_s": fit_s,
+                "load_average_1min": float(os.getloadavg()[0]), "reduced": C}
 
     # ---- part A: ours against IPOPT, a few steps each, same initial states
     t0 = time.perf_counter()
@@ -168,6 +209,7 @@ def benchmark(kernel="linear-radial", m=1000, horizon=25, ref_orbits=1, ref_step
         "converged_time_per_step_s": float(np.median(B["conv_times"])) if B["conv_times"] else None,
         "ref_orbits": ref_orbits, "ref_steps": ref_steps, "orbits": orbits, "steps": steps,
         "paper_time_per_step_s": {"radial": 155.0, "linear-radial": 195.0},
+        "reduced": C,
     }
 
 
@@ -184,12 +226,31 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ref-max-iter", type=int, default=60,
                     help="IPOPT iteration limit (its objective noise can keep it from meeting tol)")
+    ap.add_argument("--reduced-orbits", type=int, default=2, help="orbits of part C, reduced vs full (0: skip)")
+    ap.add_argument("--reduced-only", action="store_true", help="run part C only")
+    ap.add_argument("--hankel-tol", type=float, default=1e-5, help="the reduction's budget (KoopmanMPC hankel_tol)")
     args = ap.parse_args(argv)
     say = None if args.json else (lambda *a: print(*a, flush=True))
     out = benchmark(args.kernel, args.m, args.horizon, args.ref_orbits, args.ref_steps, args.orbits, args.steps,
-                    args.seed, args.ref_max_iter, progress=say)
+                    args.seed, args.ref_max_iter, progress=say, reduced_orbits=args.reduced_orbits,
+                    reduced_only=args.reduced_only, hankel_tol=args.hankel_tol)
     if args.json:
         print(json.dumps(out))
+        return
+    C = out["reduced"]
+    if C is not None:
+        print()
+        print(f"Reduced vs full propagator, CSTR, {args.kernel} kernel, m = {out['m']}, {C['orbits']} orbits x "
+              f"{C['steps']} steps (same run)")
+        print(f"  full propagator           {C['full_time_per_step_s'] * 1e3:9.2f} ms/step  "
+              f"(CPU {C['full_cpu_per_step_s'] * 1e3:.2f} ms)")
+        print(f"  reduced, order {C['order']:4d} of {C['m']} {C['reduced_time_per_step_s'] * 1e3:7.2f} ms/step  "
+              f"(CPU {C['reduced_cpu_per_step_s'] * 1e3:.2f} ms; {C['action_terms']} action terms; reduction "
+              f"{C['build_s']:.1f} s once)")
+        print(f"  ratio full / reduced      {C['speedup']:9.1f} x")
+        print(f"  orbit cost rel. diff      {C['cost_rel_diff']:9.2e}  (neglected Hankel share "
+              f"{C['neglected_hankel_share']:.1e}, budget {C['hankel_tol']:.0e})")
+    if args.reduced_only:
         return
     paper = out["paper_time_per_step_s"][args.kernel]
     print()

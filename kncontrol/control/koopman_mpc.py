@@ -71,6 +71,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from kncontrol._blas import blas_threads
+from kncontrol._blas import blas_threads as limit_blas_threads
 from kncontrol._validation import as_box, check_bool, check_positive
 from kncontrol.control.checks import check_iterations, validate_options
 from kncontrol.control.koopman_ipopt import KoopmanIpopt
@@ -242,9 +243,10 @@ class KoopmanMPC(MPCController):
         if propagator == "reduced":
             if hessian == "exact":
                 raise ValueError("hessian='exact' is not available with propagator='reduced'; use 'gauss-newton'")
-            self.reduction = balanced_reduction(self.model, self.cost, N, tol=hankel_tol, n_orbits=snapshot_orbits,
-                                                seed=reduction_seed)
-            problem = ReducedLiftedOCP(self.model, self.cost, N, self.reduction)
+            with limit_blas_threads(self.blas_threads):
+                self.reduction = balanced_reduction(self.model, self.cost, N, tol=hankel_tol,
+                                                    n_orbits=snapshot_orbits, seed=reduction_seed)
+                problem = ReducedLiftedOCP(self.model, self.cost, N, self.reduction, seed=reduction_seed)
             qp = OsqpBoxQP(N * na)
         if solver == "sqp":
             if propagator == "full":

@@ -159,6 +159,15 @@ def balanced_reduction(model, cost, N: int, *, tol: float = DEFAULT_HANKEL_TOL,
                              tol=float(tol), neglected=neglected)
 
 
+def _block_diag(blocks) -> np.ndarray:
+    n = sum(b.shape[0] for b in blocks)
+    out, i = np.zeros((n, n)), 0
+    for b in blocks:
+        out[i:i + b.shape[0], i:i + b.shape[0]] = b
+        i += b.shape[0]
+    return out
+
+
 def _sqrt_psd(M: np.ndarray) -> np.ndarray:
     ev, Q = np.linalg.eigh(0.5 * (M + M.T))
     return Q * np.sqrt(np.maximum(ev, 0.0))
@@ -187,42 +196,49 @@ class ReducedLiftedOCP(CondensedOCP):
         V = reduction.V
         self.T = np.stack([CWP @ (self.Ua[:, j, None] * V) for j in range(self.q)])   # (q, nx + r, r)
         self._Tflat = self.T.reshape(self.q, -1)
+        self._Lx = np.stack([_sqrt_psd(W) for W in self.Wx[1:]])          # Wx[t] = L L'
+        self._Ha = 2.0 * _block_diag(self.Wa)
 
     def _pass(self, x0, U, sens: bool):
         """States ``(steps + 1, nx)`` and, with ``sens``, ``Gx[t] = d x_{t+1} / du``, by the reduced recursion."""
         mdl, na, nx = self.model, self.na, self.nx
         N = U.shape[0]
         K, dK = action_derivatives(mdl, U)                                # (m, N), (m, N, na)
-        h = self.Ua.T @ K                                                 # (q, N)
-        dh = np.einsum("mj,mtd->jtd", self.Ua, dK) if sens else None      # (q, N, na)
+        b0 = mdl.state_kernel_.gram(mdl.X_, x0[None])                     # (m, 1): b_0, exact
         X = np.empty((N + 1, nx))
         X[0] = x0
-        Gx = np.zeros((N, nx, N * na)) if sens else None
-        b0 = mdl.state_kernel_.gram(mdl.X_, x0[None])                     # (m, 1): b_0, exact
-        if sens:
-            out = self.CWP @ np.hstack([K[:, :1] * b0, dK[:, 0, :] * b0])  # step 0 with the exact kernel columns
-        else:
-            out = self.CWP @ (K[:, :1] * b0)
-        Z = out[nx:]                                                      # [z_1 | dz_1/du]
-        X[1] = out[:nx, 0]
-        if sens:
-            Gx[0, :, :na] = out[:nx, 1:]
         rn = self.T.shape[1]
+        if sens:
+            # per step, the weights of [A_t | dA_t/da] = sum_j [h_j | dh_j/da] T_j: one product for all of them
+            hd = np.concatenate([K[:, :, None], dK], axis=2).reshape(K.shape[0], -1)   # (m, N (1 + na))
+            coef = (self.Ua.T @ hd).reshape(self.q, N, 1 + na)
+            Gx = np.zeros((N, nx, N * na))
+            out = self.CWP @ np.hstack([K[:, :1] * b0, dK[:, 0, :] * b0])  # step 0 with the exact kernel columns
+            Gx[0, :, :na] = out[:nx, 1:]
+        else:
+            coef = (self.Ua.T @ K)[:, :, None]
+            Gx = None
+            out = self.CWP @ (K[:, :1] * b0)
+        X[1] = out[:nx, 0]
+        Z = out[nx:]                                                      # [z_1 | dz_1/du]
         for t in range(1, N):
-            A = (h[:, t] @ self._Tflat).reshape(rn, -1)                  # sum_j h_j(a_t) T_j
-            k = t * na
+            AD = (coef[:, t, :].T @ self._Tflat).reshape(-1, rn, self.T.shape[2])   # (1 + na, nx + r, r)
             if sens:
+                k = t * na
                 out = np.empty((rn, 1 + k + na))
-                np.matmul(A, Z, out=out[:, :1 + k])
-                Tz = self.T @ Z[:, 0]                                     # (q, nx + r)
-                out[:, 1 + k:] = Tz.T @ dh[:, t, :]
-            else:
-                out = A @ Z
-            X[t + 1] = out[:nx, 0]
-            if sens:
+                np.matmul(AD[0], Z, out=out[:, :1 + k])
+                out[:, 1 + k:] = (AD[1:] @ Z[:, 0]).T
                 Gx[t, :, :k + na] = out[:nx, 1:]
+            else:
+                out = AD[0] @ Z
+            X[t + 1] = out[:nx, 0]
             Z = out[nx:]
         return X, Gx
+
+    def _condensed_gn(self, Gx):
+        """``2 sum_t G_t' W_t G_t + 2 blkdiag(Wa)`` as one product of the stacked ``L_t' G_t``."""
+        LG = np.einsum("tji,tjm->tim", self._Lx, Gx).reshape(-1, Gx.shape[2])
+        return 2.0 * (LG.T @ LG) + self._Ha
 
     def evaluate(self, x0, U):
         X, _ = self._pass(x0, U, False)
