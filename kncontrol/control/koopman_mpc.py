@@ -57,6 +57,14 @@ for them than one thread, so the SQP limits BLAS to ``blas_threads`` threads
 (default 1, via ``threadpoolctl`` when it is installed) during each solve.
 See ``docs/koopman_mpc.md`` for measured times.
 
+Reduced propagator
+------------------
+``propagator="reduced"`` (lifted, SQP): the coefficient recursion's empirical balanced truncation
+(:mod:`~kncontrol.control.koopman_reduced`): the order is the smallest whose neglected Hankel
+singular values are at most ``hankel_tol`` of their sum; after the exact first step every product
+runs in the ``r`` reduced coordinates, and each condensed Gauss–Newton QP is solved by OSQP
+(polished on its active set). ``"full"`` (default) keeps the ``m x m`` propagator.
+
 Modules: the condensed problems are in :mod:`~kncontrol.control.koopman_ocp`,
 the SQP and its box QP in :mod:`~kncontrol.control.koopman_sqp`, the IPOPT
 reference in :mod:`~kncontrol.control.koopman_ipopt`. The controller predicts
@@ -70,7 +78,6 @@ import time
 import numpy as np
 import scipy.linalg as sla
 
-from kncontrol._blas import blas_threads
 from kncontrol._blas import blas_threads as limit_blas_threads
 from kncontrol._validation import as_box, check_bool, check_positive
 from kncontrol.control.checks import check_iterations, validate_options
@@ -331,7 +338,7 @@ class KoopmanMPC(MPCController):
             return SolveOutcome(actions=U, states=X, success=bool(st.get("success", False)),
                                 status=str(st.get("return_status", "")), iterations=int(st.get("iter_count", 0)),
                                 objective=J, solver_time_s=time.perf_counter() - t0)
-        with blas_threads(self.blas_threads):
+        with limit_blas_threads(self.blas_threads):
             check = self.line_search is True or (self.line_search == "auto" and cold)
             U, tr, info = self.engine.solve(x, U0, max_iter=self.cold_max_iter if cold else None, check_last=check)
         if info["success"]:
