@@ -17,6 +17,7 @@ import importlib.util
 import pickle
 import re
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -255,6 +256,10 @@ def with_source(benchmark: Benchmark, source: BenchmarkSource) -> Benchmark:
 def load_target(target: str) -> Benchmark:
     """A registered benchmark name, or ``path/to/file.py:function`` (called with no argument).
 
+    The file is loaded the way ``python file.py`` would run it: its own directory is first on
+    ``sys.path`` while the file runs and while the function is called, so it can import a module
+    beside it (``sys.path`` is restored afterwards; worker processes load it the same way).
+
     Raises :class:`BenchmarkTargetError` with one line naming the file or the function and
     what was expected.
 
@@ -291,7 +296,8 @@ def load_target(target: str) -> Benchmark:
         module = importlib.util.module_from_spec(spec)
         sys.modules[modname] = module
         try:
-            spec.loader.exec_module(module)
+            with _file_directory_first(resolved):
+                spec.loader.exec_module(module)
         except Exception as exc:  # noqa: BLE001 - the user's file: one line naming it
             del sys.modules[modname]
             raise BenchmarkTargetError(f"benchmark file {path!r} could not be loaded: "
@@ -306,7 +312,8 @@ def load_target(target: str) -> Benchmark:
         raise BenchmarkTargetError(f"benchmark target {target!r}: {func!r} is a {type(fn).__name__}, "
                                    "expected a function returning a comparisons.Benchmark")
     try:
-        bench = fn()
+        with _file_directory_first(resolved):       # a lazy import inside the function finds its siblings too
+            bench = fn()
     except Exception as exc:  # noqa: BLE001
         raise BenchmarkTargetError(f"benchmark function {func!r} of {path!r} raised "
                                    f"{type(exc).__name__}: {_one_line(exc)}") from exc
@@ -314,6 +321,18 @@ def load_target(target: str) -> Benchmark:
         raise BenchmarkTargetError(f"benchmark function {func!r} of {path!r} returned a {type(bench).__name__}; "
                                    "expected a comparisons.Benchmark")
     return with_source(bench, BenchmarkSource("file", (str(resolved), func)))
+
+
+@contextmanager
+def _file_directory_first(file: Path):
+    """The file's own directory first on ``sys.path`` (as ``python file.py`` runs it), for the block only:
+    ``sys.path`` is restored afterwards (a module imported from there stays in ``sys.modules``)."""
+    saved = list(sys.path)
+    sys.path.insert(0, str(file.parent))
+    try:
+        yield
+    finally:
+        sys.path[:] = saved
 
 
 def _registered(name: str) -> Benchmark:
