@@ -128,6 +128,7 @@ nav:
   - When to trust a synthesized law: trust.md
   - Architecture: architecture.md
   - Performance: performance.md
+  - Command-line reference: cli.md
   - Conventions: conventions.md
   - Mutation testing: mutation.md
   - API reference:

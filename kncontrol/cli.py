@@ -38,6 +38,28 @@ def _nonneg_int(text: str) -> int:
     return value
 
 
+def _ridge(text: str):
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a positive number, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a positive finite number, got {text!r}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="kncontrol",
@@ -76,8 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--seed", type=_nonneg_int, default=None, help="random seed (default: the benchmark's, 0)")
     cp.add_argument("--m", type=_positive_int, default=None,
                     help="snapshots for the learned models (default: the benchmark's, 1000)")
-    cp.add_argument("--candidates", type=_positive_int, default=512,
-                    help="candidate policies per synthesis (default 512)")
+    cp.add_argument("--candidates", type=_positive_int, default=512, metavar="N",
+                    help="candidate policies per KN synthesis row (default 512; the open-loop synthesis rows use "
+                         "max(16, N/8), 64 by default). This is the CLI's own default: kncontrol.synthesize, called "
+                         "from Python, defaults to n_candidates='auto'")
+    cp.add_argument("--regularization", type=_ridge, default="auto", metavar="BETA",
+                    help="ridge beta of the input-state (open-loop Koopman) models, InputStateKoopman(regularization=); "
+                         "'auto' chooses it by leave-one-out. Raise it (e.g. 1e-8) when their fit warns that the "
+                         "regularised Gram matrix is ill-conditioned")
     cp.add_argument("--workers", type=_positive_int, default=None,
                     help="local worker processes (default: min(2, CPU count))")
     cp.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a dask.distributed scheduler")
@@ -103,13 +131,91 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--orbits", type=_positive_int, default=None, help="override every benchmark's orbits")
     su.add_argument("--steps", type=_positive_int, default=None, help="override every benchmark's steps")
     su.add_argument("--m", type=_positive_int, default=None, help="override every benchmark's snapshots")
-    su.add_argument("--candidates", type=_positive_int, default=512, help="candidate policies per synthesis")
+    su.add_argument("--candidates", type=_positive_int, default=512, metavar="N",
+                    help="candidate policies per KN synthesis row (default 512; the open-loop synthesis rows use "
+                         "max(16, N/8), 64 by default)")
     su.add_argument("--no-figures", action="store_true", help="skip the figures")
     su.set_defaults(command_parser=su)
     return p
 
 
+# ------------------------------------------------------------ the CLI reference
+REFERENCE = "docs/cli.md"
+
+
+def _cell(text) -> str:
+    return " ".join(str(text).split()).replace("|", "\\|").replace("<", "&lt;").replace(">", "&gt;")
+
+
+def _argument(action) -> str:
+    if action.option_strings:
+        flags = ", ".join(f"`{o}`" for o in action.option_strings)
+        if action.nargs == 0:
+            return flags
+        meta = action.metavar or action.dest.upper()
+        return f"{flags} `{meta}`"
+    meta = action.metavar or action.dest
+    if action.choices:
+        meta = "{" + ",".join(map(str, action.choices)) + "}"
+    return f"`{meta}`" + (" (optional)" if action.nargs == "?" else "")
+
+
+def _default(action) -> str:
+    if action.nargs == 0 or action.default in (None, argparse.SUPPRESS) or action.option_strings == []:
+        return ""
+    return f"`{action.default}`"
+
+
+def cli_reference(parser: argparse.ArgumentParser | None = None) -> str:
+    """The CLI reference page (Markdown), generated from the argparse parser so that it cannot drift.
+
+    ``docs/cli.md`` is this text (tests/test_cli_reference.py checks it); regenerate it with
+    ``python -m kncontrol.cli --write-reference``.
+
+    Examples
+    --------
+    >>> text = cli_reference()
+    >>> text.splitlines()[0], "## `kncontrol compare`" in text
+    ('# Command-line reference', True)
+    """
+    parser = build_parser() if parser is None else parser
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    helps = {a.dest: a.help for a in sub._choices_actions}
+    lines = ["# Command-line reference", "",
+             "<!-- Generated from the argparse parser by kncontrol.cli.cli_reference(); do not edit by hand: "
+             "run `python -m kncontrol.cli --write-reference` (tests/test_cli_reference.py checks it). -->", "",
+             f"{parser.description}", "",
+             "Every command imports its machinery lazily, so `--help` is instant. A bad argument is a usage "
+             "error (exit status 2) that names it. `kncontrol --version` prints the version.", "",
+             "| command | what it does |", "|---|---|"]
+    lines += [f"| [`kncontrol {n}`](#kncontrol-{n}) | {_cell(helps.get(n, ''))} |" for n in sub.choices]
+    for name, p in sub.choices.items():
+        lines += ["", f"## `kncontrol {name}`", ""]
+        text = p.description or helps.get(name) or ""
+        if text:
+            lines += [_cell(text), ""]
+        actions = [a for a in p._actions if not isinstance(a, argparse._HelpAction)]
+        if not actions:
+            lines.append("No arguments.")
+            continue
+        lines += ["| argument | default | meaning |", "|---|---|---|"]
+        lines += [f"| {_argument(a)} | {_default(a)} | {_cell(a.help or '')} |" for a in actions]
+    return "\n".join(lines) + "\n"
+
+
+def write_reference(path=REFERENCE) -> str:
+    """Write :func:`cli_reference` to ``path`` (default ``docs/cli.md``) and return the path."""
+    from pathlib import Path
+
+    Path(path).write_text(cli_reference(), encoding="utf-8")
+    return str(path)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv == ["--write-reference"]:               # the maintainers' hook: regenerate docs/cli.md
+        print(f"wrote {write_reference()}")
+        return 0
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "models":

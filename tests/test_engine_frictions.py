@@ -60,3 +60,62 @@ def test_worker_processes_load_the_file_with_its_sibling(sibling_file):
                   regret=False)
     assert [r.status for r in res.rows] == ["ok", "ok"], [r.summary() for r in res.rows]
     assert res.row("lqr_discrete").cost > 0
+
+
+# ------------------------------------------------------------------ the ill-conditioned Gram warning
+@pytest.fixture(scope="module")
+def tank_open_loop():
+    from kncontrol.data.snapshots import sample_open_loop
+    from models import tank
+
+    return sample_open_loop(tank.plant(), 300, method="uniform", seed=7)
+
+
+def test_the_ill_conditioned_gram_warning_names_the_option_that_acts_on_it(tank_open_loop):
+    import warnings
+
+    from kncontrol.kernels import RadialKernel
+    from kncontrol.learning.input_state import InputStateKoopman
+    from comparisons.engine.tasks import fit_input_state
+
+    # beta = 1e-13 on 300 tank snapshots: the Gram matrix's condition number is over 1e12 (the fit warns)
+    with pytest.warns(RuntimeWarning, match=r"^ol_radial: InputStateKoopman: the regularised Gram matrix is "
+                                            r"ill-conditioned .*this fit used beta = 1e-13\): pass a larger "
+                                            r"regularization=BETA to InputStateKoopman, or run kncontrol compare "
+                                            r"with --regularization BETA"):
+        fit_input_state(InputStateKoopman(state_kernel=RadialKernel(k=2), regularization=1e-13), tank_open_loop,
+                        "ol_radial")
+    # the larger ridge the message suggests: no warning at all
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        model = fit_input_state(InputStateKoopman(state_kernel=RadialKernel(k=2), regularization=1e-8),
+                                tank_open_loop, "ol_radial")
+    assert model.regularization_ == 1e-8
+
+
+def test_compare_passes_the_regularization_to_the_input_state_task(tank_open_loop):
+    from comparisons.engine.registry import BENCHMARKS
+    from comparisons.engine.scheduler import Settings
+    from comparisons.engine.tasks import learn_input_state
+
+    bench = BENCHMARKS["tank"]
+    fresh = lambda data_hash, compute, context="": (compute(), False)        # noqa: E731 - no cache
+    model, _, _ = learn_input_state(bench, Settings(m=300, seed=0, regularization=1e-8), {}, fresh, kernel="radial")
+    assert model.regularization_ == 1e-8
+    assert model.data_hash_ == tank_open_loop.data_hash()                 # the same snapshots (seed + 7)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1e-8, float("nan"), float("inf"), "1e-8", True])
+def test_a_bad_regularization_is_refused_before_any_work(bad):
+    with pytest.raises(ValueError, match=r"regularization: expected 'auto' or a positive finite ridge beta"):
+        compare("tank", ["lqr_discrete"], regularization=bad, progress=False, figures=False)
+
+
+@pytest.mark.parametrize("text", ["0", "-1e-8", "nan", "inf", "small"])
+def test_the_cli_refuses_a_bad_regularization(text, capsys):
+    from kncontrol.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["compare", "tank", f"--regularization={text}"])
+    assert exc.value.code == 2
+    assert "--regularization: expected 'auto' or a positive" in capsys.readouterr().err

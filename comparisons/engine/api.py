@@ -153,7 +153,7 @@ def resolve(benchmark) -> Benchmark:
 
 def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, extended=False, orbits=None,
                 steps=None, m=None, seed=None, n_candidates=512, workers=1, dask=None, cache=None,
-                regret=True, peer_budget=None, name="strategies") -> tuple:
+                regret=True, peer_budget=None, regularization="auto", name="strategies") -> tuple:
     """Check the arguments and plan one benchmark's run: ``(job, skipped rows)``."""
     bench = resolve(benchmark)
     orbits = bench.orbits if orbits is None else orbits
@@ -163,6 +163,12 @@ def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, exten
     for nm, val in (("orbits", orbits), ("steps", steps), ("m", m), ("n_candidates", n_candidates)):
         check_positive(val, nm, integer=True)
     check_positive(seed, "seed", strict=False, integer=True)
+    if not (isinstance(regularization, str) and regularization == "auto"):
+        if isinstance(regularization, (str, bool)) or not isinstance(regularization, (int, float, np.floating)) \
+                or not np.isfinite(regularization) or regularization <= 0:
+            raise ValueError(f"regularization: expected 'auto' or a positive finite ridge beta for the input-state "
+                             f"models; got {regularization!r}")
+        regularization = float(regularization)
     for nm, val in (("peers", peers), ("extended", extended), ("regret", regret)):
         check_bool(val, nm)
     if isinstance(strategies, str):
@@ -192,7 +198,7 @@ def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, exten
                         n_candidates_open_loop=max(16, n_candidates // 8), horizon=bench.cost.horizon,
                         workers=workers, only=tuple(s.key for s in selection), dask=dask,
                         cache=None if cache is None else str(cache), benchmark=bench.name, peers=peers,
-                        extended=extended, regret=regret, peer_budget=peer_budget)
+                        extended=extended, regret=regret, peer_budget=peer_budget, regularization=regularization)
     tasks = all_tasks(run)
     if regret:
         for f in sorted({reference_family(bench, s) for s in run} - {None}, key=list(bench.families).index):
@@ -207,7 +213,7 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
             peers: bool = False, extended: bool = False, orbits: int | None = None, steps: int | None = None,
             m: int | None = None, seed: int | None = None, n_candidates: int = 512, figures: bool = True,
             regret: bool = True, extra_strategies: dict | None = None, peer_budget: int | None = None,
-            _name: str = "strategies") -> ComparisonResult:
+            regularization="auto", _name: str = "strategies") -> ComparisonResult:
     """Run a benchmark's strategies side by side and return the table.
 
     Parameters
@@ -236,6 +242,9 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
         Draw ``orbits.png``; compute the regret (one :func:`kncontrol.best_in_family` per family).
     extra_strategies : dict, optional
         ``key -> (name, controller)``: extra rows run in this process after the graph.
+    regularization : "auto" or float
+        The ridge ``beta`` of the input-state (open-loop Koopman) models, ``InputStateKoopman(regularization=)``;
+        ``"auto"`` (the default) chooses it by leave-one-out.
     """
     t_start = time.perf_counter()
     if workers is not None:
@@ -256,7 +265,7 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
     workers = default_workers() if workers is None else workers
     job, skipped = prepare_job(benchmark, strategies, peers=peers, extended=extended, orbits=orbits, steps=steps,
                                m=m, seed=seed, n_candidates=n_candidates, workers=workers, dask=dask, cache=cache,
-                               regret=regret, peer_budget=peer_budget, name=_name)
+                               regret=regret, peer_budget=peer_budget, regularization=regularization, name=_name)
     lines: list = []
     log = make_logger(lines, t_start, progress)
     s = job.settings

@@ -95,7 +95,8 @@ def run_from_cli(args) -> int:
             raise UsageError(str(exc)) from None
     kwargs = dict(strategies="default" if keys is None else keys, workers=args.workers, dask=args.dask,
                   cache=args.cache, peers=args.peers, extended=args.extended, orbits=args.orbits, steps=args.steps,
-                  m=args.m, n_candidates=args.candidates, figures=not args.no_figures)
+                  m=args.m, n_candidates=args.candidates, figures=not args.no_figures,
+                  regularization=args.regularization)
     if args.sweep is not None:
         from comparisons.engine.outputs import sweep
 
@@ -106,7 +107,7 @@ def run_from_cli(args) -> int:
     res = compare(bench, out=out, seed=args.seed, **kwargs)
     print(res.to_markdown())
     print(f"[compare] wrote {Path(out) / 'table.md'}, table.csv, results.json, "
-          f"{'' if args.no_figures else 'orbits.png, '}run.log ({res.seconds['total']:.1f} s)")
+          f"{'' if args.no_figures else 'orbits.png, '}run.log, run_log.json ({res.seconds['total']:.1f} s)")
     return 0
 
 

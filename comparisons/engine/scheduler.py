@@ -49,6 +49,7 @@ class Settings:
     extended: bool = False
     regret: bool = True
     peer_budget: int | None = None
+    regularization: float | str = "auto"      # the input-state models' ridge beta (kncontrol compare --regularization)
 
 
 @dataclass

@@ -140,7 +140,11 @@ def learn_input_state(bench, settings, deps, cached, *, kernel):
 
     data = sample_open_loop(bench.plant, settings.m, method="uniform", seed=settings.seed + 7)
     k = RadialKernel(k=2) if kernel == "radial" else LinearRadialKernel(k=2)
-    out, hit = cached(data.data_hash(), lambda: InputStateKoopman(state_kernel=k).fit(data), _context(kernel))
+    beta = getattr(settings, "regularization", "auto")
+    # the default's context is the one it always had, so that existing cache entries still match
+    ctx = _context(kernel) if isinstance(beta, str) else _context(kernel, float(beta))
+    out, hit = cached(data.data_hash(), lambda: fit_input_state(InputStateKoopman(state_kernel=k, regularization=beta),
+                                                                 data, f"ol_{kernel}"), ctx)
     # spurious growing modes of the lifted recursion (the plant's sampled linearisation has its own radius);
     # a diagnostic: if it fails, the model is still good
     try:
@@ -149,6 +153,30 @@ def learn_input_state(bench, settings, deps, cached, *, kernel):
     except Exception as exc:  # noqa: BLE001
         info = {"lifted_spectral_radius": None, "diagnostic_error": f"{type(exc).__name__}: {exc}"}
     return out, info, hit
+
+
+ILL_CONDITIONED = "ill-conditioned"
+
+
+def fit_input_state(model, data, task: str):
+    """``model.fit(data)``, with the fit's ill-conditioned-Gram RuntimeWarning re-issued so that it names
+    the option that acts on it: ``InputStateKoopman(regularization=...)`` from Python, ``kncontrol compare
+    --regularization BETA`` on the command line (the ridge the fit used is in the message)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        fitted = model.fit(data)
+    for w in caught:
+        msg = str(w.message)
+        if issubclass(w.category, RuntimeWarning) and ILL_CONDITIONED in msg:
+            beta = getattr(fitted, "regularization_", None)
+            used = "" if beta is None else f" (this fit used beta = {beta:.3g}"
+            used += "" if not used else (", chosen by leave-one-out)" if model.regularization == "auto" else ")")
+            warnings.warn(f"{task}: {msg}{used}: pass a larger regularization=BETA to InputStateKoopman, or "
+                          f"run kncontrol compare with --regularization BETA (e.g. 1e-8) for the input-state rows",
+                          RuntimeWarning, stacklevel=2)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return fitted
 
 
 def learn_ol_synthesis(bench, settings, deps, cached, *, family, formulation, model="ol_linear_radial"):
