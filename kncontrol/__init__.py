@@ -21,6 +21,8 @@ _LAZY = {
     "synthesize": "synthesis", "SynthesisResult": "synthesis", "TrustDiagnostics": "synthesis",
     "refine_synthesis": "synthesis", "best_in_family": "synthesis", "FamilyOptimum": "synthesis",
     "regret": "synthesis",
+    "robustness": "control.robust", "RobustnessResult": "control.robust", "disk_margin": "control.robust",
+    "DiskMargin": "control.robust",
     "NotFittedError": "exceptions", "SolverError": "exceptions", "StateOutOfBoundsWarning": "exceptions",
     "KNControlError": "exceptions", "TrustWarning": "exceptions", "SelectionEdgeWarning": "exceptions",
 }

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +73,8 @@ def orbit_figure(res, path):
             a.plot(0, 0, "r+", ms=8)
             a.set_xlim(1.08 * box[0, 0], 1.08 * box[0, 1])
             a.set_ylim(1.08 * box[1, 0], 1.08 * box[1, 1])
-        a.set_title(names.get(k, k), fontsize=9)
+        # a long row name wraps onto a second line instead of running past the panel
+        a.set_title(textwrap.fill(names.get(k, k), 44), fontsize=9)
     for a in axs.ravel()[n:]:
         a.axis("off")
     for a in axs[-1]:

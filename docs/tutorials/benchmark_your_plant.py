@@ -87,12 +87,13 @@ if __name__ == "__main__":
     bench = benchmark()
     report("benchmark", bench.summary())
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")            # TrustWarnings are reported in the table's rows
+        warnings.simplefilter("ignore")            # TrustWarnings are in the table's rows: status warn
         res = compare(bench, out=out, workers=2, progress=False)
-    report("output folder", out)
+    report("output folder", args.out or "a temporary folder (--out DIR keeps it)")
     report("rows", len(res.rows))
     report("failed rows", sum(r.status == "failed" for r in res.rows))
     report("skipped rows", sum(r.status == "skipped" for r in res.rows))
+    report("warn rows", ", ".join(r.key for r in res.rows if r.status == "warn") or "none")
     for r in res.rows:
         report(f"cost, {r.key}", r.cost, "{:.5f}")
         report(f"regret, {r.key}", r.regret, "{:.3e}")
