@@ -126,6 +126,7 @@ nav:
       - Koopman MPC: koopman_mpc.md
       - Landau–Stuart motivation (§1.1–1.2): studies/landau-stuart.md
   - When to trust a synthesized law: trust.md
+  - Choosing a controller: choosing.md
   - Architecture: architecture.md
   - Performance: performance.md
   - Command-line reference: cli.md

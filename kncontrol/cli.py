@@ -114,6 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--cache", default=None, metavar="DIR",
                     help="reuse learned models and laws stored in DIR, keyed by the data hash (default: learn "
                          "everything from scratch)")
+    cp.add_argument("--robustness", action="store_true",
+                    help="also run every row on perturbed plants (the benchmark's plant_factory; every registered "
+                         "plant has one): the columns cost_p90_perturbed, unstable_share and disk_margin "
+                         "(kncontrol.robustness)")
+    cp.add_argument("--perturb", type=_fraction, default=None, metavar="P",
+                    help="with --robustness: each parameter scaled by a factor uniform in [1-P, 1+P] (default 0.1)")
+    cp.add_argument("--robustness-plants", type=_positive_int, default=None, metavar="N",
+                    help="with --robustness: perturbed plants per row (default 16)")
     cp.add_argument("--sweep", default=None, metavar="seeds=A:B", help="aggregate tables over seeds A..B-1")
     cp.add_argument("--no-figures", action="store_true", help="skip the orbit figure")
     cp.set_defaults(command_parser=cp)

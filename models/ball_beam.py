@@ -114,3 +114,27 @@ def default_cost() -> QuadraticCost:
     """
     _, S = lqr_gain()
     return QuadraticCost.create(4, 1, Q=np.diag(Q_DIAG), R=R_WEIGHT, Qf=(S + S.T) / 2, horizon=HORIZON)
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params() -> np.ndarray:
+    """``(B, G) = (0.7143, 9.81)``: the ball's inertia ratio ``m / (m + J / r^2)`` and gravity."""
+    return np.array([B, G])
+
+
+def plant_factory(theta) -> Plant:
+    """The ball and beam for ``theta = (B, G)`` (:func:`nominal_params`); the origin stays at rest.
+
+    Examples
+    --------
+    >>> p, q = plant(), plant_factory(nominal_params())
+    >>> x0 = [0.1, -0.2, 0.05, 0.1]
+    >>> bool(np.allclose(p.step(x0, [0.3]), q.step(x0, [0.3]), rtol=1e-14, atol=1e-15))
+    True
+    """
+    from models._perturbed import check_theta, continuous
+
+    b, g = check_theta(theta, 2, ("inertia ratio B", "gravity G"), "ball_beam")
+    x, a = ca.SX.sym("x", 4), ca.SX.sym("a", 1)
+    rhs_theta = ca.vertcat(x[1], b * (x[0] * x[3] ** 2 - g * ca.sin(x[2])), x[3], a[0])
+    return continuous(x, a, rhs_theta, DT, X_BOUNDS, A_BOUNDS, "ball_beam", substeps=SUBSTEPS)

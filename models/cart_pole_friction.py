@@ -225,3 +225,24 @@ def default_cost() -> QuadraticCost:
     """
     _, S = lqr_gain()
     return QuadraticCost.create(4, 1, Q=np.diag(Q_DIAG), R=R_WEIGHT, Qf=(S + S.T) / 2, horizon=HORIZON)
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params() -> np.ndarray:
+    """``(MU_C, MU_P, DEAD_BAND)``: cart friction coefficient, pivot friction (N m s), dead band (N)."""
+    return np.array([MU_C, MU_P, DEAD_BAND])
+
+
+def plant_factory(theta) -> Plant:
+    """The cart-pole for ``theta = (mu_c, mu_p, dead_band)`` (:func:`nominal_params`): :func:`plant` with them.
+
+    Examples
+    --------
+    >>> x0 = [0.1, 0.2, 0.05, -0.1]
+    >>> bool(np.allclose(plant().step(x0, [2.0]), plant_factory(nominal_params()).step(x0, [2.0])))
+    True
+    """
+    from models._perturbed import check_theta
+
+    mu_c, mu_p, band = check_theta(theta, 3, ("mu_c", "mu_p", "dead_band"), "cart_pole_friction")
+    return plant(mu_c=float(mu_c), mu_p=float(mu_p), dead_band=float(band))

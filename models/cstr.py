@@ -51,3 +51,37 @@ def policy_family(n_params: int = 2) -> PolicyFamily:
 
 def default_family() -> PolicyFamily:
     return policy_family(2)
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+CSTR_PARAMS = ("dilution rate D", "feed concentration CA0", "rate constant k1", "adsorption constant K",
+               "rate constant k2")
+
+
+def nominal_params():
+    """``(D, CA0, k1, K, k2) = (1/4, 4, 9/4, 2, 1/2)``: the model in absolute concentrations ``CA = 1 + x1``,
+    ``CB = 1 + x2`` is ``dCA/dt = D (1 + a)(CA0 - CA) - r``, ``dCB/dt = -D (1 + a) CB + r - k2 CB`` with
+    ``r = k1 CA / (1 + K CA)`` (the flow, relative to nominal, is the action)."""
+    import numpy as np
+
+    return np.array([0.25, 4.0, 2.25, 2.0, 0.5])
+
+
+def plant_factory(theta) -> Plant:
+    """The CSTR for the parameters ``theta`` (:func:`nominal_params`), in the nominal deviation variables.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p, q = plant(), plant_factory(nominal_params())
+    >>> bool(np.allclose(p.step([0.1, -0.2], [0.3]), q.step([0.1, -0.2], [0.3]), rtol=1e-13, atol=1e-15))
+    True
+    """
+    from models._perturbed import check_theta, continuous
+
+    D, CA0, k1, K, k2 = check_theta(theta, 5, CSTR_PARAMS, "cstr")
+    x, a = ca.SX.sym("x", 2), ca.SX.sym("a")
+    CA, CB = 1 + x[0], 1 + x[1]
+    r = k1 * CA / (1 + K * CA)
+    rhs_theta = ca.vertcat(D * (1 + a) * (CA0 - CA) - r, -D * (1 + a) * CB + r - k2 * CB)
+    return continuous(x, a, rhs_theta, DT, X_BOUNDS, A_BOUNDS, "cstr", substeps=4)

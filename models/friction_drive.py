@@ -219,3 +219,23 @@ def default_cost() -> QuadraticCost:
     """
     _, S = lqr_gain()
     return QuadraticCost.create(2, 1, Q=np.diag(Q_DIAG), R=R_WEIGHT, Qf=(S + S.T) / 2, horizon=HORIZON)
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params() -> np.ndarray:
+    """``(F_COULOMB, VISCOUS, DEAD_BAND)``: Coulomb friction (N), viscous friction (N s/m), dead band (N)."""
+    return np.array([F_COULOMB, VISCOUS, DEAD_BAND])
+
+
+def plant_factory(theta) -> Plant:
+    """The drive for ``theta = (coulomb, viscous, dead_band)`` (:func:`nominal_params`): :func:`plant` with them.
+
+    Examples
+    --------
+    >>> bool(np.allclose(plant().step([0.01, 0.1], [2.0]), plant_factory(nominal_params()).step([0.01, 0.1], [2.0])))
+    True
+    """
+    from models._perturbed import check_theta
+
+    coulomb, viscous, band = check_theta(theta, 3, ("coulomb", "viscous", "dead_band"), "friction_drive")
+    return plant(coulomb=float(coulomb), viscous=float(viscous), dead_band=float(band))

@@ -33,3 +33,28 @@ def policy_family() -> PolicyFamily:
 
 def default_family() -> PolicyFamily:
     return policy_family()
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params():
+    """``(lam, beta) = (1, 2)`` in ``dx/dt = lam x - beta x |x| + a``: the growth rate and the saturation."""
+    import numpy as np
+
+    return np.array([1.0, 2.0])
+
+
+def plant_factory(theta) -> Plant:
+    """The system for ``theta = (lam, beta)`` (:func:`nominal_params`); the origin stays at rest.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p, q = plant(), plant_factory(nominal_params())
+    >>> bool(np.allclose(p.step([0.4], [0.3]), q.step([0.4], [0.3]), rtol=1e-14, atol=1e-15))
+    True
+    """
+    from models._perturbed import check_theta, continuous
+
+    lam, beta = check_theta(theta, 2, ("growth lam", "saturation beta"), "landau_stuart")
+    x, a = ca.SX.sym("x"), ca.SX.sym("a")
+    return continuous(x, a, lam * x - beta * x * ca.fabs(x) + a, DT, X_BOUNDS, A_BOUNDS, "landau_stuart")

@@ -188,3 +188,31 @@ def default_cost() -> QuadraticCost:
     """
     _, S = lqr_gain()
     return QuadraticCost.create(3, 1, Q=np.diag(Q_DIAG), R=R_WEIGHT, Qf=(S + S.T) / 2, horizon=HORIZON)
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params() -> np.ndarray:
+    """``(MB, KM, LC, RC)``: ball mass (kg), force constant (N m^2/A^2), coil inductance (H) and resistance (ohm)."""
+    return np.array([MB, KM, LC, RC])
+
+
+def plant_factory(theta) -> Plant:
+    """The MAGLEV for ``theta = (MB, KM, LC, RC)`` (:func:`nominal_params`), in the nominal deviation
+    variables about ``(XB0, IC0, VC0)``: with other values the ball is not at rest there.
+
+    Examples
+    --------
+    >>> p, q = plant(), plant_factory(nominal_params())
+    >>> x0 = [1e-3, 0.01, 0.1]
+    >>> bool(np.allclose(p.step(x0, [0.3]), q.step(x0, [0.3]), rtol=1e-13, atol=1e-15))
+    True
+    """
+    from models._perturbed import check_theta, continuous
+
+    mb, km, lc, rc = check_theta(theta, 4, ("ball mass MB", "force constant KM", "inductance LC",
+                                            "resistance RC"), "maglev")
+    x, a = ca.SX.sym("x", 3), ca.SX.sym("a", 1)
+    current = IC0 + x[2]
+    pull = km * current ** 2 / (2 * ca.fmax(XB0 + x[0], GAP_MIN) ** 2)
+    rhs_theta = ca.vertcat(x[1], G - pull / mb, (-(rc + RS) * current + VC0 + a[0]) / lc)
+    return continuous(x, a, rhs_theta, DT, X_BOUNDS, A_BOUNDS, "maglev", substeps=SUBSTEPS)

@@ -30,3 +30,29 @@ def policy_family() -> PolicyFamily:
 
 def default_family() -> PolicyFamily:
     return policy_family()
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params():
+    """``(M, L, B) = (1, 1, 0.5)``: mass (kg), length (m) and damping (1/s); gravity stays ``G``."""
+    import numpy as np
+
+    return np.array([M, L, B])
+
+
+def plant_factory(theta) -> Plant:
+    """The pendulum for ``theta = (M, L, B)`` (:func:`nominal_params`); upright stays an equilibrium.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p, q = plant(), plant_factory(nominal_params())
+    >>> bool(np.allclose(p.step([0.1, -0.2], [0.3]), q.step([0.1, -0.2], [0.3]), rtol=1e-14, atol=1e-15))
+    True
+    """
+    from models._perturbed import check_theta, continuous
+
+    m, length, b = check_theta(theta, 3, ("mass M", "length L", "damping B"), "pendulum")
+    x, a = ca.SX.sym("x", 2), ca.SX.sym("a")
+    rhs = ca.vertcat(x[1], G / length * ca.sin(x[0]) - b * x[1] + a / (m * length ** 2))
+    return continuous(x, a, rhs, DT, X_BOUNDS, A_BOUNDS, "pendulum")

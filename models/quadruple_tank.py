@@ -158,3 +158,34 @@ def default_cost() -> QuadraticCost:
     """
     _, S = lqr_gain()
     return QuadraticCost.create(4, 2, Q=Q_WEIGHT, R=R_WEIGHT, Qf=(S + S.T) / 2, horizon=HORIZON)
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params() -> np.ndarray:
+    """``(k1, k2, gamma1, gamma2, a1, a2, a3, a4)``: pump gains (cm^3/(V s)), valve splits and outlet areas (cm^2)."""
+    return np.array([*K_PUMP, *GAMMA, *OUTLET])
+
+
+def plant_factory(theta) -> Plant:
+    """The quadruple tank for ``theta`` (:func:`nominal_params`), in the nominal deviation variables
+    ``x = h - H0``, ``a = v - v0``: with other values the levels ``H0`` are not at rest.
+
+    Examples
+    --------
+    >>> p, q = plant(), plant_factory(nominal_params())
+    >>> x0 = [1.0, -0.5, 0.2, -0.1]
+    >>> bool(np.allclose(p.step(x0, [0.3, -0.2]), q.step(x0, [0.3, -0.2]), rtol=1e-13, atol=1e-13))
+    True
+    """
+    from models._perturbed import check_theta, continuous
+
+    k1, k2, g1, g2, *out = check_theta(theta, 8, ("k1", "k2", "gamma1", "gamma2", "a1", "a2", "a3", "a4"),
+                                       "quadruple_tank")
+    x, u = ca.SX.sym("x", 4), ca.SX.sym("a", 2)
+    h, v, A = ca.DM(H0) + x, ca.DM(V0) + u, AREA
+    q = [ca.sqrt(2 * G * ca.fmax(h[i], H_MIN)) for i in range(4)]
+    rhs_theta = ca.vertcat(-out[0] / A[0] * q[0] + out[2] / A[0] * q[2] + g1 * k1 / A[0] * v[0],
+                           -out[1] / A[1] * q[1] + out[3] / A[1] * q[3] + g2 * k2 / A[1] * v[1],
+                           -out[2] / A[2] * q[2] + (1 - g2) * k2 / A[2] * v[1],
+                           -out[3] / A[3] * q[3] + (1 - g1) * k1 / A[3] * v[0])
+    return continuous(x, u, rhs_theta, DT, X_BOUNDS, A_BOUNDS, "quadruple_tank", substeps=SUBSTEPS)

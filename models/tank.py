@@ -32,3 +32,30 @@ def policy_family() -> PolicyFamily:
 
 def default_family() -> PolicyFamily:
     return policy_family()
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params():
+    """``(q, c1, c2) = (0.2, 11, 7)``: inflow per step and the outlet's valve coefficients in
+    ``x+ = x + q - (c1 + c2 (1 + 0.05^a))^(-1/2)``."""
+    import numpy as np
+
+    return np.array([0.2, 11.0, 7.0])
+
+
+def plant_factory(theta) -> Plant:
+    """The tank for the parameters ``theta`` (:func:`nominal_params`), in the nominal coordinates.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p, q = plant(), plant_factory(nominal_params())
+    >>> bool(np.allclose(p.step([0.5], [0.3]), q.step([0.5], [0.3]), rtol=1e-14, atol=1e-15))
+    True
+    """
+    from models._perturbed import ANY_RESIDUAL, check_theta
+
+    q, c1, c2 = check_theta(theta, 3, ("inflow q", "valve c1", "valve c2"), "tank")
+    x, a = ca.SX.sym("x"), ca.SX.sym("a")
+    x_next = x + q - (c1 + c2 * (1 + 0.05 ** a)) ** -0.5
+    return Plant.discrete(x, a, x_next, X_BOUNDS, A_BOUNDS, name="tank", dt=2.0, tol=ANY_RESIDUAL)

@@ -28,3 +28,31 @@ def policy_family() -> PolicyFamily:
 
 def default_family() -> PolicyFamily:
     return policy_family()
+
+
+# ------------------------------------------------------------------ perturbed plants (robustness)
+def nominal_params():
+    """``(c, k, mu, nu) = (2, 0.8, 2, 10)`` in ``dx1/dt = c x2``, ``dx2/dt = -k x1 + mu x2 - nu x1^2 x2 + a``:
+    the velocity scale, the stiffness, the negative (linear) and the nonlinear damping."""
+    import numpy as np
+
+    return np.array([2.0, 0.8, 2.0, 10.0])
+
+
+def plant_factory(theta) -> Plant:
+    """The oscillator for ``theta = (c, k, mu, nu)`` (:func:`nominal_params`); the origin stays at rest.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p, q = plant(), plant_factory(nominal_params())
+    >>> bool(np.allclose(p.step([0.1, -0.2], [0.3]), q.step([0.1, -0.2], [0.3]), rtol=1e-14, atol=1e-15))
+    True
+    """
+    from models._perturbed import check_theta, continuous
+
+    c, k, mu, nu = check_theta(theta, 4, ("c", "stiffness k", "damping mu", "nonlinear damping nu"),
+                               "van_der_pol")
+    x, a = ca.SX.sym("x", 2), ca.SX.sym("a")
+    rhs = ca.vertcat(c * x[1], -k * x[0] + mu * x[1] - nu * x[0] ** 2 * x[1] + a)
+    return continuous(x, a, rhs, DT, X_BOUNDS, A_BOUNDS, "van_der_pol")

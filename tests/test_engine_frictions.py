@@ -119,3 +119,134 @@ def test_the_cli_refuses_a_bad_regularization(text, capsys):
         main(["compare", "tank", f"--regularization={text}"])
     assert exc.value.code == 2
     assert "--regularization: expected 'auto' or a positive" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the robustness columns
+ROBUST_ARGS = ["--strategies", "lqr,linear_mpc_osqp", "--orbits", "2", "--steps", "12", "--m", "50",
+               "--workers", "1", "--no-figures"]
+
+
+def test_cli_robustness_columns_against_kncontrol_robustness(tmp_path, capsys):
+    import json
+
+    import numpy as np
+
+    from kncontrol import robustness
+    from kncontrol.cli import main
+    from kncontrol.control import lqr
+    from comparisons.engine.registry import BENCHMARKS
+
+    out = tmp_path / "rb"
+    assert main(["compare", "landau_stuart", "--out", str(out), "--robustness", "--perturb", "0.3",
+                 "--robustness-plants", "5", *ROBUST_ARGS]) == 0
+    printed = capsys.readouterr().out
+    assert "run.log, run_log.json (" in printed                     # the final line names every file
+    md = (out / "table.md").read_text()
+    assert "| cost p90 (perturbed) | unstable | disk margin (gain, phase) |" in md
+    assert "- `linear_mpc_osqp`: no disk margin: disk margins apply to explicit laws" in md
+    rows = {r["key"]: r for r in json.loads((out / "results.json").read_text())["strategies"]}
+    # the same computation by hand: the row's law, the benchmark's factory, its initial states and seed
+    b = BENCHMARKS["landau_stuart"]
+    X0 = b.initial_states(2, 0)
+    ref = robustness(lqr(b.plant, b.cost.Q, b.cost.R), b.plant_factory, b.nominal_params, b.orbit_cost, X0,
+                     perturb=0.3, n=5, seed=0, steps=12)
+    row = rows["lqr"]
+    assert row["cost_p90_perturbed"] == ref.cost_p90 and row["unstable_share"] == ref.unstable_share
+    assert row["disk_margin"] == ref.disk_margin.to_dict()
+    assert row["robustness"]["costs"] == ref.to_dict()["costs"]
+    assert f"| {ref.cost_p90:.4f} | {100 * ref.unstable_share:.3g}% | [{ref.disk_margin.gain_min:.3g}, " in md
+    mpc = rows["linear_mpc_osqp"]
+    assert mpc["disk_margin"] is None and mpc["robustness"]["failed_solve_share"] == 0.0
+    assert np.isfinite(mpc["cost_p90_perturbed"])
+
+
+def test_without_robustness_the_table_has_no_robustness_columns(tmp_path):
+    import json
+
+    from kncontrol.cli import main
+
+    out = tmp_path / "plain"
+    assert main(["compare", "landau_stuart", "--out", str(out), *ROBUST_ARGS]) == 0
+    assert "perturbed" not in (out / "table.md").read_text() and "Robustness" not in (out / "table.md").read_text()
+    assert "cost_p90_perturbed" not in (out / "table.csv").read_text()
+    assert "cost_p90_perturbed" not in json.loads((out / "results.json").read_text())["strategies"][0]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["compare", "landau_stuart", "--perturb", "0.2"], "--perturb sets the robustness columns: add --robustness"),
+    (["compare", "landau_stuart", "--robustness", "--perturb", "1.5"], "--perturb: expected a number in [0, 1)"),
+    (["compare", "landau_stuart", "--robustness-plants", "3"], "--robustness-plants sets the robustness columns"),
+])
+def test_cli_refuses_bad_robustness_arguments(argv, message, capsys):
+    from kncontrol.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_benchmark_without_a_factory_has_no_robustness(sibling_file):
+    bench = load_target(f"{sibling_file}:bench")
+    with pytest.raises(ValueError, match=r"robustness=True needs a benchmark with plant_factory and nominal_params; "
+                                         r"'tank_sibling' has none"):
+        compare(bench, ["lqr_discrete"], robustness=True, progress=False, figures=False)
+
+
+def test_benchmark_factory_fields_go_together():
+    from kncontrol import QuadraticCost
+    from comparisons import Benchmark
+    from models import tank
+
+    with pytest.raises(ValueError, match=r"plant_factory and nominal_params go together"):
+        Benchmark(tank.plant(), QuadraticCost.create(1, 1), {}, [(-1.0, 1.0)], plant_factory=tank.plant_factory)
+    with pytest.raises(ValueError, match=r"nominal_params must be a non-empty 1-D array of finite numbers"):
+        Benchmark(tank.plant(), QuadraticCost.create(1, 1), {}, [(-1.0, 1.0)], plant_factory=tank.plant_factory,
+                  nominal_params=[0.2, float("nan"), 7.0])
+
+
+@pytest.mark.parametrize("name", ["cstr", "tank", "pendulum", "van_der_pol", "landau_stuart", "quadruple_tank",
+                                  "ball_beam", "maglev", "friction_drive", "cart_pole_friction"])
+def test_every_registered_plant_has_a_factory_that_reproduces_it(name):
+    import numpy as np
+
+    from comparisons.engine.registry import BENCHMARKS
+
+    b = BENCHMARKS[name]
+    nominal = b.plant_factory(b.nominal_params)
+    X = b.initial_states(4, 3)
+    A = np.random.default_rng(1).uniform(b.plant.a_bounds[:, 0], b.plant.a_bounds[:, 1], (4, b.plant.n_actions))
+    np.testing.assert_allclose(nominal.step(X, A), b.plant.step(X, A), rtol=1e-12, atol=1e-14)
+    other = b.plant_factory(b.nominal_params * 1.1)                    # a different plant
+    assert not np.allclose(other.step(X, A), b.plant.step(X, A), rtol=1e-9, atol=0.0)
+
+
+def test_orbit_panel_titles_fit_their_panels():
+    """The longest row name (the Koopman MPC's) wraps inside its panel instead of being cut."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from comparisons.engine.outputs import orbit_axes
+    from comparisons.studies._common import pyplot
+    from comparisons.engine.registry import BENCHMARKS
+
+    from comparisons.engine.strategies import default_strategies
+
+    bench = BENCHMARKS["pendulum"]
+    names = [s.name for s in default_strategies(bench)]
+    longest = max(names, key=len)
+    assert "relift if the lifted recursion is unstable" in longest
+    orbits = {f"k{i}": {"states": np.zeros((2, 5, 2))} for i in range(len(names))}
+    rows = [SimpleNamespace(key=f"k{i}", name=n) for i, n in enumerate(names)]
+    plt = pyplot()
+    fig = orbit_axes(SimpleNamespace(orbits=orbits, rows=rows, benchmark=bench), plt)
+    try:
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        for ax in fig.axes:
+            if ax.get_title():
+                title, box = ax.title.get_window_extent(renderer), ax.get_window_extent(renderer)
+                assert title.x0 >= box.x0 - 1 and title.x1 <= box.x1 + 1, ax.get_title()
+        assert any(ax.get_title().replace("\n", " ") == longest for ax in fig.axes)
+    finally:
+        plt.close(fig)

@@ -36,21 +36,24 @@ X0 = np.array([[1.0, 0.0], [-0.5, 0.8], [0.3, -1.0]])
 def hand_monte_carlo(K, perturb, n, seed, steps):
     """The same draws (numpy default_rng(seed).uniform(1 - p, 1 + p, (n, 3))) simulated by hand."""
     f = np.random.default_rng(seed).uniform(1 - perturb, 1 + perturb, (n, 3))
-    costs, unstable = [], []
+    costs, unstable, left = [], [], []
     for row in f:
         A, B = hand_matrices(NOMINAL * row)
-        oc, out = [], False
+        oc, out, end = [], False, False
         for x in X0:
             c = 0.0
             for t in range(steps + 1):
                 out |= bool(np.any(np.abs(x) > 3.0))
+                end |= t == steps and bool(np.any(np.abs(x) > 3.0) or not np.all(np.isfinite(x)))
                 u = np.clip(-K @ x, *A_BOX)
                 c += x @ COST.Q @ x + u @ COST.R @ u
-                x = A @ x + B @ u
+                if t < steps:
+                    x = A @ x + B @ u
             oc.append(c)
         costs.append(math.exp(np.mean(np.log(oc))))
-        unstable.append(out)
-    return f, np.array(costs), np.array(unstable)
+        unstable.append(end)
+        left.append(out)
+    return f, np.array(costs), (np.array(unstable), np.array(left))
 
 
 @pytest.fixture(scope="module")
@@ -64,11 +67,12 @@ def test_robustness_equals_a_hand_monte_carlo(law):
     f, costs, unstable = hand_monte_carlo(K, 0.6, 24, 5, 40)
     np.testing.assert_array_equal(res.factors, f)                                  # the same draws
     np.testing.assert_allclose(res.costs, costs, rtol=1e-10)
-    np.testing.assert_array_equal(res.unstable, unstable)
+    np.testing.assert_array_equal(res.unstable, unstable[0])
+    np.testing.assert_array_equal(res.left_box, unstable[1])
     assert res.cost_median == pytest.approx(np.quantile(costs, 0.5), rel=1e-10)
     assert res.cost_p90 == pytest.approx(np.quantile(costs, 0.9), rel=1e-10)
     assert res.cost_worst == pytest.approx(costs.max(), rel=1e-10)
-    assert res.unstable_share == unstable.mean()
+    assert res.unstable_share == unstable[0].mean() and res.left_box_share == unstable[1].mean()
     assert res.failed_solve_share is None and res.failed_solves is None          # an explicit law: no solves
     # the nominal plant's own cost, and a zero spread reproduces it on every draw
     _, c0, _ = hand_monte_carlo(K, 0.0, 1, 0, 40)
@@ -89,8 +93,9 @@ def test_a_weak_law_is_unstable_on_part_of_the_plants():
     res = robustness(weak, spring_mass, NOMINAL, COST, X0, perturb=0.5, n=32, seed=0, steps=150, margins=False)
     K = np.array([[0.55, 0.6]])
     _, costs, unstable = hand_monte_carlo(K, 0.5, 32, 0, 150)
-    np.testing.assert_array_equal(res.unstable, unstable)
-    assert 0.0 < res.unstable_share < 1.0 and res.unstable_share == unstable.mean()
+    np.testing.assert_array_equal(res.unstable, unstable[0])
+    np.testing.assert_array_equal(res.left_box, unstable[1])
+    assert 0.0 < res.unstable_share < 1.0 and res.unstable_share == unstable[0].mean()
     np.testing.assert_allclose(res.costs, costs, rtol=1e-10)
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from kncontrol._validation import check_bool, check_positive, check_writable_folder
 from comparisons.engine.benchmark import Benchmark, load_target, source_of
-from comparisons.engine.rows import ComparisonRow, to_markdown, warning_notes
+from comparisons.engine.rows import ComparisonRow, robustness_notes, to_markdown, warning_notes
 from comparisons.engine import scheduler
 from comparisons.engine.scheduler import Job, Settings, InProcess, default_workers, status_line
 from comparisons.engine.strategies import Strategy, all_tasks, reference_family, select
@@ -86,7 +86,9 @@ class ComparisonResult:
     def to_markdown(self) -> str:
         """The table and its notes, as ``table.md`` (then the rows with a TrustWarning and their reasons)."""
         notes = self.benchmark.notes if self.benchmark.notes is not None else default_notes
-        return to_markdown(self.rows, paper=self.benchmark.paper is not None) + notes(self) + warning_notes(self.rows)
+        robust = bool(getattr(self.settings, "robustness", False))
+        text = to_markdown(self.rows, paper=self.benchmark.paper is not None, robustness=robust) + notes(self)
+        return text + warning_notes(self.rows) + (robustness_notes(self.rows, self.settings) if robust else "")
 
     def save(self, out, figures: bool = True, log_lines=None) -> Path:
         """Write ``table.md``, ``table.csv``, ``results.json``, ``run.log``, ``run_log.json`` and
@@ -108,7 +110,7 @@ class ComparisonResult:
 
         s = self.settings
         return {"benchmark": self.benchmark.name, "orbits": s.orbits, "steps": s.steps, "seed": s.seed, "m": s.m,
-                "strategies": [row_json(r) for r in self.rows],
+                "strategies": [row_json(r, robustness=bool(getattr(s, "robustness", False))) for r in self.rows],
                 "initial_states": np.asarray(self.initial_states).tolist()}
 
 
@@ -153,7 +155,8 @@ def resolve(benchmark) -> Benchmark:
 
 def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, extended=False, orbits=None,
                 steps=None, m=None, seed=None, n_candidates=512, workers=1, dask=None, cache=None,
-                regret=True, peer_budget=None, regularization="auto", name="strategies") -> tuple:
+                regret=True, peer_budget=None, regularization="auto", robustness=False, perturb=0.1,
+                robustness_plants=16, name="strategies") -> tuple:
     """Check the arguments and plan one benchmark's run: ``(job, skipped rows)``."""
     bench = resolve(benchmark)
     orbits = bench.orbits if orbits is None else orbits
@@ -169,8 +172,15 @@ def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, exten
             raise ValueError(f"regularization: expected 'auto' or a positive finite ridge beta for the input-state "
                              f"models; got {regularization!r}")
         regularization = float(regularization)
-    for nm, val in (("peers", peers), ("extended", extended), ("regret", regret)):
+    for nm, val in (("peers", peers), ("extended", extended), ("regret", regret), ("robustness", robustness)):
         check_bool(val, nm)
+    if isinstance(perturb, (bool, str)) or not isinstance(perturb, (int, float, np.floating)) \
+            or not 0.0 <= perturb < 1.0:
+        raise ValueError(f"perturb: expected a number in [0, 1) (each parameter's relative spread); got {perturb!r}")
+    check_positive(robustness_plants, "robustness_plants", integer=True)
+    if robustness and bench.plant_factory is None:
+        raise ValueError(f"robustness=True needs a benchmark with plant_factory and nominal_params; "
+                         f"{bench.name!r} has none")
     if isinstance(strategies, str):
         if strategies != "default":
             raise TypeError(f"{name} must be 'default' or a list of strategy keys, not a string; got "
@@ -198,7 +208,8 @@ def prepare_job(benchmark, strategies="default", *, job_id=0, peers=False, exten
                         n_candidates_open_loop=max(16, n_candidates // 8), horizon=bench.cost.horizon,
                         workers=workers, only=tuple(s.key for s in selection), dask=dask,
                         cache=None if cache is None else str(cache), benchmark=bench.name, peers=peers,
-                        extended=extended, regret=regret, peer_budget=peer_budget, regularization=regularization)
+                        extended=extended, regret=regret, peer_budget=peer_budget, regularization=regularization,
+                        robustness=robustness, perturb=float(perturb), robustness_plants=robustness_plants)
     tasks = all_tasks(run)
     if regret:
         for f in sorted({reference_family(bench, s) for s in run} - {None}, key=list(bench.families).index):
@@ -213,7 +224,8 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
             peers: bool = False, extended: bool = False, orbits: int | None = None, steps: int | None = None,
             m: int | None = None, seed: int | None = None, n_candidates: int = 512, figures: bool = True,
             regret: bool = True, extra_strategies: dict | None = None, peer_budget: int | None = None,
-            regularization="auto", _name: str = "strategies") -> ComparisonResult:
+            regularization="auto", robustness: bool = False, perturb: float = 0.1, robustness_plants: int = 16,
+            _name: str = "strategies") -> ComparisonResult:
     """Run a benchmark's strategies side by side and return the table.
 
     Parameters
@@ -245,6 +257,11 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
     regularization : "auto" or float
         The ridge ``beta`` of the input-state (open-loop Koopman) models, ``InputStateKoopman(regularization=)``;
         ``"auto"`` (the default) chooses it by leave-one-out.
+    robustness, perturb, robustness_plants : bool, float, int
+        Also run every row on ``robustness_plants`` plants of the benchmark's ``plant_factory`` with each
+        nominal parameter scaled by a factor uniform in ``[1 - perturb, 1 + perturb]``
+        (:func:`kncontrol.robustness`, in the row's task): the columns ``cost_p90_perturbed``,
+        ``unstable_share`` and ``disk_margin``.
     """
     t_start = time.perf_counter()
     if workers is not None:
@@ -265,7 +282,9 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
     workers = default_workers() if workers is None else workers
     job, skipped = prepare_job(benchmark, strategies, peers=peers, extended=extended, orbits=orbits, steps=steps,
                                m=m, seed=seed, n_candidates=n_candidates, workers=workers, dask=dask, cache=cache,
-                               regret=regret, peer_budget=peer_budget, regularization=regularization, name=_name)
+                               regret=regret, peer_budget=peer_budget, regularization=regularization,
+                               robustness=robustness, perturb=perturb, robustness_plants=robustness_plants,
+                               name=_name)
     lines: list = []
     log = make_logger(lines, t_start, progress)
     s = job.settings
@@ -371,5 +390,5 @@ def make_rows(job, skipped: dict) -> list:
             failures=int(r["failures"]), params=r.get("params"),
             data=r.get("data") or s.data_text(bench, settings), error=error, family=fam if regret is not None else None,
             note=r.get("note"), orbit_costs=oc.tolist(), failure_messages=list(r.get("messages") or []),
-            warnings=warned))
+            warnings=warned, robustness=r.get("robustness")))
     return rows

@@ -78,6 +78,11 @@ class Benchmark:
         ``notes(result) -> str``: text printed under the table (default: what the cost is).
     description : str
         One line for ``kncontrol compare --list``.
+    plant_factory : callable, optional
+        ``plant_factory(theta) -> kncontrol.Plant``: the plant for a parameter vector (same coordinates),
+        for the robustness columns (``kncontrol compare --robustness``, :func:`kncontrol.robustness`).
+    nominal_params : array_like (n_params,), optional
+        The nominal parameters (with ``plant_factory``; both or neither).
     """
 
     plant: Any
@@ -96,6 +101,8 @@ class Benchmark:
     default_peers: bool = True
     notes: Callable | None = None
     description: str = ""
+    plant_factory: Callable | None = None
+    nominal_params: Any = None
 
     def __post_init__(self):
         from kncontrol.policies.family import PolicyFamily
@@ -151,6 +158,18 @@ class Benchmark:
             raise TypeError(f"Benchmark: notes must be callable notes(result) -> str or None; got {self.notes!r}")
         if self.strategies is not None:
             put(self, "strategies", tuple(self.strategies))
+        if (self.plant_factory is None) != (self.nominal_params is None):
+            raise ValueError("Benchmark: plant_factory and nominal_params go together (give both or neither); got "
+                             f"plant_factory={self.plant_factory!r}, nominal_params={self.nominal_params!r}")
+        if self.plant_factory is not None:
+            if not callable(self.plant_factory):
+                raise TypeError(f"Benchmark: plant_factory must be callable plant_factory(theta) -> Plant; "
+                                f"got {type(self.plant_factory).__name__}")
+            theta = np.asarray(self.nominal_params, dtype=float)
+            if theta.ndim != 1 or theta.size == 0 or not np.all(np.isfinite(theta)):
+                raise ValueError(f"Benchmark: nominal_params must be a non-empty 1-D array of finite numbers; "
+                                 f"got {self.nominal_params!r}")
+            put(self, "nominal_params", theta)
 
     # ---------------------------------------------------------------- states
     def initial_states(self, orbits: int | None = None, seed: int | None = None) -> np.ndarray:

@@ -78,10 +78,18 @@ def run_from_cli(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
     _check_common(args)
+    robust = getattr(args, "robustness", False)
+    for flag, val in (("--perturb", getattr(args, "perturb", None)),
+                      ("--robustness-plants", getattr(args, "robustness_plants", None))):
+        if val is not None and not robust:
+            raise UsageError(f"{flag} sets the robustness columns: add --robustness")
     try:
         bench = load_target(args.model)
     except BenchmarkTargetError as exc:
         raise UsageError(str(exc)) from None
+    if robust and bench.plant_factory is None:
+        raise UsageError(f"--robustness: benchmark {bench.name!r} has no plant_factory and nominal_params (give "
+                         "them to its Benchmark)")
     if keys:
         known = [s.key for s in strategy_set(bench)]
         bad = sorted(set(keys) - set(known))
@@ -97,6 +105,9 @@ def run_from_cli(args) -> int:
                   cache=args.cache, peers=args.peers, extended=args.extended, orbits=args.orbits, steps=args.steps,
                   m=args.m, n_candidates=args.candidates, figures=not args.no_figures,
                   regularization=args.regularization)
+    if robust:
+        kwargs.update(robustness=True, perturb=0.1 if args.perturb is None else args.perturb,
+                      robustness_plants=16 if args.robustness_plants is None else args.robustness_plants)
     if args.sweep is not None:
         from comparisons.engine.outputs import sweep
 

@@ -87,7 +87,8 @@ def cstr_benchmark():
         plant=cstr.plant(), cost=QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=25),
         families={"2": cstr.policy_family(2), "3": cstr.policy_family(3)}, x0_box=[(-0.25, 0.25), (-0.25, 0.25)],
         name="cstr", orbits=12, steps=50, m=1000, seed=0, paper=paper, default_peers=False, notes=cstr_notes,
-        description="CSTR, series reaction (paper Table 1): the paper's 11 rows; --peers adds the peers' rows")
+        description="CSTR, series reaction (paper Table 1): the paper's 11 rows; --peers adds the peers' rows",
+        plant_factory=cstr.plant_factory, nominal_params=cstr.nominal_params())
     object.__setattr__(bench, "strategies", tuple(cstr_strategies(bench)))
     return bench
 

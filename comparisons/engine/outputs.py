@@ -36,7 +36,9 @@ def write_outputs(res, out, figures: bool, log_lines: list) -> Path:
     """Write ``table.md``, ``table.csv``, ``results.json``, ``run_log.json``, ``run.log`` and ``orbits.png``."""
     out = prepare_out(out)
     write_text(out / "table.md", res.to_markdown())
-    atomic_write(out / "table.csv", lambda fh: write_csv(fh, res.rows, paper=res.benchmark.paper is not None))
+    robust = bool(getattr(res.settings, "robustness", False))
+    atomic_write(out / "table.csv", lambda fh: write_csv(fh, res.rows, paper=res.benchmark.paper is not None,
+                                                         robustness=robust))
     write_json(out / "results.json", res.to_dict())
     s = res.settings
     write_json(out / "run_log.json", {"benchmark": res.benchmark.name, "settings": s.__dict__,
@@ -52,6 +54,15 @@ def write_outputs(res, out, figures: bool, log_lines: list) -> Path:
 def orbit_figure(res, path):
     """Phase portraits of every row (two-state plants), else the state norm over time."""
     plt = pyplot()
+    fig = orbit_axes(res, plt)
+    try:
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110), binary=True)
+    finally:
+        plt.close(fig)
+
+
+def orbit_axes(res, plt):
+    """The figure of :func:`orbit_figure` (one panel per row, its name as the title, wrapped to fit)."""
     keys = [k for k in res.orbits if "states" in res.orbits[k]]
     n = len(keys)
     cols = 4
@@ -82,10 +93,7 @@ def orbit_figure(res, path):
     for a in axs[:, 0]:
         a.set_ylabel("x2" if phase else "|x_t|")
     fig.tight_layout()
-    try:
-        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110), binary=True)
-    finally:
-        plt.close(fig)
+    return fig
 
 
 # -------------------------------------------------------------------- sweep

@@ -22,6 +22,11 @@ from collections.abc import Mapping
 __all__ = ["BENCHMARKS", "Registry"]
 
 
+def _factory(mod) -> dict:
+    """The model's perturbed plants for the robustness columns: ``plant_factory`` and ``nominal_params``."""
+    return {"plant_factory": mod.plant_factory, "nominal_params": mod.nominal_params()}
+
+
 def _tank():
     from kncontrol.systems.cost import QuadraticCost
     from models import tank
@@ -29,7 +34,7 @@ def _tank():
     from comparisons.engine.benchmark import Benchmark
 
     return Benchmark(tank.plant(), QuadraticCost.create(1, 1, Q=1.0, R=1.0, Qf=0.0, horizon=40),
-                     {"tanh": tank.policy_family()}, [(-1.8, 1.8)], name="tank",
+                     {"tanh": tank.policy_family()}, [(-1.8, 1.8)], name="tank", **_factory(tank),
                      description="liquid-storage tank (paper §4.3), discrete-time, tanh law family")
 
 
@@ -40,7 +45,8 @@ def _two_state(mod, name, description, m=1000):
 
     p = mod.plant()
     return Benchmark(p, QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=40),
-                     {"linear": mod.default_family()}, p.x_bounds, name=name, m=m, description=description)
+                     {"linear": mod.default_family()}, p.x_bounds, name=name, m=m, description=description,
+                     **_factory(mod))
 
 
 def _pendulum():
@@ -65,6 +71,7 @@ def _landau_stuart():
     # the running cost 4 x^2 + a^2 of the paper's optimal-gain problem (§1.2)
     return Benchmark(p, QuadraticCost.create(1, 1, Q=4.0, R=1.0, Qf=4.0, horizon=40),
                      {"sat_gain": landau_stuart.default_family()}, p.x_bounds, name="landau_stuart",
+                     **_factory(landau_stuart),
                      description="Landau-Stuart (paper §1.1-1.2), saturated gain a = -sat(k x)")
 
 
@@ -72,7 +79,7 @@ def _four_state(mod, name, description, m=1000, key="lqr_box"):
     from comparisons.engine.benchmark import Benchmark
 
     return Benchmark(mod.plant(), mod.default_cost(), {key: mod.default_family()}, mod.X0_BOUNDS,
-                     name=name, m=m, description=description)
+                     name=name, m=m, description=description, **_factory(mod))
 
 
 def _quadruple_tank():

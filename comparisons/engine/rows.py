@@ -52,6 +52,24 @@ class ComparisonRow:
     orbit_costs: list | None = None
     failure_messages: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    robustness: dict | None = None
+
+    # the robustness columns (``compare(..., robustness=True)``; None without it)
+    @property
+    def cost_p90_perturbed(self) -> float | None:
+        """The 90% quantile of the row's cost over the perturbed plants."""
+        return (self.robustness or {}).get("cost_p90")
+
+    @property
+    def unstable_share(self) -> float | None:
+        """The share of perturbed plants on which an orbit diverged or ended outside the state box."""
+        return (self.robustness or {}).get("unstable_share")
+
+    @property
+    def disk_margin(self) -> dict | None:
+        """The balanced disk margin of the nominal loop (``alpha``, ``gain_min``, ``gain_max``,
+        ``phase_margin_deg``), or None (see ``robustness["margin_note"]``)."""
+        return (self.robustness or {}).get("disk_margin")
 
     @property
     def status(self) -> str:
@@ -135,6 +153,44 @@ def warning_notes(rows) -> str:
             "is measured on the true plant):\n\n" + "\n".join(lines) + "\n")
 
 
+def _md_margin(r) -> str:
+    rb = r.robustness or {}
+    dm = rb.get("disk_margin")
+    if dm is None:
+        return "—" if not rb else ("n/a" if rb.get("margin_note") else "—")
+    hi = "inf" if dm.get("gain_max") is None else f"{dm['gain_max']:.3g}"
+    return f"[{dm['gain_min']:.3g}, {hi}], {dm['phase_margin_deg']:.3g}°"
+
+
+def _csv_margin(dm) -> str:
+    if not dm:
+        return ""
+    hi = "inf" if dm.get("gain_max") is None else f"{dm['gain_max']:.6g}"
+    return f"{dm['gain_min']:.6g} {hi} {dm['phase_margin_deg']:.6g}"
+
+
+def robustness_notes(rows, settings) -> str:
+    """What the robustness columns mean, and the rows without a disk margin (with the reason)."""
+    txt = (f"\nRobustness: each row's controller, unchanged, on {settings.robustness_plants} plants of the "
+           f"benchmark's plant_factory with every nominal parameter scaled by its own factor uniform in "
+           f"[{1 - settings.perturb:g}, {1 + settings.perturb:g}] (seed {settings.seed}), from the same initial "
+           "states (kncontrol.robustness). cost p90 (perturbed): the 90% quantile over those plants of the "
+           "geometric-mean orbit cost; unstable: the share of plants on which an orbit diverged or ended "
+           "outside the state box; disk margin: the balanced (skew 0) disk margin of the nominal loop linearised at the "
+           "origin and broken at the plant input (python-control disk_margins): the gain interval and the "
+           "phase margin it guarantees.\n")
+    lines = []
+    for r in rows:
+        rb = r.robustness or {}
+        if rb.get("margin_note"):
+            lines.append(f"- `{r.key}`: no disk margin: {rb['margin_note']}")
+        if rb.get("failed_solve_share"):
+            lines.append(f"- `{r.key}`: a failed solve on {rb['failed_solve_share']:.0%} of the perturbed plants")
+        if rb.get("error") or (rb.get("note") and not rb.get("n")):
+            lines.append(f"- `{r.key}`: robustness not run: {rb.get('error') or rb.get('note')}")
+    return txt + ("\n" + "\n".join(lines) + "\n" if lines else "")
+
+
 def _md_params(p) -> str:
     return "—" if p is None else "(" + ", ".join(f"{v:.4f}" for v in p) + ")"
 
@@ -162,6 +218,7 @@ class Column:
     csv_fmt: Callable = lambda v: v
     get: Callable | None = None
     paper: bool = False
+    robust: bool = False
 
     def value(self, r: ComparisonRow):
         return self.get(r) if self.get is not None else getattr(r, self.field)
@@ -183,6 +240,12 @@ COLUMNS = (
     Column("failures", "failures", "failures", md_fmt=_none_dash(str)),
     Column("params", "parameters", "params", md_fmt=_md_params, csv_fmt=_csv_params),
     Column("data", "data", "data", md_fmt=_none_dash(str), csv_fmt=lambda v: v or ""),
+    Column("cost_p90_perturbed", "cost p90 (perturbed)", "cost_p90_perturbed", md_fmt=fmt,
+           get=lambda r: r.cost_p90_perturbed, robust=True),
+    Column("unstable_share", "unstable", "unstable_share", md_fmt=fmt_pct, get=lambda r: r.unstable_share,
+           robust=True),
+    Column("disk_margin", "disk margin (gain, phase)", "disk_margin", md_fmt=lambda v: v,
+           csv_fmt=_csv_margin, get=lambda r: r, robust=True),
     Column("paper_cost", "paper cost", "paper_cost", md_fmt=lambda v: fmt(v, ".3f"), get=_paper("cost"),
            paper=True),
     Column("paper_time_per_step_s", "paper time", "paper_time_per_step_s", md_fmt=fmt_time,
@@ -200,29 +263,40 @@ JSON_FIELDS = ("key", "name", "cost", "cost_vs_lqr", "time_per_step_s", "max_tim
                "warnings")
 
 
-def _columns(paper: bool):
-    return [c for c in COLUMNS if paper or not c.paper]
+# with ``robustness``: the robustness fields of results.json, after JSON_FIELDS
+ROBUSTNESS_JSON_FIELDS = ("cost_p90_perturbed", "unstable_share", "disk_margin", "robustness")
 
 
-def to_markdown(rows, paper: bool = False) -> str:
-    """The rows as a Markdown table (with the paper's columns when ``paper``)."""
-    cols = [c for c in _columns(paper) if c.md is not None]
+def _columns(paper: bool, robustness: bool = False):
+    return [c for c in COLUMNS if (paper or not c.paper) and (robustness or not c.robust)]
+
+
+def to_markdown(rows, paper: bool = False, robustness: bool = False) -> str:
+    """The rows as a Markdown table (with the paper's columns when ``paper``, the robustness columns when
+    ``robustness``)."""
+    cols = [c for c in _columns(paper, robustness) if c.md is not None]
     head = "| " + " | ".join(c.md for c in cols) + " |\n|" + "---|" * len(cols) + "\n"
     body = []
     for r in rows:
-        cells = [_md_cost(r) if c.field == "cost" else c.md_fmt(c.value(r)) for c in cols]
+        cells = [_md_cost(r) if c.field == "cost" else _md_margin(r) if c.field == "disk_margin"
+                 else c.md_fmt(c.value(r)) for c in cols]
         body.append("| " + " | ".join(cells) + " |")
     return head + "\n".join(body) + "\n"
 
 
-def write_csv(fh, rows, paper: bool = False) -> None:
-    cols = sorted((c for c in _columns(paper) if c.csv is not None), key=lambda c: c.field != "key")
+def write_csv(fh, rows, paper: bool = False, robustness: bool = False) -> None:
+    cols = sorted((c for c in _columns(paper, robustness) if c.csv is not None), key=lambda c: c.field != "key")
     w = csv.writer(fh)
     w.writerow([c.csv for c in cols])
     for r in rows:
-        w.writerow([c.csv_fmt(r.cost if c.field == "cost" else c.value(r)) for c in cols])
+        w.writerow([c.csv_fmt(r.cost if c.field == "cost" else r.disk_margin if c.field == "disk_margin"
+                              else c.value(r)) for c in cols])
 
 
-def row_json(r: ComparisonRow) -> dict:
-    """The row's entry of ``results.json`` (with its ``status`` and ``warnings``)."""
-    return {k: list(r.warnings) if k == "warnings" else getattr(r, k) for k in JSON_FIELDS}
+def row_json(r: ComparisonRow, robustness: bool = False) -> dict:
+    """The row's entry of ``results.json`` (with its ``status`` and ``warnings``; with ``robustness``, the
+    robustness columns and the whole :meth:`kncontrol.RobustnessResult.to_dict` as ``robustness``)."""
+    out = {k: list(r.warnings) if k == "warnings" else getattr(r, k) for k in JSON_FIELDS}
+    if robustness:
+        out.update({k: getattr(r, k) for k in ROBUSTNESS_JSON_FIELDS})
+    return out

@@ -50,6 +50,9 @@ class Settings:
     regret: bool = True
     peer_budget: int | None = None
     regularization: float | str = "auto"      # the input-state models' ridge beta (kncontrol compare --regularization)
+    robustness: bool = False                  # each row on perturbed plants too (kncontrol compare --robustness)
+    perturb: float = 0.1
+    robustness_plants: int = 16
 
 
 @dataclass

@@ -409,10 +409,34 @@ def _simulate_row(strategy, bench, art, settings, X0, controller) -> dict:
     params = info.get("params")
     if params is None and isinstance(ctrl, ExplicitController):
         params = ctrl.params
-    return {"key": key, "states": np.array(states), "actions": np.array(actions), "times": np.array(times),
-            "failures": failures, "messages": messages[:20], "params": array_or_none(params),
-            "data": info.get("data"), "learn_s": info.get("learn_s"), "name": info.get("name"),
-            "note": info.get("note"), "build_s": build_s, "cpu_s": time.process_time() - c0}
+    out = {"key": key, "states": np.array(states), "actions": np.array(actions), "times": np.array(times),
+           "failures": failures, "messages": messages[:20], "params": array_or_none(params),
+           "data": info.get("data"), "learn_s": info.get("learn_s"), "name": info.get("name"),
+           "note": info.get("note"), "build_s": build_s}
+    if getattr(settings, "robustness", False):
+        out["robustness"] = row_robustness(ctrl, bench, settings, X0)
+    out["cpu_s"] = time.process_time() - c0
+    return out
+
+
+def row_robustness(ctrl, bench, settings, X0) -> dict:
+    """The row's controller on ``settings.robustness_plants`` plants of ``bench.plant_factory`` with the
+    nominal parameters scaled by factors uniform in ``1 +- settings.perturb`` (seed ``settings.seed``), from
+    the table's initial states and with its orbit cost (:func:`kncontrol.robustness`), in the row's task."""
+    from kncontrol.control.robust import robustness
+
+    if bench.plant_factory is None:
+        return {"note": f"benchmark {bench.name!r} has no plant_factory"}
+    t0 = time.perf_counter()
+    try:
+        res = robustness(ctrl, bench.plant_factory, bench.nominal_params, bench.orbit_cost, X0,
+                         perturb=settings.perturb, n=settings.robustness_plants, seed=settings.seed,
+                         steps=settings.steps)
+    except Exception as exc:  # noqa: BLE001 - a row whose robustness cannot be run keeps its table row
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    d = res.to_dict()
+    d["seconds"] = time.perf_counter() - t0
+    return d
 
 
 # ------------------------------------------------------------------ costs

@@ -3,7 +3,8 @@
 :func:`robustness` draws ``n`` plants ``plant_factory(nominal * f)``, each parameter scaled by its own
 factor ``f_i`` uniform in ``[1 - perturb, 1 + perturb]``, runs the controller (designed on the nominal
 plant and left unchanged) on each from the initial states ``x0``, and reports the quantiles of the
-closed-loop cost, the share of plants on which an orbit leaves the state box or diverges, and, for a
+closed-loop cost, the share of plants on which an orbit diverges or ends outside the state box (and the
+share on which one leaves the box at some step), and, for a
 controller that solves an optimisation at each step (an MPC), the share with a failed solve.
 
 :func:`disk_margin` linearises the plant and an explicit law at the equilibrium (the origin) with
@@ -191,7 +192,8 @@ class RobustnessResult:
 
     ``factors[k]`` scales the nominal parameters of plant ``k``; ``costs[k]`` is the geometric mean over the
     initial states of the orbit cost ``sum_{t=0}^{steps} x_t'Q x_t + a_t'R a_t`` on that plant (``inf`` if an
-    orbit's cost is not finite); ``unstable[k]``: an orbit left the plant's state box or was not finite;
+    orbit's cost is not finite); ``unstable[k]``: an orbit diverged (not finite) or ended outside the plant's
+    state box; ``left_box[k]``: an orbit was outside the box at some step (it may have come back);
     ``failed_solves[k]``: failed solves the controller recorded on that plant (``None`` for a controller
     without solve statistics). Quantiles are ``numpy.quantile`` (linear) over the ``n`` plants.
     """
@@ -204,12 +206,14 @@ class RobustnessResult:
     factors: np.ndarray = field(repr=False)
     costs: np.ndarray = field(repr=False)
     unstable: np.ndarray = field(repr=False)
+    left_box: np.ndarray = field(repr=False)
     failed_solves: np.ndarray | None = field(repr=False)
     nominal_cost: float
     cost_median: float
     cost_p90: float
     cost_worst: float
     unstable_share: float
+    left_box_share: float
     failed_solve_share: float | None
     disk_margin: DiskMargin | None = None
     margin_note: str | None = None
@@ -219,7 +223,8 @@ class RobustnessResult:
         dm = self.disk_margin.summary() if self.disk_margin is not None else f"no disk margin ({self.margin_note})"
         return (f"{self.n} plants, parameters x U[{1 - self.perturb:g}, {1 + self.perturb:g}] (seed {self.seed}): "
                 f"cost median {self.cost_median:.4g}, p90 {self.cost_p90:.4g}, worst {self.cost_worst:.4g} "
-                f"(nominal {self.nominal_cost:.4g}); unstable on {self.unstable_share:.0%}{fs}; {dm}")
+                f"(nominal {self.nominal_cost:.4g}); unstable on {self.unstable_share:.0%} (left the box on "
+                f"{self.left_box_share:.0%}){fs}; {dm}")
 
     def to_dict(self) -> dict:
         def num(v):
@@ -229,10 +234,11 @@ class RobustnessResult:
                 "nominal": list(self.nominal), "nominal_cost": num(self.nominal_cost),
                 "cost_median": num(self.cost_median), "cost_p90": num(self.cost_p90),
                 "cost_worst": num(self.cost_worst), "unstable_share": self.unstable_share,
+                "left_box_share": self.left_box_share,
                 "failed_solve_share": self.failed_solve_share,
                 "disk_margin": None if self.disk_margin is None else self.disk_margin.to_dict(),
                 "margin_note": self.margin_note, "costs": [num(c) for c in self.costs],
-                "unstable": [bool(u) for u in self.unstable],
+                "unstable": [bool(u) for u in self.unstable], "left_box": [bool(u) for u in self.left_box],
                 "failed_solves": None if self.failed_solves is None else [int(f) for f in self.failed_solves]}
 
 
@@ -252,7 +258,11 @@ def _solves(ctrl) -> bool:
 
 
 def closed_loop(controller, plant, X0: np.ndarray, steps: int, Q: np.ndarray, R: np.ndarray):
-    """``(orbit costs, left the box or not finite, failed solves)`` of ``controller`` on ``plant`` from ``X0``.
+    """``(orbit costs, unstable, left the box, failed solves)`` of ``controller`` on ``plant`` from ``X0``.
+
+    An orbit is *unstable* if a state or its cost is not finite or its final state is outside the plant's
+    state box; it *left the box* if a state was outside it at some step (an orbit started near the box's
+    edge can overshoot it and come back on the nominal plant too).
 
     ``steps + 1`` controller calls per orbit (the orbit cost has its final action), as the comparison
     table runs them; a Controller is reset before each orbit."""
@@ -276,9 +286,11 @@ def closed_loop(controller, plant, X0: np.ndarray, steps: int, Q: np.ndarray, R:
     with np.errstate(all="ignore"):
         cost = np.einsum("oti,ij,otj->o", S, Q, S) + np.einsum("oti,ij,otj->o", U, R, U)
         box = plant.x_bounds
-        inside = np.all((S >= box[:, 0]) & (S <= box[:, 1]), axis=(1, 2))
-    bad = ~np.isfinite(cost) | ~inside | ~np.all(np.isfinite(S), axis=(1, 2))
-    return cost, bad, failures
+        inside = (S >= box[:, 0]) & (S <= box[:, 1])
+    finite = np.isfinite(cost) & np.all(np.isfinite(S), axis=(1, 2))
+    unstable = ~finite | ~np.all(inside[:, -1], axis=1)           # diverged, or ended outside the box
+    left = ~finite | ~np.all(inside, axis=(1, 2))                # was outside the box at some step
+    return cost, unstable, left, failures
 
 
 def _geomean(c: np.ndarray) -> float:
@@ -387,16 +399,16 @@ def robustness(controller, plant_factory, nominal, cost, x0, *, perturb: float =
     X0, _ = as_batch(x0, "x0", plant0.n_states, allow_1d_as="point")
     Q, R = np.asarray(cost.Q, float), np.asarray(cost.R, float)
 
-    c0, _, _ = closed_loop(controller, plant0, X0, steps, Q, R)
+    c0, _, _, _ = closed_loop(controller, plant0, X0, steps, Q, R)
     factors = np.random.default_rng(seed).uniform(1.0 - perturb, 1.0 + perturb, (n, theta0.size))
-    costs, unstable, failed = np.empty(n), np.zeros(n, bool), np.zeros(n, int)
+    costs, unstable, left, failed = np.empty(n), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, int)
     for k in range(n):
         p = build(theta0 * factors[k])
         if (p.n_states, p.n_actions) != (plant0.n_states, plant0.n_actions):
             raise ValueError(f"plant_factory: plant {k} has {p.n_states} states and {p.n_actions} actions; the "
                              f"nominal one {plant0.n_states} and {plant0.n_actions}")
-        c, bad, f = closed_loop(controller, p, X0, steps, Q, R)
-        costs[k], unstable[k], failed[k] = _geomean(c), bool(np.any(bad)), f
+        c, bad, out, f = closed_loop(controller, p, X0, steps, Q, R)
+        costs[k], unstable[k], left[k], failed[k] = _geomean(c), bool(np.any(bad)), bool(np.any(out)), f
     solves = _solves(controller)
     dm, note = None, None
     if margins:
@@ -406,7 +418,7 @@ def robustness(controller, plant_factory, nominal, cost, x0, *, perturb: float =
             note = str(exc)
     return RobustnessResult(
         perturb=perturb, n=int(n), seed=int(seed), steps=int(steps), nominal=tuple(float(t) for t in theta0),
-        factors=factors, costs=costs, unstable=unstable, failed_solves=failed if solves else None,
+        factors=factors, costs=costs, unstable=unstable, left_box=left, failed_solves=failed if solves else None,
         nominal_cost=_geomean(c0), cost_median=_quantile(costs, 0.5), cost_p90=_quantile(costs, 0.9),
-        cost_worst=float(np.max(costs)), unstable_share=float(np.mean(unstable)),
+        cost_worst=float(np.max(costs)), unstable_share=float(np.mean(unstable)), left_box_share=float(np.mean(left)),
         failed_solve_share=float(np.mean(failed > 0)) if solves else None, disk_margin=dm, margin_note=note)
