@@ -79,10 +79,10 @@ def run_from_cli(args) -> int:
             raise UsageError(str(exc)) from None
     _check_common(args)
     robust = getattr(args, "robustness", False)
-    for flag, val in (("--perturb", getattr(args, "perturb", None)),
-                      ("--robustness-plants", getattr(args, "robustness_plants", None))):
+    for option, val in (("--perturb", getattr(args, "perturb", None)),
+                        ("--robustness-plants", getattr(args, "robustness_plants", None))):
         if val is not None and not robust:
-            raise UsageError(f"{flag} sets the robustness columns: add --robustness")
+            raise UsageError(f"{option} sets the robustness columns: add --robustness")
     try:
         bench = load_target(args.model)
     except BenchmarkTargetError as exc:

@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["ComparisonRow", "Column", "COLUMNS", "to_markdown", "write_csv", "row_json", "warning_notes", "fmt_time",
+__all__ = ["ComparisonRow", "Column", "COLUMNS", "ROBUSTNESS_COLUMNS", "robustness_notes", "to_markdown", "write_csv", "row_json", "warning_notes", "fmt_time",
            "fmt"]
 
 
@@ -240,12 +240,6 @@ COLUMNS = (
     Column("failures", "failures", "failures", md_fmt=_none_dash(str)),
     Column("params", "parameters", "params", md_fmt=_md_params, csv_fmt=_csv_params),
     Column("data", "data", "data", md_fmt=_none_dash(str), csv_fmt=lambda v: v or ""),
-    Column("cost_p90_perturbed", "cost p90 (perturbed)", "cost_p90_perturbed", md_fmt=fmt,
-           get=lambda r: r.cost_p90_perturbed, robust=True),
-    Column("unstable_share", "unstable", "unstable_share", md_fmt=fmt_pct, get=lambda r: r.unstable_share,
-           robust=True),
-    Column("disk_margin", "disk margin (gain, phase)", "disk_margin", md_fmt=lambda v: v,
-           csv_fmt=_csv_margin, get=lambda r: r, robust=True),
     Column("paper_cost", "paper cost", "paper_cost", md_fmt=lambda v: fmt(v, ".3f"), get=_paper("cost"),
            paper=True),
     Column("paper_time_per_step_s", "paper time", "paper_time_per_step_s", md_fmt=fmt_time,
@@ -256,6 +250,15 @@ COLUMNS = (
     Column("status", None, "status", get=lambda r: r.status),
     Column("reason", None, "reason", csv_fmt=lambda v: v or ""),
     Column("warnings", None, "warnings", csv_fmt=lambda v: "; ".join(v or ())),
+)
+# the robustness columns (``compare(..., robustness=True)``), placed after the "data" column
+ROBUSTNESS_COLUMNS = (
+    Column("cost_p90_perturbed", "cost p90 (perturbed)", "cost_p90_perturbed", md_fmt=fmt,
+           get=lambda r: r.cost_p90_perturbed, robust=True),
+    Column("unstable_share", "unstable", "unstable_share", md_fmt=fmt_pct, get=lambda r: r.unstable_share,
+           robust=True),
+    Column("disk_margin", "disk margin (gain, phase)", "disk_margin", md_fmt=lambda v: v,
+           csv_fmt=_csv_margin, get=lambda r: r, robust=True),
 )
 # the per-row fields of results.json, in order (the CSTR job's, then the new ones)
 JSON_FIELDS = ("key", "name", "cost", "cost_vs_lqr", "time_per_step_s", "max_time_per_step_s", "failures", "params",
@@ -268,7 +271,13 @@ ROBUSTNESS_JSON_FIELDS = ("cost_p90_perturbed", "unstable_share", "disk_margin",
 
 
 def _columns(paper: bool, robustness: bool = False):
-    return [c for c in COLUMNS if (paper or not c.paper) and (robustness or not c.robust)]
+    cols = []
+    for c in COLUMNS:
+        if paper or not c.paper:
+            cols.append(c)
+        if robustness and c.field == "data":
+            cols.extend(ROBUSTNESS_COLUMNS)
+    return cols
 
 
 def to_markdown(rows, paper: bool = False, robustness: bool = False) -> str:
