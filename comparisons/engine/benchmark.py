@@ -17,6 +17,7 @@ import importlib.util
 import pickle
 import re
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -77,6 +78,11 @@ class Benchmark:
         ``notes(result) -> str``: text printed under the table (default: what the cost is).
     description : str
         One line for ``kncontrol compare --list``.
+    plant_factory : callable, optional
+        ``plant_factory(theta) -> kncontrol.Plant``: the plant for a parameter vector (same coordinates),
+        for the robustness columns (``kncontrol compare --robustness``, :func:`kncontrol.robustness`).
+    nominal_params : array_like (n_params,), optional
+        The nominal parameters (with ``plant_factory``; both or neither).
     """
 
     plant: Any
@@ -95,6 +101,8 @@ class Benchmark:
     default_peers: bool = True
     notes: Callable | None = None
     description: str = ""
+    plant_factory: Callable | None = None
+    nominal_params: Any = None
 
     def __post_init__(self):
         from kncontrol.policies.family import PolicyFamily
@@ -150,6 +158,18 @@ class Benchmark:
             raise TypeError(f"Benchmark: notes must be callable notes(result) -> str or None; got {self.notes!r}")
         if self.strategies is not None:
             put(self, "strategies", tuple(self.strategies))
+        if (self.plant_factory is None) != (self.nominal_params is None):
+            raise ValueError("Benchmark: plant_factory and nominal_params go together (give both or neither); got "
+                             f"plant_factory={self.plant_factory!r}, nominal_params={self.nominal_params!r}")
+        if self.plant_factory is not None:
+            if not callable(self.plant_factory):
+                raise TypeError(f"Benchmark: plant_factory must be callable plant_factory(theta) -> Plant; "
+                                f"got {type(self.plant_factory).__name__}")
+            theta = np.asarray(self.nominal_params, dtype=float)
+            if theta.ndim != 1 or theta.size == 0 or not np.all(np.isfinite(theta)):
+                raise ValueError(f"Benchmark: nominal_params must be a non-empty 1-D array of finite numbers; "
+                                 f"got {self.nominal_params!r}")
+            put(self, "nominal_params", theta)
 
     # ---------------------------------------------------------------- states
     def initial_states(self, orbits: int | None = None, seed: int | None = None) -> np.ndarray:
@@ -255,6 +275,10 @@ def with_source(benchmark: Benchmark, source: BenchmarkSource) -> Benchmark:
 def load_target(target: str) -> Benchmark:
     """A registered benchmark name, or ``path/to/file.py:function`` (called with no argument).
 
+    The file is loaded the way ``python file.py`` would run it: its own directory is first on
+    ``sys.path`` while the file runs and while the function is called, so it can import a module
+    beside it (``sys.path`` is restored afterwards; worker processes load it the same way).
+
     Raises :class:`BenchmarkTargetError` with one line naming the file or the function and
     what was expected.
 
@@ -291,7 +315,8 @@ def load_target(target: str) -> Benchmark:
         module = importlib.util.module_from_spec(spec)
         sys.modules[modname] = module
         try:
-            spec.loader.exec_module(module)
+            with _file_directory_first(resolved):
+                spec.loader.exec_module(module)
         except Exception as exc:  # noqa: BLE001 - the user's file: one line naming it
             del sys.modules[modname]
             raise BenchmarkTargetError(f"benchmark file {path!r} could not be loaded: "
@@ -306,7 +331,8 @@ def load_target(target: str) -> Benchmark:
         raise BenchmarkTargetError(f"benchmark target {target!r}: {func!r} is a {type(fn).__name__}, "
                                    "expected a function returning a comparisons.Benchmark")
     try:
-        bench = fn()
+        with _file_directory_first(resolved):       # a lazy import inside the function finds its siblings too
+            bench = fn()
     except Exception as exc:  # noqa: BLE001
         raise BenchmarkTargetError(f"benchmark function {func!r} of {path!r} raised "
                                    f"{type(exc).__name__}: {_one_line(exc)}") from exc
@@ -314,6 +340,18 @@ def load_target(target: str) -> Benchmark:
         raise BenchmarkTargetError(f"benchmark function {func!r} of {path!r} returned a {type(bench).__name__}; "
                                    "expected a comparisons.Benchmark")
     return with_source(bench, BenchmarkSource("file", (str(resolved), func)))
+
+
+@contextmanager
+def _file_directory_first(file: Path):
+    """The file's own directory first on ``sys.path`` (as ``python file.py`` runs it), for the block only:
+    ``sys.path`` is restored afterwards (a module imported from there stays in ``sys.modules``)."""
+    saved = list(sys.path)
+    sys.path.insert(0, str(file.parent))
+    try:
+        yield
+    finally:
+        sys.path[:] = saved
 
 
 def _registered(name: str) -> Benchmark:

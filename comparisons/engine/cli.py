@@ -78,10 +78,18 @@ def run_from_cli(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
     _check_common(args)
+    robust = getattr(args, "robustness", False)
+    for option, val in (("--perturb", getattr(args, "perturb", None)),
+                        ("--robustness-plants", getattr(args, "robustness_plants", None))):
+        if val is not None and not robust:
+            raise UsageError(f"{option} sets the robustness columns: add --robustness")
     try:
         bench = load_target(args.model)
     except BenchmarkTargetError as exc:
         raise UsageError(str(exc)) from None
+    if robust and bench.plant_factory is None:
+        raise UsageError(f"--robustness: benchmark {bench.name!r} has no plant_factory and nominal_params (give "
+                         "them to its Benchmark)")
     if keys:
         known = [s.key for s in strategy_set(bench)]
         bad = sorted(set(keys) - set(known))
@@ -96,7 +104,10 @@ def run_from_cli(args) -> int:
     kwargs = dict(strategies="default" if keys is None else keys, workers=args.workers, dask=args.dask,
                   cache=args.cache, peers=args.peers, extended=args.extended, orbits=args.orbits, steps=args.steps,
                   m=args.m, n_candidates=args.candidates, figures=not args.no_figures,
-                  full_propagator=args.full_propagator)
+                  full_propagator=args.full_propagator, regularization=args.regularization)
+    if robust:
+        kwargs.update(robustness=True, perturb=0.1 if args.perturb is None else args.perturb,
+                      robustness_plants=16 if args.robustness_plants is None else args.robustness_plants)
     if args.sweep is not None:
         from comparisons.engine.outputs import sweep
 
@@ -107,7 +118,7 @@ def run_from_cli(args) -> int:
     res = compare(bench, out=out, seed=args.seed, **kwargs)
     print(res.to_markdown())
     print(f"[compare] wrote {Path(out) / 'table.md'}, table.csv, results.json, "
-          f"{'' if args.no_figures else 'orbits.png, '}run.log ({res.seconds['total']:.1f} s)")
+          f"{'' if args.no_figures else 'orbits.png, '}run.log, run_log.json ({res.seconds['total']:.1f} s)")
     return 0
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,9 @@ def write_outputs(res, out, figures: bool, log_lines: list) -> Path:
     """Write ``table.md``, ``table.csv``, ``results.json``, ``run_log.json``, ``run.log`` and ``orbits.png``."""
     out = prepare_out(out)
     write_text(out / "table.md", res.to_markdown())
-    atomic_write(out / "table.csv", lambda fh: write_csv(fh, res.rows, paper=res.benchmark.paper is not None))
+    robust = bool(getattr(res.settings, "robustness", False))
+    atomic_write(out / "table.csv", lambda fh: write_csv(fh, res.rows, paper=res.benchmark.paper is not None,
+                                                         robustness=robust))
     write_json(out / "results.json", res.to_dict())
     s = res.settings
     write_json(out / "run_log.json", {"benchmark": res.benchmark.name, "settings": s.__dict__,
@@ -51,6 +54,15 @@ def write_outputs(res, out, figures: bool, log_lines: list) -> Path:
 def orbit_figure(res, path):
     """Phase portraits of every row (two-state plants), else the state norm over time."""
     plt = pyplot()
+    fig = orbit_axes(res, plt)
+    try:
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110), binary=True)
+    finally:
+        plt.close(fig)
+
+
+def orbit_axes(res, plt):
+    """The figure of :func:`orbit_figure` (one panel per row, its name as the title, wrapped to fit)."""
     keys = [k for k in res.orbits if "states" in res.orbits[k]]
     n = len(keys)
     cols = 4
@@ -72,7 +84,8 @@ def orbit_figure(res, path):
             a.plot(0, 0, "r+", ms=8)
             a.set_xlim(1.08 * box[0, 0], 1.08 * box[0, 1])
             a.set_ylim(1.08 * box[1, 0], 1.08 * box[1, 1])
-        a.set_title(names.get(k, k), fontsize=9)
+        # a long row name wraps onto a second line instead of running past the panel
+        a.set_title(textwrap.fill(names.get(k, k), 44), fontsize=9)
     for a in axs.ravel()[n:]:
         a.axis("off")
     for a in axs[-1]:
@@ -80,10 +93,7 @@ def orbit_figure(res, path):
     for a in axs[:, 0]:
         a.set_ylabel("x2" if phase else "|x_t|")
     fig.tight_layout()
-    try:
-        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110), binary=True)
-    finally:
-        plt.close(fig)
+    return fig
 
 
 # -------------------------------------------------------------------- sweep

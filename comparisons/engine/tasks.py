@@ -140,7 +140,11 @@ def learn_input_state(bench, settings, deps, cached, *, kernel):
 
     data = sample_open_loop(bench.plant, settings.m, method="uniform", seed=settings.seed + 7)
     k = RadialKernel(k=2) if kernel == "radial" else LinearRadialKernel(k=2)
-    out, hit = cached(data.data_hash(), lambda: InputStateKoopman(state_kernel=k).fit(data), _context(kernel))
+    beta = getattr(settings, "regularization", "auto")
+    # the default's context is the one it always had, so that existing cache entries still match
+    ctx = _context(kernel) if isinstance(beta, str) else _context(kernel, float(beta))
+    out, hit = cached(data.data_hash(), lambda: fit_input_state(InputStateKoopman(state_kernel=k, regularization=beta),
+                                                                 data, f"ol_{kernel}"), ctx)
     # spurious growing modes of the lifted recursion (the plant's sampled linearisation has its own radius);
     # a diagnostic: if it fails, the model is still good
     try:
@@ -149,6 +153,30 @@ def learn_input_state(bench, settings, deps, cached, *, kernel):
     except Exception as exc:  # noqa: BLE001
         info = {"lifted_spectral_radius": None, "diagnostic_error": f"{type(exc).__name__}: {exc}"}
     return out, info, hit
+
+
+ILL_CONDITIONED = "ill-conditioned"
+
+
+def fit_input_state(model, data, task: str):
+    """``model.fit(data)``, with the fit's ill-conditioned-Gram RuntimeWarning re-issued so that it names
+    the option that acts on it: ``InputStateKoopman(regularization=...)`` from Python, ``kncontrol compare
+    --regularization BETA`` on the command line (the ridge the fit used is in the message)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        fitted = model.fit(data)
+    for w in caught:
+        msg = str(w.message)
+        if issubclass(w.category, RuntimeWarning) and ILL_CONDITIONED in msg:
+            beta = getattr(fitted, "regularization_", None)
+            used = "" if beta is None else f" (this fit used beta = {beta:.3g}"
+            used += "" if not used else (", chosen by leave-one-out)" if model.regularization == "auto" else ")")
+            warnings.warn(f"{task}: {msg}{used}: pass a larger regularization=BETA to InputStateKoopman, or "
+                          f"run kncontrol compare with --regularization BETA (e.g. 1e-8) for the input-state rows",
+                          RuntimeWarning, stacklevel=2)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return fitted
 
 
 def learn_ol_synthesis(bench, settings, deps, cached, *, family, formulation, model="ol_linear_radial"):
@@ -381,10 +409,34 @@ def _simulate_row(strategy, bench, art, settings, X0, controller) -> dict:
     params = info.get("params")
     if params is None and isinstance(ctrl, ExplicitController):
         params = ctrl.params
-    return {"key": key, "states": np.array(states), "actions": np.array(actions), "times": np.array(times),
-            "failures": failures, "messages": messages[:20], "params": array_or_none(params),
-            "data": info.get("data"), "learn_s": info.get("learn_s"), "name": info.get("name"),
-            "note": info.get("note"), "build_s": build_s, "cpu_s": time.process_time() - c0}
+    out = {"key": key, "states": np.array(states), "actions": np.array(actions), "times": np.array(times),
+           "failures": failures, "messages": messages[:20], "params": array_or_none(params),
+           "data": info.get("data"), "learn_s": info.get("learn_s"), "name": info.get("name"),
+           "note": info.get("note"), "build_s": build_s}
+    if getattr(settings, "robustness", False):
+        out["robustness"] = row_robustness(ctrl, bench, settings, X0)
+    out["cpu_s"] = time.process_time() - c0
+    return out
+
+
+def row_robustness(ctrl, bench, settings, X0) -> dict:
+    """The row's controller on ``settings.robustness_plants`` plants of ``bench.plant_factory`` with the
+    nominal parameters scaled by factors uniform in ``1 +- settings.perturb`` (seed ``settings.seed``), from
+    the table's initial states and with its orbit cost (:func:`kncontrol.robustness`), in the row's task."""
+    from kncontrol.control.robust import robustness
+
+    if bench.plant_factory is None:
+        return {"note": f"benchmark {bench.name!r} has no plant_factory"}
+    t0 = time.perf_counter()
+    try:
+        res = robustness(ctrl, bench.plant_factory, bench.nominal_params, bench.orbit_cost, X0,
+                         perturb=settings.perturb, n=settings.robustness_plants, seed=settings.seed,
+                         steps=settings.steps)
+    except Exception as exc:  # noqa: BLE001 - a row whose robustness cannot be run keeps its table row
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    d = res.to_dict()
+    d["seconds"] = time.perf_counter() - t0
+    return d
 
 
 # ------------------------------------------------------------------ costs
