@@ -217,9 +217,16 @@ PEER_ROWS = (
     ("edmdc_mpc", "edmdc-mpc", "EDMD with control (pykoop), linear MPC (OSQP)", "edmdc", "pykoop"),
     ("direct_tpe", "direct-tpe", "Direct policy search on the simulator (optuna TPE)", None, "optuna"),
     ("direct_cma", "direct-cma", "Direct policy search on the simulator (CMA-ES)", None, "cma"),
+    # the same-job peers (issue 24): rows with --peers --extended (the CSTR) or --extended (benchmarks whose
+    # default set holds the peers), so that no default set changes
+    ("deepc", "deepc", "DeePC (deepctools), regularised: lambda_g=1, lambda_y=1e4", None, "deepctools"),
+    ("gp_tuned", "gp-tuned", "GP dynamics (scikit-learn), gains tuned by CMA-ES on the GP mean", "gp", "sklearn"),
+    ("direct_bo", "direct-bo", "Direct policy search on the simulator (Bayesian optimisation, GP-EI)", None,
+     "bayes_opt"),
 )
 PEERS = tuple(r[0] for r in PEER_ROWS)
-_TUNED = ("sindy-tuned", "direct-tpe", "direct-cma")      # they tune a family's parameters
+_TUNED = ("sindy-tuned", "direct-tpe", "direct-cma", "gp-tuned", "direct-bo")      # they tune a family's parameters
+_OPT_IN = ("deepc", "gp-tuned", "direct-bo")      # flagged extended as well as peer
 
 
 def peer_applicable(bench, *, peer, library):
@@ -243,20 +250,25 @@ def build_peer(art, bench, settings, *, peer, model):
         kw["model"] = art[f"peer_{model}"]
     if peer in _TUNED and settings.peer_budget is not None:
         kw["budget"] = settings.peer_budget
+    if peer == "deepc":             # KN's data budget: m transitions, in open-loop trajectories from the x0 box
+        kw.update(budget=settings.m, horizon=settings.horizon, x0_box=bench.x0_box, excitation=0.3)
+    elif peer == "gp-tuned":        # rollouts of the GP mean from the states KN's synthesis starts from
+        kw["x0"] = bench.synthesis_states(settings.seed)
     ctrl, info = builders[peer](bench.plant, bench.cost, fam, None, **kw)
     return ctrl, {k: info[k] for k in ("data", "learn_s", "params") if k in info}
 
 
 def peer_strategies(bench) -> list:
     """The peers' rows (flagged ``peer``): SINDy (LQR, NMPC, tuned gains), EDMDc (LQR, linear MPC) and
-    direct policy search; the SINDy and EDMDc models are learned once (:func:`peer_model_task`)."""
+    direct policy search; the SINDy, EDMDc and GP models are learned once (:func:`peer_model_task`). DeePC,
+    GP policy search and Bayesian optimisation are flagged ``extended`` too (``--peers --extended``)."""
     out = []
     for key, peer, name, model, library in PEER_ROWS:
         needs = () if model is None else (peer_model_task(model),)
         out.append(Strategy(key, name, partial(build_peer, peer=peer, model=model), needs=needs,
                             applicable=partial(peer_applicable, peer=peer, library=library),
                             data="rollouts" if model is None else CLOSED_LOOP, peer=True,
-                            weight=20.0 if peer in _TUNED else 3.0))
+                            extended=peer in _OPT_IN, weight=20.0 if peer in _TUNED else 3.0))
     return out
 
 

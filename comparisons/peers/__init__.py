@@ -37,24 +37,31 @@ Peers (:data:`PEERS`, name -> function):
 ``edmdc-mpc``             pykoop EDMDc, Korda–Mezić condensed linear MPC (OSQP)
 ``direct-tpe``            family's parameters by optuna TPE on plant rollouts
 ``direct-cma``            family's parameters by CMA-ES (pycma) on plant rollouts
+``direct-bo``             family's parameters by Bayesian optimisation (bayesian-optimization, GP-EI)
+``deepc``                 regularised DeePC (deepctools) on open-loop trajectories
+``gp-tuned``              scikit-learn GP dynamics, family's parameters tuned by CMA-ES on its mean
 ========================  ===========================================================
 
 The peer libraries come with the ``peers`` extra (``pip install
-'kncontrol[peers]'``): pysindy, pykoop, optuna, cma.
+'kncontrol[peers]'``): pysindy, pykoop, optuna, cma, deepctools,
+bayesian-optimization (scikit-learn comes with it).
 """
 from __future__ import annotations
 
 from functools import partial
 
 from ._common import PeerController, PeerInputError
+from .deepc import DeePCController, build_deepc, sample_trajectories_open_loop
 from .edmdc import LiftedModel, build_edmdc_lqr, build_edmdc_mpc, fit_edmdc
+from .gp_policy import GPModel, build_gp_tuned, fit_gp
 from .lifted_mpc import CondensedLiftedMPC
 from .policy_search import build_direct_search, closed_loop_cost
 from .sindy import SindyModel, build_sindy_lqr, build_sindy_nmpc, build_sindy_tuned, fit_sindy
 
 __all__ = ["PEERS", "PeerController", "PeerInputError", "SindyModel", "LiftedModel", "CondensedLiftedMPC",
            "fit_sindy", "fit_edmdc", "build_sindy_lqr", "build_sindy_nmpc", "build_sindy_tuned",
-           "build_edmdc_lqr", "build_edmdc_mpc", "build_direct_search", "closed_loop_cost"]
+           "build_edmdc_lqr", "build_edmdc_mpc", "build_direct_search", "closed_loop_cost", "DeePCController",
+           "build_deepc", "sample_trajectories_open_loop", "GPModel", "fit_gp", "build_gp_tuned"]
 
 PEERS = {
     "sindy-lqr": build_sindy_lqr,
@@ -64,4 +71,7 @@ PEERS = {
     "edmdc-mpc": build_edmdc_mpc,
     "direct-tpe": partial(build_direct_search, method="tpe"),
     "direct-cma": partial(build_direct_search, method="cma"),
+    "direct-bo": partial(build_direct_search, method="bo"),
+    "deepc": build_deepc,
+    "gp-tuned": build_gp_tuned,
 }

@@ -7,8 +7,12 @@ What a user with a simulator and no model would do: treat the closed-loop cost
 
 as a black box over the family's box and hand it to a well-kept
 derivative-free optimiser: optuna's TPE sampler (``method="tpe"``,
-multivariate, seeded) or CMA-ES from ``cma`` (``method="cma"``, on the box
-scaled to the unit cube, seeded). Each evaluation of ``J`` is one batched
+multivariate, seeded), CMA-ES from ``cma`` (``method="cma"``, on the box
+scaled to the unit cube, seeded) or Bayesian optimisation from
+``bayesian-optimization`` (``method="bo"``: a Gaussian process with a
+Matérn-5/2 kernel and expected improvement, seeded; it models
+``-log J``, which has the same maximiser and a range a GP can fit, with a
+diverging law's cost capped at ``DIVERGED``). Each evaluation of ``J`` is one batched
 :meth:`kncontrol.Plant.simulate` of all ``n`` initial states: ``n``
 rollouts of ``T`` steps, and the budget is counted in those rollouts. It is
 the same ``J`` that :func:`kncontrol.best_in_family` minimises with exact
@@ -30,7 +34,7 @@ from ._common import (PeerController, PeerInputError, check_family, check_int, c
 
 __all__ = ["build_direct_search", "closed_loop_cost", "METHODS", "DIVERGED"]
 
-METHODS = ("tpe", "cma")
+METHODS = ("tpe", "cma", "bo")
 DIVERGED = 1e30     # the objective's value for a non-finite cost (a diverging law), finite for the optimisers
 
 
@@ -92,8 +96,30 @@ def _cma(objective, lo, hi, n_trials, seed, sigma0):
     return best_v, float(best_J), used
 
 
+def _bo(objective, lo, hi, n_trials, seed, n_initial=None, xi=0.01):
+    bayes_opt = import_peer("bayes_opt")
+    names = [f"v{i}" for i in range(lo.size)]
+    acq = bayes_opt.acquisition.ExpectedImprovement(xi=xi)    # seeded through the optimiser
+    opt = bayes_opt.BayesianOptimization(f=None, pbounds={nm: (float(a), float(b)) for nm, a, b in zip(names, lo, hi)},
+                                         acquisition_function=acq, random_state=seed, verbose=0,
+                                         allow_duplicate_points=True)
+    # space-filling start: as many random points as parameters plus one (at least 2, at most a quarter)
+    n_initial = min(n_trials, max(2, lo.size + 1)) if n_initial is None else min(n_trials, n_initial)
+    best_v, best_J = None, np.inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # sklearn's GP warns about length scales at their bounds
+        for i in range(n_trials):
+            params = opt.random_sample(1)[0] if i < n_initial else opt.suggest()
+            v = np.array([params[nm] for nm in names], float)
+            J = objective(v)
+            if J < best_J:
+                best_v, best_J = v, J
+            opt.register(params, -np.log(min(max(J, 1e-300), DIVERGED)))
+    return best_v, float(best_J), n_trials
+
+
 def build_direct_search(plant, cost, family=None, snapshots=None, *, seed: int = 0, budget: int = 2400,
-                        x0=None, n_x0: int = 12, method: str = "tpe", sigma0: float = 0.3):
+                        x0=None, n_x0: int = 12, method: str = "tpe", sigma0: float = 0.3, xi: float = 0.01):
     """Tune the family's parameters by black-box search on rollouts of the true plant.
 
     Parameters
@@ -115,18 +141,22 @@ def build_direct_search(plant, cost, family=None, snapshots=None, *, seed: int =
     x0 : array_like (n, n_states), optional
         Initial states of the objective; by default ``n_x0`` states drawn
         uniformly from the plant's box with ``seed``.
-    method : {"tpe", "cma"}
-        optuna's multivariate TPE sampler, or CMA-ES (pycma).
+    method : {"tpe", "cma", "bo"}
+        optuna's multivariate TPE sampler, CMA-ES (pycma), or Bayesian
+        optimisation (bayesian-optimization: GP, expected improvement).
     sigma0 : float, default 0.3
         CMA-ES's initial step on the box scaled to the unit cube.
+    xi : float, default 0.01
+        Expected improvement's exploration margin (``method="bo"``), on ``-log J``.
 
     Returns
     -------
     controller : PeerController
-        The law ``u(x | v*)`` (batch-capable), name ``"direct-tpe"`` or ``"direct-cma"``.
+        The law ``u(x | v*)`` (batch-capable), name ``"direct-tpe"``, ``"direct-cma"`` or ``"direct-bo"``.
     info : dict
         ``data`` (``"<r> rollouts of <T> steps"``), ``rollouts``, ``evaluations``,
-        ``learn_s``, ``params`` (``v*``), ``search_cost`` (``J(v*)``), ``method``, ``x0``.
+        ``learn_s``, ``params`` (``v*``), ``search_cost`` (``J(v*)``), ``method``, ``x0``,
+        ``history`` (``J`` of every evaluation, in order: the sample-efficiency curve).
     """
     where = "build_direct_search"
     t0 = time.perf_counter()
@@ -140,6 +170,7 @@ def build_direct_search(plant, cost, family=None, snapshots=None, *, seed: int =
     if method not in METHODS:
         raise PeerInputError(f"{where}: method must be one of {METHODS}; got {method!r}")
     sigma0 = check_real(sigma0, "sigma0", where)
+    xi = check_real(xi, "xi", where, strict=False)
     X0 = initial_states(plant, x0, where, n_x0=n_x0, seed=seed)
     n_trials = budget // X0.shape[0]
     if n_trials < 1:
@@ -155,8 +186,10 @@ def build_direct_search(plant, cost, family=None, snapshots=None, *, seed: int =
 
     if method == "tpe":
         v, J, used = _tpe(objective, lo, hi, n_trials, seed)
-    else:
+    elif method == "cma":
         v, J, used = _cma(objective, lo, hi, n_trials, seed, sigma0)
+    else:
+        v, J, used = _bo(objective, lo, hi, n_trials, seed, xi=xi)
     v = np.clip(v, lo, hi)
     name = f"direct-{method}"
     ctrl = family.fixed(v, name=name)
