@@ -122,6 +122,7 @@ nav:
       - CSTR synthesis (§5.3): studies/cstr-synthesis.md
       - Comparison table (Table 1): studies/compare.md
       - Benchmark suite: studies/suite.md
+      - Sample efficiency of the peers: studies/sample_efficiency.md
       - NMPC against LQR: nmpc_vs_lqr.md
       - Koopman MPC: koopman_mpc.md
       - Landau–Stuart motivation (§1.1–1.2): studies/landau-stuart.md

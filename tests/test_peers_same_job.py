@@ -162,3 +162,11 @@ def test_bayesian_optimisation_reaches_the_closed_form_optimum():
     assert ctrl.name == "direct-bo" and len(info["history"]) == 16
     again = PEERS["direct-bo"](p, cost, fam, x0=X0, budget=32, seed=0)[1]["params"]
     assert np.array_equal(again, info["params"])             # seeded
+
+
+def test_sample_efficiency_curve_and_first_hit():
+    from comparisons.studies.sample_efficiency import curve, first_within
+
+    reg = curve([2.0, np.inf, 1.5, 1.009, 1.2, 1.0], 1.0)       # best so far / J* - 1, a diverged one in it
+    np.testing.assert_allclose(reg, [1.0, 1.0, 0.5, 0.009, 0.009, 0.0], rtol=0, atol=1e-15)
+    assert first_within(reg) == 4 and first_within(reg, 0.0) == 6 and first_within(reg[:3]) is None

@@ -164,7 +164,7 @@ def build_gp_tuned(plant, cost, family=None, snapshots=None, *, seed: int = 0, b
     info : dict
         ``data``, ``learn_s``, ``params``, ``model``, ``model_cost`` (``J_gp(v*)``), ``model_evaluations``.
     """
-    from .policy_search import DIVERGED, _cma
+    from .policy_search import DIVERGED, cma_search
 
     where = "build_gp_tuned"
     t0 = time.perf_counter()
@@ -185,7 +185,7 @@ def build_gp_tuned(plant, cost, family=None, snapshots=None, *, seed: int = 0, b
         J = gp_rollout_cost(model, family, cost, np.clip(v, lo, hi), X0, a_bounds)
         return J if np.isfinite(J) else DIVERGED
 
-    v, J, used = _cma(objective, lo, hi, budget, seed, sigma0)
+    v, J, used = cma_search(objective, lo, hi, budget, seed, sigma0)
     v = np.clip(v, lo, hi)
     ctrl = family.fixed(v, name="gp-tuned")
     info = {"data": f"{model.n_snapshots} snapshots", "learn_s": time.perf_counter() - t0 + model.learn_s,

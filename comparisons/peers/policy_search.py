@@ -32,7 +32,7 @@ import numpy as np
 from ._common import (PeerController, PeerInputError, check_family, check_int, check_plant_cost, check_real,
                       check_seed, import_peer, initial_states)
 
-__all__ = ["build_direct_search", "closed_loop_cost", "METHODS", "DIVERGED"]
+__all__ = ["build_direct_search", "closed_loop_cost", "cma_search", "METHODS", "DIVERGED"]
 
 METHODS = ("tpe", "cma", "bo")
 DIVERGED = 1e30     # the objective's value for a non-finite cost (a diverging law), finite for the optimisers
@@ -68,7 +68,9 @@ def _tpe(objective, lo, hi, n_trials, seed):
     return np.array([best.params[nm] for nm in names]), float(best.value), len(study.trials)
 
 
-def _cma(objective, lo, hi, n_trials, seed, sigma0):
+def cma_search(objective, lo, hi, n_trials, seed, sigma0):
+    """CMA-ES (pycma) on the box ``[lo, hi]`` scaled to the unit cube: ``(best v, best J, evaluations)``;
+    whole populations within ``n_trials`` evaluations, ``cma`` seeded from ``seed``."""
     cma = import_peer("cma")
     width = hi - lo
     # cma reads seed 0 (and None) as "seed from the clock": derive a non-zero seed from ours
@@ -91,7 +93,7 @@ def _cma(objective, lo, hi, n_trials, seed, sigma0):
             used += len(Z)
             es.tell(Z, vals)
     if best_v is None:
-        raise PeerInputError(f"build_direct_search: budget allows {n_trials} evaluations, fewer than one "
+        raise PeerInputError(f"CMA-ES: the budget allows {n_trials} evaluations, fewer than one "
                              f"CMA-ES population ({es.popsize}); raise budget")
     return best_v, float(best_J), used
 
@@ -187,7 +189,7 @@ def build_direct_search(plant, cost, family=None, snapshots=None, *, seed: int =
     if method == "tpe":
         v, J, used = _tpe(objective, lo, hi, n_trials, seed)
     elif method == "cma":
-        v, J, used = _cma(objective, lo, hi, n_trials, seed, sigma0)
+        v, J, used = cma_search(objective, lo, hi, n_trials, seed, sigma0)
     else:
         v, J, used = _bo(objective, lo, hi, n_trials, seed, xi=xi)
     v = np.clip(v, lo, hi)
