@@ -13,7 +13,8 @@ package installs beside numpy 2):
    ``normalize_y=True``. The hyperparameters are fitted by sklearn's
    maximum marginal likelihood (seeded restarts) on a seeded subset of
    ``n_hyper`` rows, then every GP is refitted on all rows with those
-   hyperparameters fixed (the ``O(m^3)`` marginal-likelihood optimisation on
+   hyperparameters fixed (with more diagonal jitter if its Gram matrix is not
+   numerically positive definite) (the ``O(m^3)`` marginal-likelihood optimisation on
    all ``m`` rows is what sparse GPs avoid; this keeps its cost fixed).
 2. **Policy search** (:func:`build_gp_tuned`): the family's parameters tuned
    by CMA-ES (``cma``, on the box scaled to the unit cube) on rollouts of
@@ -102,17 +103,32 @@ def fit_gp(plant, snapshots, *, n_hyper: int = 300, n_restarts: int = 1, seed: i
     gps, kernels = [], []
     for i in range(plant.n_states):
         k0 = (kern.ConstantKernel(1.0, (1e-4, 1e4)) * kern.RBF(np.ones(nz), (1e-2, 1e3))
-              + kern.WhiteKernel(1e-6, (1e-12, 1e-1)))
+              + kern.WhiteKernel(1e-6, (1e-8, 1e-1)))     # noise >= 1e-8 of the targets' variance
         gp = gpm.GaussianProcessRegressor(k0, normalize_y=True, n_restarts_optimizer=n_restarts,
                                           random_state=seed + i)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")          # ConvergenceWarning: a hyperparameter at its bound
             gp.fit(Z[sub], D[sub, i])
-            final = gpm.GaussianProcessRegressor(gp.kernel_, normalize_y=True, optimizer=None).fit(Z, D[:, i])
+            final = _refit(gpm, gp.kernel_, Z, D[:, i])
         gps.append(final)
         kernels.append(str(gp.kernel_))
     return GPModel(tuple(gps), center, scale, plant.n_states, plant.n_actions, s.n, tuple(kernels),
                    time.perf_counter() - t0)
+
+
+def _refit(gpm, kernel, Z, d):
+    """The GP on all rows with the fitted kernel; if its Gram matrix is not numerically positive definite
+    (near-duplicate rows, noise at its bound), with sklearn's ``alpha`` jitter raised 100-fold at a time."""
+    from numpy.linalg import LinAlgError
+
+    last = None
+    for alpha in (1e-10, 1e-8, 1e-6, 1e-4):
+        try:
+            return gpm.GaussianProcessRegressor(kernel, alpha=alpha, normalize_y=True, optimizer=None).fit(Z, d)
+        except (LinAlgError, ValueError) as exc:
+            last = exc
+    raise PeerInputError(f"fit_gp: the GP's Gram matrix on {Z.shape[0]} rows is not positive definite even with "
+                         f"jitter 1e-4 ({last})")
 
 
 def gp_rollout_cost(model: GPModel, family, cost, v, X0, a_bounds) -> float:
