@@ -16,13 +16,14 @@ signatures), so no code needs ``hasattr`` probing.
 """
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Controller", "ControllerStats", "PredictionModel"]
+__all__ = ["Controller", "ControllerStats", "PolicyFamilyType", "PredictionModel"]
 
 
 @dataclass
@@ -205,3 +206,36 @@ class PredictionModel(Protocol):
     def step(self, x, a) -> np.ndarray: ...
 
     def linearize(self): ...
+
+
+class PolicyFamilyType(abc.ABC):
+    """The nominal type of a policy family: :class:`~kncontrol.PolicyFamily` registers as one.
+
+    Code that only checks that it was given a family, or rebuilds one from its ``to_dict``
+    (:class:`~kncontrol.ExplicitController`), goes through this type, so it need not import the module
+    that builds families, which builds explicit controllers (``PolicyFamily.fixed``): the two modules
+    import in one direction only.
+
+    Examples
+    --------
+    >>> from kncontrol import PolicyFamily
+    >>> fam = PolicyFamily.linear(1, [(-1, 1)])
+    >>> isinstance(fam, PolicyFamilyType), isinstance(object(), PolicyFamilyType)
+    (True, False)
+    >>> PolicyFamilyType.from_dict(fam.to_dict()).name == fam.name
+    True
+    """
+
+    _family_class = None
+
+    @classmethod
+    def register_family(cls, family_class):
+        """Register ``family_class`` as the policy family type (and the one :meth:`from_dict` builds)."""
+        cls.register(family_class)
+        cls._family_class = family_class
+        return family_class
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        """The registered family class's ``from_dict(d)``."""
+        return cls._family_class.from_dict(d)

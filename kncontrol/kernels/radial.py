@@ -136,7 +136,7 @@ class RadialKernel(KernelBase):
                 dk *= dk
                 r2 += dk
             np.sqrt(r2, out=r2)
-            out[start:start + block] = phi._eval(r2)
+            out[start:start + block] = phi.evaluate_unchecked(r2)
         return out
 
     def _sparse_entries(self, Xs: np.ndarray, Ys: np.ndarray, phi: Wendland):
@@ -152,7 +152,7 @@ class RadialKernel(KernelBase):
         rows = pairs["i"].astype(np.intp)
         cols = pairs["j"].astype(np.intp)
         diff = Xs[rows] - Ys[cols]
-        vals = phi._eval(np.sqrt(np.sum(diff * diff, axis=-1)))
+        vals = phi.evaluate_unchecked(np.sqrt(np.sum(diff * diff, axis=-1)))
         keep = vals != 0.0
         return rows[keep], cols[keep], vals[keep]
 
@@ -185,7 +185,7 @@ class RadialKernel(KernelBase):
             dk *= dk
             r2 += dk
         np.sqrt(r2, out=r2)
-        return phi._eval(r2)
+        return phi.evaluate_unchecked(r2)
 
     def gram(self, X, Y=None, sparse=False):
         """Gram matrix ``G[i, j] = k(X[i], Y[j])``.

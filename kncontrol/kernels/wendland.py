@@ -109,8 +109,15 @@ class Wendland:
             raise ValueError(f"r must be >= 0; got minimum {float(arr.min())!r}")
         return arr
 
-    def _eval(self, r: np.ndarray) -> np.ndarray:
-        """Profile at validated radii ``r >= 0`` (no checks; hot path)."""
+    def evaluate_unchecked(self, r: np.ndarray) -> np.ndarray:
+        """Profile at radii ``r >= 0`` the caller has validated (no checks: the kernels' hot path).
+
+        Examples
+        --------
+        >>> phi = Wendland(1, 1)
+        >>> bool(np.array_equal(phi.evaluate_unchecked(np.array([0.0, 0.5, 2.0])), phi([0.0, 0.5, 2.0])))
+        True
+        """
         # Factored form: no cancellation near r = 1, exact zeros at r >= 1.
         # Integer powers by repeated products and Horner's rule: several times
         # faster than masking plus float ``**`` on large Gram matrices.
@@ -126,7 +133,7 @@ class Wendland:
 
     def __call__(self, r) -> np.ndarray:
         """Evaluate the profile at radii ``r >= 0`` (any shape)."""
-        return self._eval(self._as_radius(r))
+        return self.evaluate_unchecked(self._as_radius(r))
 
     def derivative(self, r) -> np.ndarray:
         r"""First derivative :math:`\phi'(r)` at radii ``r >= 0`` (any shape).

@@ -8,7 +8,7 @@ import numpy as np
 from kncontrol._validation import check_positive
 
 __all__ = ["ACTION_COST_READINGS", "EVALUATE_METHODS", "FORMULATIONS", "METHOD_ALIASES", "RELIFT_BLOCK",
-           "check_steps", "report_non_finite", "resolve_batch_size", "resolve_method", "values_of"]
+           "accumulate_cost", "check_steps", "report_non_finite", "resolve_batch_size", "resolve_method", "values_of"]
 
 ACTION_COST_READINGS = ("observable", "plugin")
 # rows (policy x state pairs x data points) per block of the batched relift
@@ -67,3 +67,28 @@ def report_non_finite(J: np.ndarray, formulation: str) -> np.ndarray:
 
 def check_steps(steps) -> int:
     return int(check_positive(steps, "steps", integer=True))
+
+
+def accumulate_cost(cost, family, Vc, X0, Xhat, Ahat, action_cost):
+    """Cost from predicted states ``Xhat (n_p, T, n_x0, n_x)`` for ``t = 1..T`` and
+    observable actions ``Ahat (n_p, T-1, n_x0, n_a)`` for ``t = 1..T-1``.
+
+    Shared by the closed-loop and input–state ``evaluate`` implementations.
+    """
+    n_p, T = Xhat.shape[0], cost.horizon
+    w = cost.weights()
+    A0 = family.outer_unchecked(X0, Vc)                                  # (n_p, n_x0, n_a)
+    if action_cost == "plugin" and T > 1:
+        Xs = Xhat[:, : T - 1].reshape(-1, Xhat.shape[-1])
+        Vs = np.repeat(Vc, (T - 1) * X0.shape[0], axis=0)
+        Ahat = family.eval_unchecked(Xs, Vs).reshape(n_p, T - 1, X0.shape[0], -1)
+    q0 = np.einsum("ni,ij,nj->n", X0, cost.Q, X0)[None, :]
+    r0 = np.einsum("pni,ij,pnj->pn", A0, cost.R, A0)
+    total = w[0] * (q0 + r0)
+    if T > 1:
+        xs = Xhat[:, : T - 1]
+        stage = np.einsum("ptni,ij,ptnj->ptn", xs, cost.Q, xs) + \
+            np.einsum("ptni,ij,ptnj->ptn", Ahat, cost.R, Ahat)
+        total = total + np.einsum("t,ptn->pn", w[1:], stage)
+    xT = Xhat[:, T - 1]
+    return total + np.einsum("pni,ij,pnj->pn", xT, cost.Qf, xT)

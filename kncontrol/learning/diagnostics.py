@@ -214,7 +214,7 @@ def lifted_spectral_radius(model, action=None) -> float:
         raise NotFittedError("the InputStateKoopman model is not fitted yet; call fit(snapshots) first")
     if not hasattr(model, "P_"):
         raise ValueError("lifted_spectral_radius needs the model's propagator P_, which an InputStateKoopman "
-                         f"fitted with solver={getattr(model, 'solver_', '?')!r} does not form; fit with "
+                         f"fitted with solver={model.solver_!r} does not form; fit with "
                          "solver='dense' or 'nystrom'")
     a = np.zeros(model.n_inputs_) if action is None else np.asarray(action, dtype=float).ravel()
     if a.shape != (model.n_inputs_,) or not np.all(np.isfinite(a)):

@@ -16,23 +16,21 @@ their data (:meth:`KernelEDMD._inputs`).
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import time
 import warnings
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 
-from kncontrol._linalg import NotPositiveDefiniteError, cholesky_with_jitter
 from kncontrol._params import Interval, Options, ParamsMixin, check_is_fitted, store_params
 from kncontrol._validation import as_batch, check_finite
-from kncontrol.learning.selection_edges import extend_at_edges, loo_edges, ridge_edge
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.kernels.scales import pairwise_distance_quantile
-from kncontrol.learning.nystrom import SOLVERS, NystromSolver
-from kncontrol.learning.reduced_rank import ReducedRankSolver, compress_kernel
-from kncontrol.learning.sparse import DEFAULT_N_NEIGHBORS, SparseSolver
+from kncontrol.learning import solvers
+from kncontrol.learning.solvers import SOLVERS
+from kncontrol.learning.sparse import DEFAULT_N_NEIGHBORS
 
 __all__ = ["KernelEDMD", "FitInfo"]
 
@@ -94,28 +92,6 @@ def _plain(value):
     return value
 
 
-def _factor(H: np.ndarray):
-    """Cholesky of the regularised Gram with a jitter fallback: returns (factor, jitter)."""
-    try:
-        return cholesky_with_jitter(H, range(-12, 3, 2), what="the regularised Gram matrix")
-    except NotPositiveDefiniteError as exc:
-        raise NotPositiveDefiniteError(f"{exc}; increase regularization") from None
-
-
-def _condition_estimate(H: np.ndarray, factor) -> float:
-    """1-norm condition number of the SPD matrix ``H`` from its Cholesky factor (LAPACK ``pocon``).
-
-    An O(m^2) estimate (Hager–Higham) on the matrix actually factorised, instead of an
-    O(m^3) eigendecomposition; it is exact to within a small factor, and never below 1.
-    """
-    L, lower = factor
-    anorm = float(np.max(np.sum(np.abs(H), axis=0)))
-    rcond, info = sla.lapack.dpocon(L, anorm, uplo="L" if lower else "U")
-    if info != 0 or not rcond > 0:
-        return float("inf")
-    return float(1.0 / rcond)
-
-
 def _scale_shape(kernel, Z: np.ndarray, what: str, owner: str, box=None):
     """Relative per-coordinate radii (geometric mean 1) for the scale search, or ``None`` (isotropic).
 
@@ -133,7 +109,7 @@ def _scale_shape(kernel, Z: np.ndarray, what: str, owner: str, box=None):
         w = np.asarray(given, dtype=float)
         warnings.warn(f"{owner}: the {what}'s per-coordinate scale {w.tolist()} is kept as the shape of "
                       "its support; its overall size is selected from the data (scales='fixed' keeps it as given)",
-                      UserWarning, stacklevel=4)
+                      UserWarning, stacklevel=5)
     else:
         w = np.ptp(Z, axis=0) if box is None else box[:, 1] - box[:, 0]
         if np.all(w == w[0]) or np.any(w <= 0):
@@ -163,7 +139,56 @@ class _ShapedScale:
         return self.kernel.with_scale(s if self.shape is None else s * self.shape)
 
 
-class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
+class _Fitted:
+    """A fitted attribute read from the estimator's fit object (``estimate_``); read-only.
+
+    ``AttributeError`` before ``fit``, and for what the fitted solver does not form (``Theta_`` of a
+    Nyström fit, ``P_`` of a sparse one), so ``hasattr`` answers what the model has. ``settable``
+    attributes (``P_``: a perturbation study scales the propagator) replace the fit object by a copy
+    holding the new value, never edit it in place.
+    """
+
+    def __init__(self, field: str, doc: str, settable: bool = False):
+        self.field, self.__doc__, self.settable = field, doc, settable
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, objtype=None):
+        if obj is None:
+            return self
+        estimate = obj.__dict__.get("estimate_")
+        if estimate is None:
+            raise AttributeError(f"this {type(obj).__name__} is not fitted: it has no {self.name}")
+        try:
+            return getattr(estimate, self.field)
+        except AttributeError:
+            raise AttributeError(f"this {type(obj).__name__}, fitted with solver={estimate.name!r}, forms no "
+                                 f"{self.name}") from None
+
+    def __set__(self, obj, value):
+        if not self.settable:
+            raise AttributeError(f"{self.name} is a fitted attribute (read-only): refit to change it")
+        self.__get__(obj)                       # not fitted, or not formed by this solver: AttributeError
+        obj.estimate_ = obj.estimate_.replace(**{self.field: value})
+
+
+class _Cache:
+    """A per-fit cache of the fit object (``formulation_checks_``, ``cost_ensembles_``): a refit empties it."""
+
+    def __init__(self, key: str, doc: str):
+        self.key, self.__doc__ = key, doc
+
+    def __get__(self, obj, objtype=None):
+        if obj is None:
+            return self
+        estimate = obj.__dict__.get("estimate_")
+        if estimate is None:
+            raise AttributeError(f"this {type(obj).__name__} is not fitted: it has no {self.key}_")
+        return estimate.cache.setdefault(self.key, {})
+
+
+class KernelEDMD(ParamsMixin):
     """Kernel EDMD of ``(x, w) -> y`` with a product kernel; base of both operators.
 
     Parameters
@@ -241,6 +266,33 @@ class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
                  seed=0, selection="auto", solver="dense", n_centers=None, n_neighbors=DEFAULT_N_NEIGHBORS):
         store_params(self, locals())
 
+    # the fitted state, read from the fit object of the solver (``estimate_``)
+    X_ = _Fitted("X", "States the model runs on ``(rows, n_states)`` (the data; ``solver='nystrom'``: the centres).")
+    W_ = _Fitted("W", "Second inputs (policy parameters or actions) of those rows.")
+    Y_ = _Fitted("Y", "Successors of those rows.")
+    C_ = _Fitted("C", "Readout ``C = Y^T Theta`` (``n_states x rows``).")
+    P_ = _Fitted("P", "Propagator ``P = G_XY Theta`` (``rows x rows``); not formed by ``solver='sparse'``.",
+                 settable=True)
+    Theta_ = _Fitted("Theta", "``(G + m beta I)^{-1}`` (``solver='dense'`` only).")
+    GXY_ = _Fitted("GXY", "``G_XY[j, i] = kappa(x_j, y_i)`` (dense; sparse: built at the first lifted use).")
+    A_ = _Fitted("A", "``(K_mC^T K_mC + m beta K_CC)^{-1}`` (``solver='nystrom'`` only).")
+    nystrom_ = _Fitted("nystrom", "The :class:`~kncontrol.learning.nystrom.NystromFit` (``solver='nystrom'``).")
+    center_indices_ = _Fitted("center_indices", "Rows of the data chosen as Nyström centres.")
+    n_centers_ = _Fitted("n_centers", "Number ``M`` of Nyström centres.")
+    sparse_ = _Fitted("sparse", "The :class:`~kncontrol.learning.sparse_gram.SparseFit` (``solver='sparse'``).")
+    propagator_factors_ = _Fitted("propagator_factors", "``(U, V, None)`` with ``P ~= U V^T`` (``rank=r``), or None.")
+    rank_residual_ = _Fitted("rank_residual", "Relative trace residual of the ``rank=r`` compression, or None.")
+    reduced_rank_ = _Fitted("reduced_rank", "The :class:`~kncontrol.learning.reduced_rank.ReducedRankFit`, or None.")
+    state_kernel_ = _Fitted("state_kernel", "The state kernel with its selected scale.")
+    input_kernel_ = _Fitted("input_kernel", "The second kernel with its selected scale.")
+    regularization_ = _Fitted("regularization", "The ridge factorised, ``beta + jitter / m``.")
+    jitter_ = _Fitted("jitter", "Diagonal jitter the factorisation needed (0 if none).")
+    solver_ = _Fitted("name", "The solver the model was fitted with: ``'dense'``, ``'nystrom'`` or ``'sparse'``.")
+    _support = _Fitted("support", "The product kernel's support (``solver='sparse'``).")
+    _sparse_system = _Fitted("system", "``G + m beta I`` with its solves (``solver='sparse'``).")
+    formulation_checks_ = _Cache("formulation_checks", "The measurements of :meth:`formulation_for`, per horizon.")
+    cost_ensembles_ = _Cache("cost_ensembles", "The cost ensembles built for ``return_std``.")
+
     # ------------------------------------------------------------ helpers
     @property
     def _second_kernel(self):
@@ -258,10 +310,30 @@ class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
 
     # ---------------------------------------------------------------- fit
     def _fit(self, snapshots, **kwargs):
-        """Learn the operator from snapshots; returns ``self`` (``fit`` of the subclasses)."""
+        """Learn the operator from snapshots; returns ``self`` (``fit`` of the subclasses).
+
+        The data are checked, the solver resolved, and the solver's fit function (selection, then the
+        estimate) returns the fit object the model then holds whole.
+        """
         t0 = time.perf_counter()
         self._validate_params()
-        self.__dict__.pop("formulation_checks_", None), self.__dict__.pop("cost_ensembles_", None)   # stale
+        X, W, Y, skx, skw, n_drop = self._usable_data(snapshots)
+        params = self.get_params(deep=False)
+        solver = solvers.resolve(self.solver, X.shape[0])
+        solvers.check_options(solver, params, type(self).__name__)
+        family = self._extra_fit(snapshots, kwargs)
+        batch = self._validation_orbits(kwargs.get("validation"), X.shape[1], W.shape[1])
+        if self.selection == "multistep" and batch is None:
+            raise ValueError("selection='multistep' needs validation orbits: pass "
+                             "fit(snapshots, validation=sample_trajectories(...))")
+        multistep = (None if batch is None or self.selection == "loo"
+                     else functools.partial(self._multistep_score, batch=batch))
+        problem = self._problem(snapshots, X, W, Y, skx, skw, params, family, multistep)
+        self._record(snapshots, solvers.fit(solver, problem), batch, n_drop, t0)
+        return self
+
+    def _usable_data(self, snapshots):
+        """``(X, W, Y, state kernel, second kernel, origin rows dropped)`` from checked snapshots."""
         from kncontrol.data.snapshots import Snapshots
 
         if not isinstance(snapshots, Snapshots):
@@ -287,78 +359,63 @@ class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
             # Wendland kernel is exactly 0: the Gram matrix is diagonal at every searched scale
             raise ValueError(f"snapshots must hold at least 3 usable samples to select the kernel scales "
                              f"(scales={self.scales!r}); got {m}. Give more data, or scales='fixed'")
-        self.solver_ = self._resolve_solver(m)
-        self._check_reduced_rank()
-        self._extra_fit(snapshots, kwargs)
-        self._validation_batch = self._validation_orbits(kwargs.get("validation"), X.shape[1], W.shape[1])
-        if self.selection == "multistep" and self._validation_batch is None:
-            raise ValueError("selection='multistep' needs validation orbits: pass "
-                             "fit(snapshots, validation=sample_trajectories(...))")
-        self._multistep = self._validation_batch is not None and self.selection != "loo"
+        return X, W, Y, skx, skw, n_drop
 
-        selection = []
+    def _problem(self, snapshots, X, W, Y, skx, skw, params, family, multistep) -> solvers.Problem:
+        """The solver's problem: the sparsity rule's radii and the candidates ``scales`` asks for."""
+        owner, m = type(self).__name__, X.shape[0]
         if self.scales == "fixed":
-            candidates = [(skx, skw)]
-        else:
-            # The searched radius is one number per kernel; its per-coordinate shape comes from
-            # a user's per-coordinate scale if given, else from the data's spread.
-            box = _sampling_box(snapshots, X.shape[1], W.shape[1])
-            shx = _scale_shape(skx, X, "state_kernel", type(self).__name__,
-                               None if box is None else box[: X.shape[1]])
-            shw = _scale_shape(skw, W, f"{self._input_name} kernel", type(self).__name__,
-                               None if box is None else box[X.shape[1]:])
-            sx0 = pairwise_distance_quantile(X, 1 - self.sparsity_target, scale_weights=shx)
-            sw0 = pairwise_distance_quantile(W, 1 - self.sparsity_target, scale_weights=shw)
-            for s0, Z, nm in ((sx0, X, "snapshots.x"), (sw0, W, f"snapshots.{self._input_name}")):
-                if not s0 > 0:
-                    n_distinct = np.unique(Z, axis=0).shape[0]
-                    raise ValueError(
-                        f"{nm} is degenerate: {n_distinct} distinct row(s) among {m} samples, so the "
-                        f"{1 - self.sparsity_target:g}-quantile of its pairwise distances (the sparsity rule's "
-                        "kernel radius) is 0. Remove duplicate samples, lower sparsity_target, or give the "
-                        "kernel scales (scales='fixed')")
-            skx, skw = _ShapedScale(skx, shx), _ShapedScale(skw, shw)
-            if self.scales == "sparsity":
-                candidates = [(skx.with_scale(sx0), skw.with_scale(sw0))]
-            else:
-                candidates = None
-        auto_reg = isinstance(self.regularization, str)
-        if self.solver_ == "sparse":
-            kx, kw, beta, loo, selection = self._sparse_select(X, W, Y, skx, skw, None if self.scales == "fixed"
-                                                               else (sx0, sw0), auto_reg)
-        elif candidates is not None and len(candidates) == 1 and not auto_reg:
-            kx, kw = candidates[0]
-            beta, loo = float(self.regularization), None
-        else:
-            kx, kw, beta, loo, selection = self._select(X, W, Y, skx, skw, candidates, auto_reg,
-                                                        None if candidates is not None else (sx0, sw0))
-        beta = self._finish_fit(X, W, Y, kx, kw, beta) or beta    # the Nyström fit re-selects it on all data
+            return solvers.Problem(X, W, Y, skx, skw, None, [(skx, skw)], params, owner, self._input_name,
+                                   family, multistep)
+        # The searched radius is one number per kernel; its per-coordinate shape comes from
+        # a user's per-coordinate scale if given, else from the data's spread.
+        box = _sampling_box(snapshots, X.shape[1], W.shape[1])
+        shx = _scale_shape(skx, X, "state_kernel", owner, None if box is None else box[: X.shape[1]])
+        shw = _scale_shape(skw, W, f"{self._input_name} kernel", owner, None if box is None else box[X.shape[1]:])
+        sx0 = pairwise_distance_quantile(X, 1 - self.sparsity_target, scale_weights=shx)
+        sw0 = pairwise_distance_quantile(W, 1 - self.sparsity_target, scale_weights=shw)
+        for s0, Z, nm in ((sx0, X, "snapshots.x"), (sw0, W, f"snapshots.{self._input_name}")):
+            if not s0 > 0:
+                n_distinct = np.unique(Z, axis=0).shape[0]
+                raise ValueError(
+                    f"{nm} is degenerate: {n_distinct} distinct row(s) among {m} samples, so the "
+                    f"{1 - self.sparsity_target:g}-quantile of its pairwise distances (the sparsity rule's "
+                    "kernel radius) is 0. Remove duplicate samples, lower sparsity_target, or give the "
+                    "kernel scales (scales='fixed')")
+        skx, skw = _ShapedScale(skx, shx), _ShapedScale(skw, shw)
+        candidates = [(skx.with_scale(sx0), skw.with_scale(sw0))] if self.scales == "sparsity" else None
+        return solvers.Problem(X, W, Y, skx, skw, (sx0, sw0), candidates, params, owner, self._input_name,
+                               family, multistep)
+
+    def _record(self, snapshots, estimate, batch, n_drop: int, t0: float) -> None:
+        """Hold the fit object, and what the fit chose and measured."""
+        self.estimate_ = estimate
+        X, W, _ = estimate.data
+        self.n_states_, self.n_inputs_, self.n_samples_ = X.shape[1], W.shape[1], X.shape[0]
+        sel = estimate.selection
         self.fit_info_ = FitInfo(
-            state_scale=float(np.max(kx.scale)), input_scale=float(np.max(kw.scale)),
-            regularization=beta, loo_rmse=None if self._multistep or self._is_sparse else loo,
-            multistep_error=loo if self._multistep else None, holdout_rmse=loo if self._is_sparse else None,
-            criterion="multistep" if self._multistep else ("none" if loo is None else
-                                                           "holdout" if self._is_sparse else "loo"),
-            condition_number=self._cond, jitter=self._jitter,
-            n_dropped_origin=n_drop, gram_sparsity=self._sparsity, selection=selection,
-            grid_edges=list(self.__dict__.pop("_grid_edges", ())), seconds=time.perf_counter() - t0)
-        self.validation_errors_ = (None if self._validation_batch is None else
-                                   self._validation_errors(self._validation_batch))
-        self.validation_orbits_ = self._validation_batch
-        self._validation_batch = None
+            state_scale=float(np.max(sel.state_kernel.scale)), input_scale=float(np.max(sel.input_kernel.scale)),
+            regularization=sel.regularization, loo_rmse=sel.score if sel.criterion in ("loo", "none") else None,
+            multistep_error=sel.score if sel.criterion == "multistep" else None,
+            holdout_rmse=sel.score if sel.criterion == "holdout" else None, criterion=sel.criterion,
+            condition_number=estimate.condition, jitter=estimate.jitter, n_dropped_origin=n_drop,
+            gram_sparsity=estimate.sparsity, selection=sel.rows, grid_edges=list(sel.edges),
+            seconds=time.perf_counter() - t0)
+        self.validation_errors_ = None if batch is None else self._validation_errors(batch)
+        self.validation_orbits_ = batch
         self.data_hash_ = snapshots.data_hash()
         box = _sampling_box(snapshots, X.shape[1], W.shape[1])
         # the boxes the data were sampled in (else the data's own ranges): where the model is supported
         self.state_box_ = box[: X.shape[1]] if box is not None else np.stack([X.min(0), X.max(0)], axis=1)
         self.input_box_ = box[X.shape[1]:] if box is not None else np.stack([W.min(0), W.max(0)], axis=1)
-        return self
 
     def fit(self, snapshots):
         """Learn the operator from snapshots; returns ``self``."""
         return self._fit(snapshots)
 
     def _extra_fit(self, snapshots, kwargs):
-        """Hook for subclasses (e.g. to store the policy family)."""
+        """Hook for subclasses (e.g. to check and store the policy family); returns the family or None."""
+        return None
 
     def _validation_orbits(self, validation, n_states, n_inputs):
         """Stacked validation orbits (``Snapshots.orbit_batch``) or ``None``; hook, see the KN operator."""
@@ -368,146 +425,6 @@ class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
 
     def _validation_errors(self, batch) -> dict:  # pragma: no cover - only with validation orbits
         raise NotImplementedError
-
-    def _multistep_score(self, X, W, Y, kx, kw, ridge):  # pragma: no cover - only with validation orbits
-        raise NotImplementedError
-
-    def _loo_score(self, G, Y, ridge):
-        """Closed-form leave-one-out RMSE of kernel ridge: ``r_i = alpha_i / (H^{-1})_ii``."""
-        H = G + ridge * np.eye(G.shape[0])
-        c, info = sla.lapack.dpotrf(H, lower=1, clean=1)
-        if info != 0:
-            return np.inf
-        alpha = sla.cho_solve((c, True), Y, check_finite=False)
-        Hinv, info = sla.lapack.dpotri(c, lower=1)   # inverse from the factor: 2/3 of a full solve
-        if info != 0:
-            return np.inf
-        res = alpha / np.diag(Hinv)[:, None]
-        return float(np.sqrt(np.mean(res ** 2)))
-
-    def _select(self, X, W, Y, skx, skw, candidates, auto_reg, base):
-        """Leave-one-out search: over state scale (with the input scale at the
-        sparsity rule), then over the input scale, each with the regularisation grid."""
-        m = X.shape[0]
-        if self.selection_subsample and m > self.selection_subsample:
-            # The leave-one-out search costs O(m^3) per candidate; run it on a
-            # seeded subsample and refit on all data with the chosen scales.
-            idx = np.sort(np.random.default_rng(self.seed).choice(m, self.selection_subsample, replace=False))
-            X, W, Y = X[idx], W[idx], Y[idx]
-            m = X.shape[0]
-        regs = list(self.regularization_grid) if auto_reg else [float(self.regularization)]
-        selection = self._selection_rows = []           # solver="nystrom" reads the ridges tried
-
-        def score(kx, kw):
-            G = kx.gram(X) * kw.gram(W)
-            if np.count_nonzero(G) <= np.count_nonzero(np.diag(G)):
-                return np.inf, None
-            d = float(np.mean(np.diag(G)))
-            best = (np.inf, None)
-            for r in regs:
-                # grid values are relative to the mean Gram diagonal when auto
-                beta = r * d / m if auto_reg else r
-                row = {"state_scale": float(np.max(kx.scale)), "input_scale": float(np.max(kw.scale)),
-                       "regularization": beta}
-                if self._multistep:
-                    errs = self._multistep_score(X, W, Y, kx, kw, G, m * beta)
-                    row.update(errs)
-                    s = min(errs.values())
-                else:
-                    s = self._loo_score(G, Y, m * beta)
-                    row["loo_rmse"] = s
-                selection.append(row)
-                if s < best[0]:
-                    best = (s, beta)
-            return best
-
-        score.rows = selection                          # the extensions tag the rows they add
-        if candidates is not None:
-            results = [(score(kx, kw), kx, kw) for kx, kw in candidates]
-        else:
-            sx0, sw0 = base
-            results = []
-            kw0 = skw.with_scale(sw0)
-            factors = self._search_factors()
-            for f in factors:
-                results.append((score(skx.with_scale(f * sx0), kw0), skx.with_scale(f * sx0), kw0))
-            (_, _), kx_best, _ = min(results, key=lambda r: r[0][0])
-            for f in factors:
-                if f == 1.0:
-                    continue
-                kw = skw.with_scale(f * sw0)
-                results.append((score(kx_best, kw), kx_best, kw))
-            # one more pass over the state scale at the chosen input scale
-            (_, _), _, kw_best = min(results, key=lambda r: r[0][0])
-            if kw_best is not kw0:
-                for f in factors:
-                    kx = skx.with_scale(f * sx0)
-                    results.append((score(kx, kw_best), kx, kw_best))
-        edges = []
-        if candidates is None:
-            results += (extend_at_edges(type(self).__name__, results, score, skx, skw, base, factors, edges)
-                        if self._multistep else loo_edges(results, skx, skw, base, factors, edges))
-        (loo, beta), kx, kw = min(results, key=lambda r: r[0][0])
-        if beta is None or not np.isfinite(loo):
-            raise ValueError("no candidate kernel scale gave a usable Gram matrix: the scales are so small "
-                             "that every point only sees itself; give larger scales or more data")
-        if auto_reg and len(regs) > 1:
-            loo, beta = ridge_edge(type(self).__name__, score, kx, kw, regs, loo, beta, X, W, edges)
-        self._grid_edges = edges
-        return kx, kw, beta, loo, selection
-
-    def _finish_fit(self, X, W, Y, kx, kw, beta):
-        m = X.shape[0]
-        if self.solver_ == "sparse":
-            return self._finish_fit_sparse(X, W, Y, kx, kw, beta)
-        self._forget_sparse()
-        if self.solver_ == "nystrom":
-            return self._finish_fit_nystrom(X, W, Y, kx, kw, beta)
-        KX = kx.gram(X)
-        KW = kw.gram(W)
-        G = KX * KW
-        offdiag = np.count_nonzero(G) - np.count_nonzero(np.diag(G))
-        if offdiag == 0:
-            raise ValueError(
-                f"the kernel scales (state {np.max(kx.scale):.3g}, {self._input_name} {np.max(kw.scale):.3g}) "
-                "are so small that the Gram matrix has no nonzero off-diagonal entry: each sample only "
-                "sees itself. Use larger scales.")
-        self._sparsity = float(np.mean(G == 0.0))
-        H = G + m * beta * np.eye(m)
-        c, self._jitter = _factor(H)
-        if self._jitter > 0:
-            # the matrix factorised is H + jitter I: the jitter is an extra ridge, reported as such
-            H[np.diag_indices(m)] += self._jitter
-            warnings.warn(f"{type(self).__name__}: G + m beta I was not numerically positive definite; a jitter "
-                          f"of {self._jitter:.3g} was added to its diagonal (an extra regularization of "
-                          f"{self._jitter / m:.3g}, included in regularization_; see jitter_)",
-                          RuntimeWarning, stacklevel=3)
-        Theta = sla.cho_solve(c, np.eye(m), check_finite=False)
-        Theta = 0.5 * (Theta + Theta.T)
-        Theta_r, rr = self._reduced_rank_theta(G, kx, Y, m * beta + self._jitter)
-        Theta = Theta if Theta_r is None else Theta_r
-        self._cond = _condition_estimate(H, c)
-        self.state_kernel_, self.input_kernel_ = kx, kw
-        self._readout_cache = None
-        self.X_, self.W_, self.Y_ = X, W, Y
-        self.regularization_, self.jitter_ = beta + self._jitter / m, self._jitter   # the ridge factorised
-        self.Theta_ = Theta
-        self.C_ = Y.T @ Theta                      # readout: x_hat = C (k_X ∘ k_W)
-        self.GXY_ = kx.gram(X, Y)                  # G_XY[j, i] = kappa(x_j, y_i)
-        self.P_ = self.GXY_ @ Theta
-        if rr is not None:
-            self.propagator_factors_, self.rank_residual_ = (self.GXY_ @ rr.left, rr.right, None), 0.0
-        elif self.rank is not None:
-            # G_XY ~= Phi_X Phi_Y^T (pivoted Cholesky of the state kernel on X and Y),
-            # so P ~= Phi_X (Theta Phi_Y)^T: the error is that of the state-kernel
-            # approximation, not of the ill-conditioned Theta.
-            Phi, self.rank_residual_ = compress_kernel(kx, np.vstack([X, Y]), int(min(self.rank, 2 * m)))
-            self.propagator_factors_ = (Phi[:m], Theta @ Phi[m:], None)
-        self.n_states_, self.n_inputs_, self.n_samples_ = X.shape[1], W.shape[1], m
-        if self._cond > 1e12:
-            warnings.warn(f"{type(self).__name__}: the regularised Gram matrix is ill-conditioned "
-                          f"(condition number {self._cond:.2e}); consider a larger regularization",
-                          RuntimeWarning, stacklevel=3)
 
     # -------------------------------------------------------- prediction
     def _state_batch(self, x, name="x"):
@@ -524,9 +441,7 @@ class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
 
     def _features(self, X, Wq) -> np.ndarray:
         """``k_X(x) ∘ k_W(w)`` for paired rows: shape ``(n, m)`` (``solver="sparse"``: a CSR matrix)."""
-        if self._is_sparse:
-            return self._sparse_features(X, Wq)
-        return self.state_kernel_.gram(X, self.X_) * self.input_kernel_.gram(Wq, self.W_)
+        return self.estimate_.features(X, Wq)
 
     def _predict_pairs(self, x, w, name):
         self._check_fitted()
@@ -563,35 +478,8 @@ class KernelEDMD(SparseSolver, NystromSolver, ReducedRankSolver, ParamsMixin):
         self._check_fitted()
         X, _ = self._state_batch(x)
         Wq = self._input_batch(w, X.shape[0], self._input_name)
-        if self._is_sparse:
-            return self._sparse_system.solve(self._features(X, Wq).T).T
-        return self._nystrom_coefficients(X, Wq) if self._is_nystrom else self._features(X, Wq) @ self.Theta_
-
-    def _accumulate(self, cost, family, Vc, X0, Xhat, Ahat, action_cost):
-        """Cost from predicted states ``Xhat (n_p, T, n_x0, n_x)`` for ``t = 1..T`` and
-        observable actions ``Ahat (n_p, T-1, n_x0, n_a)`` for ``t = 1..T-1``.
-
-        Shared by the closed-loop and input–state ``evaluate`` implementations.
-        """
-        n_p, T = Xhat.shape[0], cost.horizon
-        w = cost.weights()
-        A0 = family.outer_unchecked(X0, Vc)                                  # (n_p, n_x0, n_a)
-        if action_cost == "plugin" and T > 1:
-            Xs = Xhat[:, : T - 1].reshape(-1, self.n_states_)
-            Vs = np.repeat(Vc, (T - 1) * X0.shape[0], axis=0)
-            Ahat = family.eval_unchecked(Xs, Vs).reshape(n_p, T - 1, X0.shape[0], -1)
-        q0 = np.einsum("ni,ij,nj->n", X0, cost.Q, X0)[None, :]
-        r0 = np.einsum("pni,ij,pnj->pn", A0, cost.R, A0)
-        total = w[0] * (q0 + r0)
-        if T > 1:
-            xs = Xhat[:, : T - 1]
-            stage = np.einsum("ptni,ij,ptnj->ptn", xs, cost.Q, xs) + \
-                np.einsum("ptni,ij,ptnj->ptn", Ahat, cost.R, Ahat)
-            total = total + np.einsum("t,ptn->pn", w[1:], stage)
-        xT = Xhat[:, T - 1]
-        return total + np.einsum("pni,ij,pnj->pn", xT, cost.Qf, xT)
+        return self.estimate_.coefficients(X, Wq)
 
     def predict_observable_values(self, g_values: np.ndarray, x, w) -> np.ndarray:
         """``sum_i alpha_i g(y_i)`` for given values ``g(y_i)`` (shape ``(m, p)``)."""
         return self.coefficients(x, w) @ g_values
-

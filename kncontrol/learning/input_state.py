@@ -27,119 +27,20 @@ Open-loop Koopman synthesis (paper strategies 5–6,
 """
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 
 from kncontrol._params import Options, store_params
 from kncontrol._validation import as_array, as_batch, check_finite, check_positive
+from kncontrol.learning import open_loop_evaluation
 from kncontrol.learning.edmd import KernelEDMD
 from kncontrol.learning.sparse import DEFAULT_N_NEIGHBORS
 from kncontrol.learning.surrogate import SurrogateModel
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
+from kncontrol.kernels.derivatives import kernel_derivatives  # noqa: F401  (public here too)
 
 __all__ = ["InputStateKoopman", "kernel_derivatives"]
 
-EVALUATE_FORMULATIONS = ("auto", "lifted", "relift")
-
-
-@functools.lru_cache(maxsize=None)
-def _profile_polynomials(dim: int, k: int):
-    r"""Ascending coefficients of :math:`\phi`, :math:`\phi'(r)/r` and :math:`(\phi'' - \phi'/r)/r^2` on ``[0, 1)``.
-
-    Built from the public profile only: :math:`\phi(r) / (1-r)^{l+k}` is a
-    polynomial of degree ``k``, recovered exactly from ``k + 1`` values. The
-    last polynomial is returned without its :math:`r^{-1}` term, whose
-    coefficient (``3 c_3``) is returned separately.
-    """
-    from numpy.polynomial import polynomial as npoly
-
-    phi = RadialKernel(dim=dim, k=k).profile
-    e = phi.l + phi.k
-    r = np.linspace(0.0, 0.5, k + 1)
-    num = np.linalg.solve(np.vander(r, k + 1, increasing=True), phi(r) / (1.0 - r) ** e)
-    c = npoly.polymul(npoly.polypow([1.0, -1.0], e), num)
-    c[np.abs(c) < 1e-11 * np.abs(c).max()] = 0.0             # exact zeros (c_1 = 0 for k >= 1, ...)
-    d1 = npoly.polyder(c)
-    slope = d1[1:] if d1.size > 1 else np.zeros(1)           # phi'(r) / r (needs c_1 = 0: k >= 1)
-    j = np.arange(c.size)
-    q = (c * j * (j - 2.0))[2:]                              # (phi'' - phi'/r), powers r^0, r^1, ...
-    inv_r = q[1] if q.size > 1 else 0.0                      # coefficient of r^-1 after / r^2
-    curv = q[2:] if q.size > 2 else np.zeros(1)
-    return c, slope, curv, float(inv_r), float(d1[0])
-
-
-def kernel_derivatives(kernel, centres: np.ndarray, A: np.ndarray, order: int = 1):
-    r"""Values, gradients (and Hessians) of the kernel columns ``k(c_j, a)`` at the rows of ``A``.
-
-    Parameters
-    ----------
-    kernel : RadialKernel or LinearRadialKernel (Wendland ``k >= 1``, so that
-        the kernel is differentiable at its centres).
-    centres : (m, d) array
-    A : (n, d) array of evaluation points.
-    order : 1 or 2
-
-    Returns
-    -------
-    K : (m, n), ``K[j, i] = k(c_j, a_i)``
-    dK : (m, n, d), gradients in ``a``
-    d2K : (m, n, d, d), Hessians in ``a`` (only for ``order=2``; radial kernels only)
-
-    Notes
-    -----
-    With :math:`D = (a - c)/\sigma` and :math:`r = |D|`:
-    :math:`\nabla k = \phi'(r)/r \; D/\sigma` and
-    :math:`\nabla^2 k = \phi'(r)/r \; \mathrm{diag}(\sigma^{-2}) + (\phi'' - \phi'/r)/r^2 \;
-    (D/\sigma)(D/\sigma)^\top`; both quotients are polynomials in ``r`` for
-    ``k >= 1`` (no division at the centre). For the linear–radial kernel
-    :math:`\kappa = (c \cdot a)\rho`: :math:`\nabla\kappa = c\rho + (c \cdot a)\nabla\rho`.
-
-    Examples
-    --------
-    >>> kern = RadialKernel(dim=1, k=2, scale=2.0)
-    >>> C = np.array([[0.0], [0.5], [0.3]])
-    >>> K, dK, d2K = kernel_derivatives(kern, C, np.array([[0.3]]), order=2)
-    >>> h = 1e-5
-    >>> fd = (kern.gram(C, [[0.3 + h]]) - kern.gram(C, [[0.3 - h]])) / (2 * h)
-    >>> bool(np.allclose(dK[:, :, 0], fd, atol=1e-9))
-    True
-    """
-    from numpy.polynomial import polynomial as npoly
-
-    if order not in (1, 2):
-        raise ValueError(f"order must be 1 or 2; got {order!r}")
-    if isinstance(kernel, LinearRadialKernel):
-        if order == 2:
-            raise ValueError("second derivatives are implemented for radial kernels only")
-        R, dR = kernel_derivatives(kernel.radial, centres, A, 1)
-        dot = centres @ A.T                                              # (m, n)
-        return dot * R, centres[:, None, :] * R[..., None] + dot[..., None] * dR
-    if not isinstance(kernel, RadialKernel):
-        raise TypeError(f"kernel must be a RadialKernel or LinearRadialKernel; got {type(kernel).__name__}")
-    if kernel.k < 1:
-        raise ValueError("kernel derivatives need a Wendland profile with k >= 1 (k = 0 has a cone at "
-                         "its centres)")
-    d = centres.shape[1]
-    c, slope_c, curv_c, inv_r_c, _ = _profile_polynomials(d, kernel.k)
-    inv = 1.0 / np.broadcast_to(np.asarray(kernel.scale, dtype=float), (d,))
-    D = (A[None, :, :] - centres[:, None, :]) * inv                     # (m, n, d)
-    r = np.sqrt(np.einsum("jnd,jnd->jn", D, D))
-    inside = r < 1.0
-    rr = np.where(inside, r, 0.0)
-    K = kernel.profile._eval(r) if kernel.dim is not None else kernel.with_dim(d).profile._eval(r)
-    slope = np.where(inside, npoly.polyval(rr, slope_c), 0.0)
-    Ds = D * inv                                                        # D / sigma
-    dK = slope[..., None] * Ds
-    if order == 1:
-        return K, dK
-    curv = npoly.polyval(rr, curv_c)
-    if inv_r_c != 0.0:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            curv = curv + np.where(rr > 0, inv_r_c / np.where(rr > 0, rr, 1.0), 0.0)
-    curv = np.where(inside, curv, 0.0)
-    d2K = slope[..., None, None] * np.diag(inv * inv) + curv[..., None, None] * (Ds[..., :, None] * Ds[..., None, :])
-    return K, dK, d2K
+EVALUATE_FORMULATIONS = open_loop_evaluation.EVALUATE_FORMULATIONS
 
 
 class InputStateKoopman(SurrogateModel, KernelEDMD):
@@ -395,13 +296,6 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         X, _ = self._state_batch(x)
         return self.state_kernel_.gram(self.X_, X)
 
-    def _propagate(self, c: np.ndarray) -> np.ndarray:
-        """``P c`` using only the rows where ``c`` is nonzero (compact action support)."""
-        rows = np.flatnonzero(np.any(c != 0.0, axis=1))
-        if rows.size > 0.8 * c.shape[0]:
-            return self.P_ @ c
-        return self.P_[:, rows] @ c[rows]
-
     def rollout(self, x0, actions, steps: int | None = None) -> np.ndarray:
         r"""Multi-step prediction for given action sequences by the operator recursion.
 
@@ -446,17 +340,7 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         n, T = A.shape[0], A.shape[1]
         out = np.empty((n, T + 1, self.n_states_))
         out[:, 0] = X0
-        if self._is_sparse:
-            out[:, 1:] = self._sparse_rollout_open_loop(X0, A)
-            return out
-        for s in range(0, n, self._chunk_columns):
-            sl = slice(s, s + self._chunk_columns)
-            b = self.state_kernel_.gram(self.X_, X0[sl])
-            for t in range(T):
-                c = self.input_kernel_.gram(self.W_, A[sl, t]) * b
-                out[sl, t + 1] = (self.C_ @ c).T
-                if t < T - 1:
-                    b = self._propagate(c)
+        out[:, 1:] = self.estimate_.rollout_open_loop(X0, A, self._chunk_columns)
         return out
 
     def rollout_relift(self, x0, actions, steps: int | None = None) -> np.ndarray:
@@ -541,9 +425,9 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         import casadi as ca
 
         self._check_fitted()
-        if self._is_sparse:
-            raise ValueError("to_casadi_lifted needs the m x m propagator P = G_XY Theta, which solver='sparse' does "
-                             "not form; use to_casadi (the one-step surrogate) or solver='dense'/'nystrom'")
+        if not self.estimate_.forms_propagator:
+            raise ValueError(f"to_casadi_lifted needs the m x m propagator P = G_XY Theta, which solver={self.solver_!r} "
+                             "does not form; use to_casadi (the one-step surrogate) or solver='dense'/'nystrom'")
         m = self.X_.shape[0]                   # the samples (solver="nystrom": the centres) the model runs on
         x = ca.MX.sym("x", self.n_states_)
         lift = ca.Function(f"{name}_lift", [x], [self.state_kernel_.casadi(x, self.X_)], ["x"], ["b"])
@@ -624,143 +508,9 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         >>> bool(np.allclose(J, model.evaluate(cost, V, X0, family=cstr.policy_family(2), method="loop")))
         True
         """
-        from kncontrol.systems.cost import QuadraticCost
-        from kncontrol.learning._common import ACTION_COST_READINGS, resolve_batch_size, resolve_method
-
-        if return_std is not False:
-            raise ValueError("InputStateKoopman.evaluate: return_std must be False; the input-state operator "
-                             f"has no cost ensemble to state an uncertainty with (got return_std={return_std!r}). "
-                             "Use KoopmanNemytskii for predicted costs with a std")
-        from kncontrol.policies.family import PolicyFamily
-
-        self._check_fitted()
-        if not isinstance(cost, QuadraticCost):
-            raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
-        if family is None:
-            raise ValueError("evaluate needs the policy family to compose with the input-state model: "
-                             "pass family=")
-        if not isinstance(family, PolicyFamily):
-            raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
-        if family.n_states != self.n_states_ or family.n_actions != self.n_inputs_:
-            raise ValueError(f"family {family.name!r} maps {family.n_states} states to {family.n_actions} "
-                             f"actions; the model has {self.n_states_} states and {self.n_inputs_} actions")
-        cost.check_dims(self.n_states_, self.n_inputs_, "evaluate")
-        if action_cost is None:
-            action_cost = "plugin"
-        if action_cost not in ACTION_COST_READINGS:
-            raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS} or None; got {action_cost!r}")
-        method = resolve_method(method)
-        batch_size = resolve_batch_size(batch_size, 64)
-        Vb = family.check_params(V, "V")
-        X0b, _ = as_batch(X0, "X0", self.n_states_, allow_1d_as="point")
-        if formulation not in EVALUATE_FORMULATIONS:
-            raise ValueError(f"formulation must be one of {EVALUATE_FORMULATIONS}; got {formulation!r}")
-        if formulation == "auto":
-            formulation = "relift" if self._is_sparse else "lifted"    # sparse: a solve per lifted step
-        if formulation == "relift" and (action_cost != "plugin" or method != "auto"):
-            raise ValueError("formulation='relift' has no lifted coefficients to read: it takes "
-                             f"action_cost='plugin' and method='auto'; got action_cost={action_cost!r}, "
-                             f"method={method!r}")
-        out = np.empty((Vb.shape[0], X0b.shape[0]))
-        if method == "reference":
-            for p in range(Vb.shape[0]):
-                out[p] = self._evaluate_loop(cost, Vb[p], X0b, family, action_cost)
-            return out
-        chunks = range(0, Vb.shape[0], int(batch_size))
-        if progress:
-            from kncontrol._progress import progress_bar
-
-            chunks = progress_bar(chunks, desc="policy evaluation (input-state)", unit="batch")
-        KX0 = None if self._is_sparse else self.state_kernel_.gram(self.X_, X0b)          # (m, n_x0)
-        for s in chunks:
-            Vc = Vb[s:s + int(batch_size)]
-            if formulation == "relift":
-                out[s:s + Vc.shape[0]] = self._evaluate_relift(cost, Vc, X0b, family,
-                                                               rows=8192 if self._is_sparse else 256)
-            elif self._is_sparse:
-                out[s:s + Vc.shape[0]] = self._sparse_lifted_costs(cost, Vc, X0b, family, action_cost, False)
-            else:
-                out[s:s + Vc.shape[0]] = self._evaluate_batch(cost, Vc, X0b, KX0, family, action_cost)
-        return out
+        return open_loop_evaluation.evaluate(self, cost, V, X0, family, action_cost, batch_size, progress, method,
+                                             formulation, return_std)
 
     def _evaluate_relift(self, cost, Vc, X0, family, rows: int = 256):
-        """The policy composed with the one-step surrogate, for all ``(policy, x0)`` pairs of a chunk.
-
-        The pairs run in blocks of ``rows``: the ``rows x m`` kernel blocks then stay in cache
-        (about twice as fast as one block for the whole chunk).
-        """
-        T, nx = cost.horizon, self.n_states_
-        n_p, n0 = Vc.shape[0], X0.shape[0]
-        Vr = np.repeat(Vc, n0, axis=0)
-        X = np.tile(X0, (n_p, 1))
-        Xhat = np.empty((n_p * n0, T, nx))
-        for s in range(0, X.shape[0], rows):
-            Xh, Vs = X[s:s + rows], Vr[s:s + rows]
-            for t in range(T):
-                Xh = self._features(Xh, family.eval_unchecked(Xh, Vs)) @ self.C_.T
-                Xhat[s:s + rows, t] = Xh
-        Xhat = Xhat.reshape(n_p, n0, T, nx).transpose(0, 2, 1, 3)
-        return self._accumulate(cost, family, Vc, X0, Xhat, None, "plugin")
-
-    def _evaluate_batch(self, cost, Vc, X0, KX0, family, action_cost):
-        """Composed recursion for all ``(policy, x0)`` pairs of a chunk as one batch of columns.
-
-        Column ``p * n_x0 + i`` is policy ``p`` from ``x0_i``. Per step: the
-        policy's actions at the predicted states, the action kernel columns,
-        ``c = k_A ∘ b``, then ``x_hat = C c`` and ``b = P c`` (one matrix
-        product for the whole batch).
-        """
-        T, nx = cost.horizon, self.n_states_
-        n_p, n0 = Vc.shape[0], X0.shape[0]
-        Vr = np.repeat(Vc, n0, axis=0)
-        Xh = np.tile(X0, (n_p, 1))
-        b = np.tile(KX0, (1, n_p))
-        Xhat = np.empty((n_p, T, n0, nx))
-        Ahat = np.zeros((n_p, max(T - 1, 0), n0, self.n_inputs_))
-        ThU = None
-        if action_cost == "observable" and T > 1:
-            if self._is_nystrom:                                         # A K_mC^T u(Y | v), one pass over the data
-                UY = family.outer_unchecked(self._successors(), Vc)
-                n_d, na = UY.shape[1], UY.shape[2]
-                ThU = self._observable_readout(UY.transpose(1, 0, 2).reshape(n_d, -1))
-                ThU = ThU.reshape(-1, n_p, na).transpose(1, 0, 2)
-            else:
-                UY = family.outer_unchecked(self.Y_, Vc)                 # (n_p, m, n_a)
-                ThU = np.einsum("ij,pja->pia", self.Theta_, UY)         # Theta u(Y | v)
-        for t in range(T):
-            A = family.eval_unchecked(Xh, Vr)
-            c = self.input_kernel_.gram(self.W_, A) * b
-            Xh = (self.C_ @ c).T
-            Xhat[:, t] = Xh.reshape(n_p, n0, nx)
-            if ThU is not None and t < T - 1:
-                cc = c.reshape(-1, n_p, n0)
-                Ahat[:, t] = np.einsum("pja,jpn->pna", ThU, cc)
-            if t < T - 1:
-                b = self._propagate(c)
-        return self._accumulate(cost, family, Vc, X0, Xhat, Ahat, action_cost)
-
-    def _evaluate_loop(self, cost, v, X0, family, action_cost):
-        """The literal composed recursion on ``alpha``, one initial state at a time (a reference)."""
-        self._reference_only_dense("evaluate(method='reference')")
-        T = cost.horizon
-        w = cost.weights()
-        out = np.empty(X0.shape[0])
-        uy = family.eval_unchecked(self.Y_, np.repeat(v[None], self.n_samples_, axis=0))
-        for i, x0 in enumerate(X0):
-            x = x0.copy()
-            a = family.eval_unchecked(x[None], v[None])[0]
-            ka = self.input_kernel_.gram(self.W_, a[None])[:, 0]
-            alpha = self.Theta_ @ (ka * self.state_kernel_.gram(self.X_, x[None])[:, 0])
-            total = w[0] * (x @ cost.Q @ x + a @ cost.R @ a)
-            for t in range(1, T + 1):
-                x = self.Y_.T @ alpha
-                if t == T:
-                    total += x @ cost.Qf @ x
-                    break
-                a = family.eval_unchecked(x[None], v[None])[0]
-                r_a = uy.T @ alpha if action_cost == "observable" else a
-                total += w[t] * (x @ cost.Q @ x + r_a @ cost.R @ r_a)
-                ka = self.input_kernel_.gram(self.W_, a[None])[:, 0]
-                alpha = self.Theta_ @ (ka * (self.GXY_ @ alpha))
-            out[i] = total
-        return out
+        """The policy composed with the one-step surrogate (:func:`.open_loop_evaluation.relift_costs`)."""
+        return open_loop_evaluation.relift_costs(self, cost, Vc, X0, family, rows)

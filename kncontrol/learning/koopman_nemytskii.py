@@ -19,7 +19,7 @@ import warnings
 import numpy as np
 
 from kncontrol.learning._common import (ACTION_COST_READINGS, EVALUATE_METHODS, FORMULATIONS,  # noqa: F401
-                                        RELIFT_BLOCK, check_steps, values_of)
+                                        check_steps, values_of)
 from kncontrol._params import store_params
 from kncontrol.learning.edmd import KernelEDMD
 from kncontrol.learning.policy_evaluation import PolicyEvaluation
@@ -114,6 +114,7 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
                     f"family {family.name!r} has {family.n_params} parameters and {family.n_states} states; "
                     f"the snapshots have {snapshots.v.shape[1]} and {snapshots.x.shape[1]}")
         self.family_ = family
+        return family
 
     # ------------------------------------------------ multi-step selection
     def _validation_orbits(self, validation, n_states, n_inputs):
@@ -166,7 +167,8 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         den = float(np.sum(truth ** 2))
         return float(np.sqrt(num / max(den, 1e-300))) if np.isfinite(num) else float("inf")
 
-    def _multistep_score(self, X, W, Y, kx, kw, G, ridge):
+    def _multistep_score(self, X, W, Y, kx, kw, G, ridge, batch):
+        """Lifted and relift errors on the validation orbits ``batch`` of the estimate at ``(kx, kw, ridge)``."""
         import scipy.linalg as sla
 
         H = G + ridge * np.eye(G.shape[0])
@@ -174,9 +176,8 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         if info != 0:
             return {"lifted_error": float("inf"), "relift_error": float("inf")}
         Theta = sla.cho_solve((c, True), np.eye(G.shape[0]), check_finite=False)
-        lifted, relift = self._orbit_predictions(Y.T @ Theta, kx.gram(X, Y) @ Theta, X, W, kx, kw,
-                                                 self._validation_batch)
-        truth = self._validation_batch.states[:, 1:]
+        lifted, relift = self._orbit_predictions(Y.T @ Theta, kx.gram(X, Y) @ Theta, X, W, kx, kw, batch)
+        truth = batch.states[:, 1:]
         return {"lifted_error": self._orbit_error(lifted, truth), "relift_error": self._orbit_error(relift, truth)}
 
     def _validation_errors(self, batch) -> dict:
@@ -220,27 +221,8 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         return uniq, inv.ravel()
 
     def _forward(self, X0: np.ndarray, v_row: np.ndarray, steps: int, readout: np.ndarray) -> np.ndarray:
-        """Reduced operator recursion for one policy; returns ``(n_x0, steps, q)``.
-
-        ``readout`` is ``Theta @ g(Y)`` (``(m, q)``), so that the output at
-        step ``t+1`` is ``readout[S].T @ (k_S ∘ b^t)``.
-        """
-        if self._is_sparse:
-            return self._sparse_forward(X0, v_row, steps, readout)
-        kv = self.input_kernel_.gram(v_row[None, :], self.W_)[0]
-        S = np.flatnonzero(kv)
-        out = np.zeros((X0.shape[0], steps, readout.shape[1]))
-        if S.size == 0:
-            return out
-        kS = kv[S][:, None]
-        PSS = self.P_[np.ix_(S, S)]
-        RS = readout[S].T
-        b = self.state_kernel_.gram(self.X_[S], X0)          # b^0 = k_X(x0)[S]
-        for t in range(steps):
-            c = kS * b
-            out[:, t] = (RS @ c).T
-            b = PSS @ c
-        return out
+        """Reduced operator recursion for one policy; returns ``(n_x0, steps, q)`` (the estimate's ``forward``)."""
+        return self.estimate_.forward(X0, v_row, steps, readout)
 
     def rollout(self, x0, v, steps: int) -> np.ndarray:
         """Multi-step prediction by the operator recursion: ``(n_x0, steps + 1, n_states)``.
@@ -316,38 +298,7 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         Vq = self._input_batch(v, X0.shape[0], "v")
         out = np.empty((X0.shape[0], steps + 1, self.n_states_))
         out[:, 0] = X0
-        out[:, 1:] = (self._sparse_relift(X0, Vq, steps) if self._is_sparse
-                      else self._relift(X0, self.input_kernel_.gram(Vq, self.W_), steps))
-        return out
-
-    def _relift(self, X0: np.ndarray, KV: np.ndarray, steps: int) -> np.ndarray:
-        """Relift states ``(n, steps, n_states)`` for rows ``X0`` with policy-kernel rows ``KV`` (n, m).
-
-        ``x_{t+1} = C (k_X(x_t) ∘ k_V(v))`` restricted to the columns where some row's
-        policy kernel is nonzero (the others contribute exact zeros), one matrix product
-        per step for all rows.
-        """
-        U = np.flatnonzero(np.any(KV != 0, axis=0))
-        out = np.zeros((X0.shape[0], steps, self.n_states_))
-        if U.size == 0:
-            return out
-        XU, CU = self.X_[U], self.C_[:, U].T
-        # Row blocks of about 2^18 kernel entries: the block's temporaries stay in cache and on
-        # the heap (whole-batch temporaries of 10^7 entries went through fresh pages every step,
-        # and their page faults cost more than the arithmetic). Each row is computed by the same
-        # operations whatever the block size.
-        rows = max(1, RELIFT_BLOCK // U.size)
-        with np.errstate(over="ignore", invalid="ignore"):
-            for s in range(0, X0.shape[0], rows):
-                KU = KV[s:s + rows][:, U]
-                x = X0[s:s + rows]
-                for t in range(steps):
-                    bad = ~np.all(np.isfinite(x), axis=1)     # an overflowed row stays NaN, the others go on
-                    F = self.state_kernel_.gram(np.where(bad[:, None], 0.0, x) if bad.any() else x, XU)
-                    F *= KU
-                    x = F @ CU
-                    x[bad] = np.nan
-                    out[s:s + rows, t] = x
+        out[:, 1:] = self.estimate_.relift(X0, Vq, steps)
         return out
 
     def predict_observable(self, g, x0, v, steps: int | None = None) -> np.ndarray:
@@ -379,13 +330,11 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         """
         self._check_fitted()
         X0, _ = self._state_batch(x0, "x0")
-        gY = values_of(g, self._successors())
+        gY = values_of(g, self.estimate_.successors)
         if steps is None:
             return self.predict_observable_values(gY, X0, v)
         steps = check_steps(steps)
-        # (g(Y)^T Theta)^T, the same operations as the state readout C = Y^T Theta: for the
-        # identity observable the recursion is then bit for bit that of rollout.
-        readout = self._observable_readout(gY) if self._is_nystrom or self._is_sparse else (gY.T @ self.Theta_).T
+        readout = self.estimate_.recursion_readout(gY)
         uniq, inv = self._groups(X0, v)
         out = np.empty((X0.shape[0], steps + 1, gY.shape[1]))
         out[:, 0] = values_of(g, X0)

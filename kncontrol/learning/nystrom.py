@@ -41,7 +41,6 @@ pivots drawn with probability proportional to the residual diagonal) or ``"unifo
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,7 +50,7 @@ from kncontrol._linalg import cholesky_with_jitter
 from kncontrol._validation import as_array, check_finite, check_positive
 from kncontrol.learning.reduced_rank import ReducedRankFit, check_rank, reduced_rank_nystrom
 
-__all__ = ["NystromFit", "NystromSolver", "CENTER_METHODS", "SOLVERS", "pivoted_cholesky", "select_centers",
+__all__ = ["NystromFit", "CENTER_METHODS", "SOLVERS", "pivoted_cholesky", "select_centers",
            "nystrom_fit", "nystrom_readout", "nystrom_coefficients"]
 
 CENTER_METHODS = ("greedy", "rpcholesky", "uniform")
@@ -561,119 +560,3 @@ def nystrom_coefficients(fit: NystromFit, X, W, Xq, Wq, kx, kw,
                                                                  X[sl], W[sl]), lower=True, check_finite=False)
         out[:, sl] = U.T @ PhiT
     return out
-
-
-# ------------------------------------------------ the estimators' solver="nystrom" path
-class NystromSolver:
-    """Mixin of :class:`~kncontrol.learning.edmd.KernelEDMD`: the ``solver="nystrom"`` fit, with the
-    centres in the place of the data, and the paths that must still read all the data.
-
-    Fitted state: ``X_``, ``W_``, ``Y_`` (the centres' snapshots), ``C_``, ``P_``, ``A_`` (over the
-    centres), ``nystrom_`` (the :class:`NystromFit`), ``center_indices_``, ``n_centers_``;
-    ``n_samples_`` stays ``m``. No ``Theta_`` or ``GXY_`` (``m x m``) is formed.
-    """
-
-    def _resolve_solver(self, m: int) -> str:
-        """The solver for ``m`` samples; forgets the fitted state only the other solver has."""
-        if self.solver == "sparse":
-            return "sparse"      # kncontrol.learning.sparse: its own fitted state, set by its fit
-        solver = "nystrom" if self.solver == "nystrom" or (self.solver == "auto" and m > AUTO_NYSTROM_ABOVE) \
-            else "dense"
-        stale = ("Theta_", "GXY_") if solver == "nystrom" else ("A_", "nystrom_", "_nystrom_data",
-                                                                   "center_indices_", "n_centers_")
-        for name in stale:
-            self.__dict__.pop(name, None)
-        return solver
-
-    @property
-    def _is_nystrom(self) -> bool:
-        return getattr(self, "solver_", "dense") == "nystrom"
-
-    def _search_factors(self):
-        """Scale factors of the search: ``scale_factors``, and for the Nyström solver 2x to 16x its largest."""
-        if not self._is_nystrom:
-            return self.scale_factors
-        top = max(float(f) for f in self.scale_factors)
-        extra = [top * 2.0 ** k for k in range(1, NYSTROM_EXTRA_DOUBLINGS + 1)]
-        return tuple(self.scale_factors) + tuple(f for f in extra if f not in self.scale_factors)
-
-    def _successors(self) -> np.ndarray:
-        """The data's successors ``y_i`` (all ``m``; on the Nyström path ``Y_`` holds only the centres')."""
-        return self._nystrom_data[2] if self._is_nystrom else self.Y_
-
-    def _observable_readout(self, values: np.ndarray) -> np.ndarray:
-        """``Theta g(Y)`` (dense) or ``A K_mC^T g(Y)`` (Nyström) for values ``g(y_i)`` on :meth:`_successors`."""
-        if not self._is_nystrom:
-            # Theta^T g(Y): the reduced-rank Theta is not symmetric (the full one is, and keeps its product)
-            return (self.Theta_ if getattr(self, "reduced_rank_", None) is None else self.Theta_.T) @ values
-        X, W, _ = self._nystrom_data
-        return nystrom_readout(self.nystrom_, X, W, values, self.state_kernel_, self.input_kernel_)
-
-    def _nystrom_coefficients(self, X, Wq) -> np.ndarray:
-        Xd, Wd, _ = self._nystrom_data
-        return nystrom_coefficients(self.nystrom_, Xd, Wd, X, Wq, self.state_kernel_, self.input_kernel_)
-
-    def _reference_only_dense(self, what: str) -> None:
-        if self._is_nystrom:
-            raise ValueError(f"{what} is the plain m x m recursion on Theta; this {type(self).__name__} was fitted "
-                             "with solver='nystrom', which forms no m x m matrix: use the default method")
-
-    def _nystrom_betas(self, kx, kw):
-        """With ``regularization="auto"``: the ridges the subsample search tried at the chosen scales.
-
-        The search (``selection_subsample`` samples) picks the scales; the ridge is then chosen again
-        among the same candidates on all the data (a hold-out in the same pass, :func:`nystrom_fit`):
-        a ridge that suits a few hundred samples is a bias at ``10^5`` (quadruple tank, ``m = 3 10^4``:
-        ``1.9e-6`` from the subsample, cost error ``1.9e-3``; ``1.9e-9``, ``1.2e-3``).
-        """
-        if not (isinstance(self.regularization, str) and self.regularization == "auto"):
-            return None
-        sx, sw = float(np.max(kx.scale)), float(np.max(kw.scale))
-        grid = sorted({r["regularization"] for r in getattr(self, "_selection_rows", ())
-                       if r.get("state_scale") == sx and r.get("input_scale") == sw})
-        return grid if len(grid) > 1 else None
-
-    def _finish_fit_nystrom(self, X, W, Y, kx, kw, beta):
-        """:func:`nystrom_fit` on the selected kernels; the centres become the model's data."""
-        m = X.shape[0]
-        M = min(m, DEFAULT_N_CENTERS if self.n_centers is None else int(self.n_centers))
-        family = getattr(self, "family_", None)
-        # the readout of the family's basis (the observable action cost) in the same pass over the data
-        basis = family.basis_values(Y) if family is not None and family.linear_in_params else None
-        rrr = self.rank if getattr(self, "reduced_rank", False) else None
-        fit = nystrom_fit(X, W, Y, kx, kw, beta, n_centers=M, seed=0 if self.seed is None else self.seed,
-                          observables=None if basis is None else basis.reshape(m, -1),
-                          betas=self._nystrom_betas(kx, kw), reduced_rank=rrr)
-        idx = fit.center_indices
-        self._jitter, self._sparsity, self._cond = fit.jitter + fit.kcc_jitter, fit.kmc_sparsity, fit.condition_system
-        if fit.jitter > 0 or fit.kcc_jitter > 0:
-            warnings.warn(f"{type(self).__name__} (solver='nystrom'): jitter {fit.kcc_jitter:.3g} on K_CC and "
-                          f"{fit.jitter:.3g} on Phi^T Phi + m beta I were needed to factorise them",
-                          RuntimeWarning, stacklevel=4)
-        self.state_kernel_, self.input_kernel_ = kx, kw
-        self._readout_cache = None if basis is None else (family, None,
-                                                          fit.readouts.reshape((idx.size,) + basis.shape[1:]))
-        self._nystrom_data = (X, W, Y)
-        self.X_, self.W_, self.Y_ = X[idx], W[idx], Y[idx]
-        self.center_indices_, self.n_centers_, self.nystrom_ = idx, int(idx.size), fit
-        self.regularization_ = fit.regularization + fit.jitter / m
-        self.jitter_ = self._jitter
-        self.A_, self.C_, self.P_ = fit.A, fit.C, fit.P
-        self.reduced_rank_ = fit.reduced_rank
-        if fit.propagator_factors is not None:
-            # the reduced-rank estimate is of rank r itself: P = U V^T exactly
-            self.propagator_factors_, self.rank_residual_ = fit.propagator_factors + (None,), 0.0
-        elif self.rank is not None:
-            # G_{X_C Y} ~= Phi_C Phi_Y^T (pivoted Cholesky of the state kernel on the centres and all
-            # successors), so P ~= Phi_C (A K_mC^T Phi_Y)^T: one more pass over the data
-            Z = np.vstack([self.X_, Y])
-            LT, _, self.rank_residual_ = pivoted_cholesky(kx.diag(Z), lambda p: kx.gram(Z, Z[p:p + 1])[:, 0],
-                                                          int(min(self.rank, Z.shape[0])), rtol=0.0)
-            self.propagator_factors_ = (np.ascontiguousarray(LT[:, : idx.size].T),
-                                        self._observable_readout(np.ascontiguousarray(LT[:, idx.size:].T)), None)
-        self.n_states_, self.n_inputs_, self.n_samples_ = X.shape[1], W.shape[1], m
-        if self._cond > 1e12:
-            warnings.warn(f"{type(self).__name__}: the Nyström system Phi^T Phi + m beta I is ill-conditioned "
-                          f"(condition number {self._cond:.2e}); consider a larger regularization",
-                          RuntimeWarning, stacklevel=4)
-        return fit.regularization

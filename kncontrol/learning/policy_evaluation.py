@@ -10,13 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 from kncontrol._validation import as_batch
-from kncontrol.learning._common import (ACTION_COST_READINGS, FORMULATIONS, check_steps, report_non_finite,
-                                        resolve_batch_size, resolve_method)
+from kncontrol.learning._common import (ACTION_COST_READINGS, FORMULATIONS, accumulate_cost, check_steps,
+                                        report_non_finite, resolve_batch_size, resolve_method)
+from kncontrol.learning.solvers.base import ARPACK_RESTARTS  # noqa: F401  (the spectral radius' restarts)
 
 __all__ = ["PolicyEvaluation"]
-
-#: Arnoldi restarts for the spectral radius of a large support before a full eigendecomposition.
-ARPACK_RESTARTS = 300
 
 
 class PolicyEvaluation:
@@ -119,7 +117,7 @@ class PolicyEvaluation:
             return J, std
         if not isinstance(cost, QuadraticCost):
             raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
-        family = family if family is not None else getattr(self, "family_", None)
+        family = family if family is not None else self.family_
         if family is None:
             raise ValueError("evaluate needs the policy family: pass family= here or to fit()")
         from kncontrol.policies.family import PolicyFamily
@@ -149,8 +147,8 @@ class PolicyEvaluation:
                                  f"method={method!r}")
             return report_non_finite(self._evaluate_relift(cost, Vb, X0b, family, progress), "relift")
         action_cost = action_cost or "observable"
-        if self._is_sparse and method != "reference":           # sparse solves, batched within a memory budget
-            return report_non_finite(self._sparse_lifted_costs(cost, Vb, X0b, family, action_cost, True), "lifted")
+        if method != "reference" and not self.estimate_.forms_propagator:   # its own recursion, by solves
+            return report_non_finite(self.estimate_.lifted_costs(cost, Vb, X0b, family, action_cost, True), "lifted")
         if method == "reference":
             return report_non_finite(self._evaluate_dense(cost, Vb, X0b, family, action_cost), "lifted")
         use_rank = self.rank is not None and method == "auto"
@@ -187,7 +185,7 @@ class PolicyEvaluation:
         form = self.formulation_for(cost.horizon) if formulation == "auto" else formulation
         key = (int(cost.horizon), float(cost.discount), cost.Q.tobytes(), cost.R.tobytes(), cost.Qf.tobytes(), form,
                self.data_hash_)
-        cache = self.__dict__.setdefault("cost_ensembles_", {})
+        cache = self.cost_ensembles_
         if key not in cache:
             cache.clear()                       # one at a time: each holds n_members fitted models
             cache[key] = fit_cost_ensemble(self, cost, seed=self.seed or 0, formulation=form)
@@ -212,15 +210,10 @@ class PolicyEvaluation:
             chunks = progress_bar(chunks, desc="policy evaluation (relift)", unit="batch")
         for s in chunks:
             idx = order[s:s + per]
-            if self._is_sparse:
-                traj = self._sparse_relift(np.tile(X0, (idx.size, 1)), np.repeat(Vb[idx], n0, axis=0), T)
-                Xhat[idx] = traj.reshape(idx.size, n0, T, -1).transpose(0, 2, 1, 3)
-                continue
-            KV = np.repeat(self.input_kernel_.gram(Vb[idx], self.W_), n0, axis=0)
-            traj = self._relift(np.tile(X0, (idx.size, 1)), KV, T)        # (n_c * n0, T, nx)
+            traj = self.estimate_.relift_policies(X0, Vb[idx], T)          # (n_c * n0, T, nx)
             Xhat[idx] = traj.reshape(idx.size, n0, T, -1).transpose(0, 2, 1, 3)
         with np.errstate(over="ignore", invalid="ignore"):
-            return self._accumulate(cost, family, Vb, X0, Xhat, None, "plugin")
+            return accumulate_cost(cost, family, Vb, X0, Xhat, None, "plugin")
 
     def formulation_for(self, horizon: int, n_policies: int = 8, n_states: int = 16,
                         tolerance: float = 0.05) -> str:
@@ -238,12 +231,13 @@ class PolicyEvaluation:
         """
         self._check_fitted()
         horizon = check_steps(horizon)
-        cache = self.__dict__.setdefault("formulation_checks_", {})
+        cache = self.formulation_checks_
         if horizon not in cache:
-            val = getattr(self, "validation_errors_", None)
-            if self._is_sparse:
+            val = self.validation_errors_
+            if not self.estimate_.forms_propagator:
                 # the lifted recursion is a sparse solve per step: relift is the large-m path
-                cache[horizon] = {"formulation": "relift", "criterion": "solver='sparse'", "horizon": int(horizon)}
+                cache[horizon] = {"formulation": "relift", "criterion": f"solver={self.solver_!r}",
+                                  "horizon": int(horizon)}
             elif val is not None:
                 # measured against the truth: the formulation with the smaller multi-step error
                 # on the validation orbits given to fit
@@ -256,7 +250,7 @@ class PolicyEvaluation:
     def _formulation_check(self, horizon, n_policies, n_states, tolerance) -> dict:
         rng = np.random.default_rng(self.seed)
         # probes from the training data (solver="nystrom": all of it, not only the centres)
-        Xd, Wd = (self._nystrom_data[0], self._nystrom_data[1]) if self._is_nystrom else (self.X_, self.W_)
+        Xd, Wd, _ = self.estimate_.data
         m = Xd.shape[0]
         Vp = Wd[rng.choice(m, min(n_policies, m), replace=False)]
         Xp = Xd[rng.choice(m, min(n_states, m), replace=False)]
@@ -264,7 +258,7 @@ class PolicyEvaluation:
         with np.errstate(over="ignore", invalid="ignore"):
             for v in Vp:
                 lifted = self.rollout(Xp, v, horizon)[:, 1:]
-                relift = self._relift(Xp, np.repeat(self.input_kernel_.gram(v[None], self.W_), len(Xp), 0), horizon)
+                relift = self.estimate_.relift_policies(Xp, v[None], horizon)
                 scale = np.maximum(np.linalg.norm(relift, axis=2).max(1), np.linalg.norm(Xp, axis=1))
                 gap = np.linalg.norm(lifted - relift, axis=2).max(1) / np.maximum(scale, 1e-300)
                 gaps.append(np.where(np.isfinite(gap), gap, np.inf))
@@ -288,50 +282,24 @@ class PolicyEvaluation:
         Vb, _ = as_batch(v, "v", self.n_inputs_, allow_1d_as="point")
         if Vb.shape[0] != 1:
             raise ValueError(f"v must be one policy parameter vector of length {self.n_inputs_}; got {Vb.shape[0]} rows")
-        if self._is_sparse:
-            return self._sparse_spectral_radius(Vb[0])
-        kv = self.input_kernel_.gram(Vb, self.W_)[0]
-        S = np.flatnonzero(kv)
-        if S.size == 0:
-            return 0.0
-        M = self.P_[np.ix_(S, S)] * kv[S][None, :]
-        if S.size <= 400:
-            return float(np.abs(np.linalg.eigvals(M)).max())
-        # Large supports: the dominant eigenvalue by Arnoldi (ARPACK), O(|S|^2) per product
-        # instead of the O(|S|^3) of a full eigendecomposition.
-        from scipy.sparse.linalg import ArpackNoConvergence, eigs
-
-        try:
-            # a dominant pair that will not separate (clustered moduli) stalls Arnoldi: after ARPACK_RESTARTS
-            # restarts, the full decomposition is the cheaper way to the same number
-            lam = eigs(M, k=1, which="LM", tol=1e-10, ncv=min(S.size - 1, 40), maxiter=ARPACK_RESTARTS,
-                       v0=np.ones(S.size), return_eigenvectors=False)
-        except ArpackNoConvergence:
-            lam = np.linalg.eigvals(M)
-        return float(np.abs(lam).max())
+        return self.estimate_.spectral_radius(Vb[0])
 
     def _action_readouts(self, family, Vc):
-        """``Theta @ u(Y | v)`` for every policy: ``(n_p, m, n_a)``, and ``u(Y | v)``."""
+        """``Theta @ u(Y | v)`` for every policy: ``(n_p, rows, n_a)`` (the estimate's readout of the actions)."""
+        est = self.estimate_
         if family.linear_in_params:
-            # u = Psi(x) v: Theta u(Y | v) = (Theta Psi(Y)) v, with Theta Psi(Y) computed once
-            cache = getattr(self, "_readout_cache", None)
+            # u = Psi(x) v: Theta u(Y | v) = (Theta Psi(Y)) v, with Theta Psi(Y) computed once per family
+            # (solver="nystrom": A K_mC^T Psi(Y), one pass over the data, or kept from the fit's pass)
+            cache = est.cache.get("action_readout")
             if cache is None or cache[0] is not family:
-                if self._is_nystrom:                                      # A K_mC^T Psi(Y), one pass over the data
-                    psi = family.basis_values(self._successors())
-                    th = self._observable_readout(psi.reshape(psi.shape[0], -1)).reshape((-1,) + psi.shape[1:])
-                    psi = None
-                else:
-                    psi = family.basis_values(self.Y_)                    # (m, n_a, n_params)
-                    th = self._observable_readout(psi.reshape(psi.shape[0], -1)).reshape(psi.shape)
-                cache = self._readout_cache = (family, psi, th)
-            _, psi, th = cache
-            # solver="nystrom": the readout is over the centres and u(Y | v) (over the data) is not kept
-            return np.einsum("jap,vp->vja", th, Vc), None if psi is None else np.einsum("jap,vp->vja", psi, Vc)
-        UY = family.outer_unchecked(self._successors(), Vc)             # (n_p, m, n_a)
+                psi = family.basis_values(est.successors)                # (m, n_a, n_params)
+                th = est.readout(psi.reshape(psi.shape[0], -1)).reshape((-1,) + psi.shape[1:])
+                cache = est.cache["action_readout"] = (family, None, th)
+            return np.einsum("jap,vp->vja", cache[2], Vc)
+        UY = family.outer_unchecked(est.successors, Vc)                  # (n_p, m, n_a)
         n_p, m, na = UY.shape
         flat = UY.transpose(1, 0, 2).reshape(m, n_p * na)
-        th = self._observable_readout(flat)
-        return th.reshape(-1, n_p, na).transpose(1, 0, 2), UY
+        return est.readout(flat).reshape(-1, n_p, na).transpose(1, 0, 2)
 
     def _evaluate_reduced(self, cost, Vc, X0, KX0, family, action_cost):
         """Exact reduced recursion, run as an adjoint sweep on the readout rows.
@@ -345,7 +313,7 @@ class PolicyEvaluation:
         outside a policy's own support stay exactly zero through ``D``).
         """
         T, nx, na = cost.horizon, self.n_states_, family.n_actions
-        ThU = self._action_readouts(family, Vc)[0] if action_cost == "observable" else None
+        ThU = self._action_readouts(family, Vc) if action_cost == "observable" else None
         n_out = nx + (na if ThU is not None else 0)
         KV = self.input_kernel_.gram(Vc, self.W_)
         n_p, n0 = Vc.shape[0], X0.shape[0]
@@ -373,7 +341,7 @@ class PolicyEvaluation:
                         Ahat[idx, t] = o[:, nx:].transpose(0, 2, 1)
                     L = L @ PUU
                     L *= mask
-        return self._accumulate(cost, family, Vc, X0, Xhat, Ahat, action_cost)
+        return accumulate_cost(cost, family, Vc, X0, Xhat, Ahat, action_cost)
 
     def _evaluate_rank(self, cost, Vc, X0, KX0, family, action_cost):
         """Rank-``r`` recursion with ``P ~= A B^T``: ``b^t = A z^t`` for ``t >= 1``.
@@ -399,7 +367,7 @@ class PolicyEvaluation:
         Xhat[:, 0] = OX1.transpose(0, 2, 1)
         L = OX
         if action_cost == "observable" and T > 1:
-            ThU = self._action_readouts(family, Vc)[0] * KV[:, :, None]    # (n_p, m, n_a)
+            ThU = self._action_readouts(family, Vc) * KV[:, :, None]       # (n_p, m, n_a)
             Ahat[:, 0] = np.einsum("pja,jn->pna", ThU, KX0)
             L = np.concatenate([OX, np.einsum("pja,jr->par", ThU, A)], axis=1)
         # adjoint sweep: L_t = O M^(t-1) has n_states + n_actions rows, not n_x0 columns
@@ -410,11 +378,11 @@ class PolicyEvaluation:
                 if L.shape[1] > nx:
                     Ahat[:, t] = o[:, nx:].transpose(0, 2, 1)
                 L = np.matmul(L, M)
-        return self._accumulate(cost, family, Vc, X0, Xhat, Ahat, action_cost)
+        return accumulate_cost(cost, family, Vc, X0, Xhat, Ahat, action_cost)
 
     def _evaluate_dense(self, cost, Vb, X0, family, action_cost):
         """Plain ``alpha^{t+1} = Theta (k_V ∘ (G_XY alpha^t))``, one policy at a time (a reference)."""
-        self._reference_only_dense("evaluate(method='reference')")
+        self.estimate_.require_dense("evaluate(method='reference')", type(self).__name__)
         T = cost.horizon
         KX0 = self.state_kernel_.gram(self.X_, X0)
         KV = self.input_kernel_.gram(Vb, self.W_)
@@ -430,6 +398,6 @@ class PolicyEvaluation:
                     Ahat[p, t] = (UY[p].T @ alpha).T
                 if t < T - 1:
                     alpha = self.Theta_ @ (kv * (self.GXY_ @ alpha))
-        return self._accumulate(cost, family, Vb, X0, Xhat, Ahat, action_cost)
+        return accumulate_cost(cost, family, Vb, X0, Xhat, Ahat, action_cost)
 
 

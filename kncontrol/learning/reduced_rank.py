@@ -190,31 +190,3 @@ def compress_kernel(kernel, Z: np.ndarray, r: int, tol: float = 0.0):
         d -= L[:, i] ** 2
         np.maximum(d, 0.0, out=d)
     return L, float(d.sum() / max(total, 1e-300))
-
-
-class ReducedRankSolver:
-    """Mixin of :class:`~kncontrol.learning.edmd.KernelEDMD`: ``rank=r, reduced_rank=True``.
-
-    Fitted state: ``reduced_rank_`` (the :class:`ReducedRankFit`, ``None`` without
-    ``reduced_rank``); ``Theta_`` is then the rank-``r`` coefficient matrix and
-    ``propagator_factors_`` its exact factors.
-    """
-
-    def _check_reduced_rank(self) -> None:
-        if not getattr(self, "reduced_rank", False):
-            return
-        if self.rank is None:
-            raise ValueError(f"{type(self).__name__}: reduced_rank=True needs the rank: pass rank=r (a positive "
-                             "integer); got rank=None")
-        if getattr(self, "solver_", "dense") == "sparse":
-            raise ValueError(f"{type(self).__name__}: reduced_rank=True needs solver='dense' or 'nystrom'; got "
-                             "solver='sparse' (its factorisation is of the full sparse Gram)")
-
-    def _reduced_rank_theta(self, G: np.ndarray, state_kernel, Y: np.ndarray, ridge: float):
-        """``(Theta_r, fit)`` of :func:`reduced_rank_dense`, or ``(None, None)`` without ``reduced_rank``
-        (then the successors' Gram ``L`` is not formed)."""
-        self.reduced_rank_ = None
-        if not getattr(self, "reduced_rank", False):
-            return None, None
-        fit = self.reduced_rank_ = reduced_rank_dense(G, state_kernel.gram(Y), ridge, self.rank)
-        return fit.left @ fit.right.T, fit

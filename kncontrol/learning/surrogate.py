@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from kncontrol.kernels.derivatives import kernel_derivatives
 from kncontrol.systems.plant import Linearization
 
 __all__ = ["SurrogateModel"]
@@ -119,8 +120,6 @@ class SurrogateModel:
         >>> bool(np.allclose(lin.A, A_fd, atol=1e-7)), lin.B.tolist()     # linear-radial: B = 0
         (True, [[0.0], [0.0]])
         """
-        from kncontrol.learning.input_state import kernel_derivatives
-
         nx, na = self.n_states, self.n_actions
         kx, dkx = kernel_derivatives(self.state_kernel_, self.X_, np.zeros((1, nx)))
         ka, dka = kernel_derivatives(self.input_kernel_, self.W_, np.zeros((1, na)))

@@ -85,10 +85,7 @@ class CostEnsemble:
 
 def _training_arrays(model):
     """The ``(X, W, Y)`` arrays the model was fitted on (after dropping origin rows)."""
-    data = getattr(model, "_nystrom_data", None) if getattr(model, "solver_", "dense") == "nystrom" else None
-    if data is not None:
-        return data
-    return model.X_, model.W_, model.Y_
+    return model.estimate_.data
 
 
 def _member_template(model):
@@ -113,7 +110,7 @@ def _fit_members(model, n_members: int, seed: int):
     folds = np.array_split(np.random.default_rng(seed).permutation(m), n_members)
     template = _member_template(model)
     members = []
-    family = getattr(model, "family_", None)
+    family = model.family_
     for fold in folds:
         keep = np.setdiff1d(np.arange(m), fold)
         A = np.zeros((keep.size, 1))          # the applied actions are not used by the fit
@@ -160,8 +157,7 @@ def support_solver(model):
     r0 = pairwise_distance_quantile(Wd, 1.0 - float(model.sparsity_target), scale_weights=shape)
     if np.isfinite(r0) and 0 < r0 < float(np.max(kw.scale)):
         kw = kw.with_scale(shape * r0)
-    theta = (getattr(model, "Theta_", None) if getattr(model, "reduced_rank_", None) is None
-             and kw is model.input_kernel_ else None)
+    theta = model.estimate_.ridge_inverse() if kw is model.input_kernel_ else None
     if theta is None or theta.shape[0] != Xd.shape[0]:
         G = kx.gram(Xd) * kw.gram(Wd)
         ridge = Xd.shape[0] * float(model.regularization_) + 1e-10 * float(np.mean(np.diag(G)))
@@ -210,7 +206,7 @@ def _calibrate(model, members, cost, family, formulation, solver=None):
     """``(c, raw quantile, n, horizon)`` from the held-out orbits given to ``fit``, or ``None``."""
     from kncontrol.systems.cost import QuadraticCost
 
-    batch = getattr(model, "validation_orbits_", None)
+    batch = model.validation_orbits_
     if batch is None or batch.v is None or batch.states.shape[0] < 2:
         return None
     T = int(min(cost.horizon, batch.states.shape[1] - 1))
@@ -255,13 +251,13 @@ def fit_cost_ensemble(model, cost, *, n_members: int = N_MEMBERS, seed: int = 0,
     n_members = int(check_positive(n_members, "n_members", integer=True))
     if n_members < 2:
         raise ValueError(f"n_members must be at least 2; got {n_members}")
-    if getattr(model, "solver_", "dense") == "sparse":
+    if not model.estimate_.forms_propagator:
         raise ValueError("return_std needs solver='dense' or 'nystrom'; the sparse solver's members "
                          "would each need a sparse factorisation (not supported)")
     form = model.formulation_for(cost.horizon) if formulation == "auto" else formulation
     members = _fit_members(model, n_members, seed)
     solver = support_solver(model)
-    cal = _calibrate(model, members, cost, getattr(model, "family_", None), form, solver)
+    cal = _calibrate(model, members, cost, model.family_, form, solver)
     if cal is None:
         return CostEnsemble(members, model, 1.0, False, 0, None, None, solver)
     c, q, n, T = cal

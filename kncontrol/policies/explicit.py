@@ -31,7 +31,7 @@ from kncontrol._validation import as_batch, check_bool
 from kncontrol.exceptions import SolverError
 from kncontrol._io import atomic_write
 from kncontrol._casadi import safe_name
-from kncontrol.policies.family import PolicyFamily
+from kncontrol.protocols import PolicyFamilyType
 from kncontrol.policies.pycode import python_law
 from kncontrol.policies.stats import LawStats
 
@@ -115,7 +115,7 @@ class ExplicitController:
 
     def __init__(self, family: PolicyFamily, params, name: str | None = None, metadata: dict | None = None, *,
                  record_times: bool = False, evaluator: str = "auto"):
-        if not isinstance(family, PolicyFamily):
+        if not isinstance(family, PolicyFamilyType):
             raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
         if evaluator not in _EVALUATORS:
             raise ValueError(f"evaluator must be one of {list(_EVALUATORS)}; got {evaluator!r}")
@@ -238,6 +238,7 @@ class ExplicitController:
 
         Examples
         --------
+        >>> from kncontrol import PolicyFamily
         >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([-0.1, 0.3], metadata={"source": "doc"})
         >>> d = json.loads(json.dumps(c.to_dict()))
         >>> d["format"], d["params"], d["metadata"]["source"]
@@ -290,6 +291,7 @@ class ExplicitController:
         --------
         >>> import tempfile
         >>> folder = Path(tempfile.mkdtemp())
+        >>> from kncontrol import PolicyFamily
         >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([0.1, -0.7], metadata={"seed": 4})
         >>> back = ExplicitController.load(c.save(folder / "c.json"))
         >>> back.metadata == c.metadata, back.params.tolist()
@@ -309,7 +311,7 @@ class ExplicitController:
             got = d.get("format") if isinstance(d, dict) else type(d).__name__
             raise ValueError(f"{path} is not a kncontrol controller file: expected format {FORMAT!r}, got {got!r}")
         try:
-            family = PolicyFamily.from_dict(d["family"])
+            family = PolicyFamilyType.from_dict(d["family"])
             params = [float.fromhex(h) for h in d["params_hex"]]
             c = cls(family, params, name=d["name"], metadata=None)
             metadata = d.get("metadata", {})
@@ -333,6 +335,7 @@ class ExplicitController:
         Examples
         --------
         >>> import tempfile
+        >>> from kncontrol import PolicyFamily
         >>> c = PolicyFamily.linear(2, [(-1, 1), (-1, 1)]).fixed([-0.5, 0.1], name="lqr gain")
         >>> out = c.generate_c(tempfile.mkdtemp())
         >>> out["function"], out["c"].name, out["h"].name, out["c"].exists(), out["h"].exists()

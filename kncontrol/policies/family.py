@@ -11,6 +11,8 @@ import numpy as np
 
 from kncontrol._casadi import safe_name
 from kncontrol._validation import as_batch, as_box, check_in_box, check_no_kwargs, check_positive
+from kncontrol.policies.explicit import ExplicitController
+from kncontrol.protocols import PolicyFamilyType
 
 __all__ = ["PolicyFamily"]
 
@@ -356,8 +358,6 @@ class PolicyFamily:
         >>> bool(np.allclose(ctrl(X), fam(X, [-0.5, 0.25]))), ctrl(np.array([0.2, -0.4])).tolist()
         (True, [-0.2])
         """
-        from kncontrol.policies.explicit import ExplicitController
-
         check_no_kwargs(options, "PolicyFamily.fixed", allowed=("record_times", "evaluator"))
         return ExplicitController(self, v, name=name, metadata=metadata, **options)
 
@@ -417,3 +417,6 @@ class PolicyFamily:
     def __repr__(self) -> str:
         return (f"PolicyFamily({self.name!r}, u = {self._raw}, n_params={self.n_params}, "
                 f"bounds={self.bounds.tolist()})")
+
+
+PolicyFamilyType.register_family(PolicyFamily)
