@@ -190,3 +190,209 @@ def test_no_duplicated_block_of_four_lines_in_the_library():
     found = [b for b in blocks if frozenset(b) not in ALLOWED_DUPLICATES]
     assert found == [], run.stdout[-6000:]
     assert run.returncode in (0, 8), run.stderr[-2000:]     # 8: refactor messages only (R0801)
+
+
+# ------------------------------------------------------------------ the learning layer's insides
+def _module_imports(path: Path, modules: set) -> set:
+    """The repository modules ``path`` imports, at module level or inside functions."""
+    own = _module_name(path)
+    package = own if path.name == "__init__.py" else own.rpartition(".")[0]
+
+    def resolve(name):
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found.update(resolve(a.name) for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                source = ".".join(base[: len(base) - (node.level - 1)] + ([node.module] if node.module else []))
+            else:
+                source = node.module or ""
+            found.update(f"{source}.{a.name}" if f"{source}.{a.name}" in modules else resolve(source)
+                         for a in node.names)
+    return found - {None, own}
+
+
+def _import_cycles(graph: dict) -> list:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while not comp or comp[-1] != v:
+                comp.append(stack.pop())
+                on.discard(comp[-1])
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_no_import_circle_in_the_library():
+    """No two library modules import each other, directly or through others, function-level imports
+    included (they were ``learning/input_state.py`` <-> ``learning/surrogate.py`` and
+    ``policies/family.py`` <-> ``policies/explicit.py``)."""
+    paths = list(_sources("kncontrol"))
+    modules = {_module_name(p) for p in paths}
+    graph = {_module_name(p): _module_imports(p, modules) for p in paths}
+    assert graph["kncontrol.learning.surrogate"] and graph["kncontrol.policies.family"]   # the scan sees imports
+    assert _import_cycles(graph) == []
+
+
+def test_import_circle_check_sees_function_level_imports(tmp_path):
+    """The check is not vacuous: a function-level import back to an importer is a circle."""
+    target = ROOT / "kncontrol" / "_planted_cycle.py"
+    try:
+        target.write_text("def f():\n    from kncontrol.learning import input_state\n")
+        modules = {_module_name(p) for p in _sources("kncontrol")}
+        found = _module_imports(target, modules)
+    finally:
+        target.unlink(missing_ok=True)
+    assert found == {"kncontrol.learning.input_state"}
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert _import_cycles(graph) == [["a", "b", "c"]]
+
+
+def test_estimators_are_composed_not_chained():
+    """The estimators' MRO has at most 4 classes (``object`` not counted): the solvers are fit objects
+    the estimator holds, not mixins."""
+    from kncontrol import InputStateKoopman, KoopmanNemytskii
+
+    for cls in (KoopmanNemytskii, InputStateKoopman):
+        chain = [c.__name__ for c in cls.__mro__ if c is not object]
+        assert len(chain) <= 4, chain
+
+
+def _getattr_defaults_on_self(path: Path) -> list:
+    bad = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "getattr" \
+                and len(node.args) == 3 and isinstance(node.args[0], ast.Name) and node.args[0].id == "self":
+            bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    return bad
+
+
+def test_no_getattr_with_a_default_on_self_in_learning():
+    """Fitted state is there or the model is not fitted: no ``getattr(self, "...", default)`` in learning."""
+    bad = [b for p in _sources("kncontrol/learning") for b in _getattr_defaults_on_self(p)]
+    assert bad == [], bad
+    probe = ROOT / "tests" / "_tmp_getattr.py"
+    try:
+        probe.write_text("class A:\n    def f(self):\n        return getattr(self, 'x_', None)\n")
+        assert _getattr_defaults_on_self(probe) == ["tests/_tmp_getattr.py:3"]
+    finally:
+        probe.unlink(missing_ok=True)
+
+
+SOLVER_NAMES = {"dense", "nystrom", "sparse"}
+# solver branches outside kncontrol/learning/solvers/ that remain, with the reason
+ALLOWED_SOLVER_BRANCHES = {
+    "kncontrol/synthesis/adaptive.py": "synthesis/ is being rewritten on main (issue 23 section 2, its other half)",
+    "kncontrol/synthesis/pessimism.py": "synthesis/ is being rewritten on main (issue 23 section 2, its other half)",
+    "kncontrol/control/koopman_mpc.py": "control/ is outside this change; it asks the model's solver_ once",
+}
+
+
+def _solver_branches(path: Path) -> list:
+    """``_is_sparse`` / ``_is_nystrom``, and comparisons of a ``solver``/``solver_`` against a solver name."""
+    def named_solver(node):
+        name = node.attr if isinstance(node, ast.Attribute) else node.id if isinstance(node, ast.Name) else None
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "getattr":
+            arg = node.args[1] if len(node.args) > 1 else None
+            name = arg.value if isinstance(arg, ast.Constant) else None
+        return name in ("solver", "solver_")
+
+    bad = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, (ast.Attribute, ast.Name)) and (node.attr if isinstance(node, ast.Attribute)
+                                                            else node.id) in ("_is_sparse", "_is_nystrom"):
+            bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+        elif isinstance(node, ast.Compare):
+            sides = [node.left, *node.comparators]
+            if any(named_solver(s) for s in sides) and any(isinstance(s, ast.Constant) and s.value in SOLVER_NAMES
+                                                            for s in sides):
+                bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    return bad
+
+
+def test_no_solver_branch_outside_the_solvers_package():
+    """Which solver a model was fitted with is asked in one place, ``kncontrol/learning/solvers/``: the
+    fit object answers for itself everywhere else."""
+    solvers = ROOT / "kncontrol" / "learning" / "solvers"
+    bad = [b for p in _sources("kncontrol") if solvers not in p.parents
+           and str(p.relative_to(ROOT)) not in ALLOWED_SOLVER_BRANCHES for b in _solver_branches(p)]
+    assert bad == [], bad
+    for name in ALLOWED_SOLVER_BRANCHES:           # an exemption with nothing to exempt is stale
+        assert _solver_branches(ROOT / name), name
+    probe = ROOT / "tests" / "_tmp_branch.py"
+    try:
+        probe.write_text("def f(m):\n    if m._is_sparse:\n        pass\n    return m.solver_ == 'nystrom'\n")
+        assert _solver_branches(probe) == ["tests/_tmp_branch.py:2", "tests/_tmp_branch.py:4"]
+    finally:
+        probe.unlink(missing_ok=True)
+
+
+def test_fit_is_short_and_sets_no_scratch_attribute():
+    """``KernelEDMD._fit`` is under 50 lines (docstring excluded), and it and the steps it calls assign
+    only public fitted attributes (``name_``), never private scratch (``self._x = ...``)."""
+    from kncontrol.learning import edmd
+
+    tree = ast.parse(Path(edmd.__file__).read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "KernelEDMD")
+    methods = {n.name: n for n in cls.body if isinstance(n, ast.FunctionDef)}
+    fit = methods["_fit"]
+    body = fit.body[1:] if isinstance(fit.body[0], ast.Expr) else fit.body
+    assert body[-1].end_lineno - body[0].lineno + 1 < 50
+    for name in ("_fit", "_usable_data", "_problem", "_record"):
+        for node in ast.walk(methods[name]):
+            if isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store) \
+                    and isinstance(node.value, ast.Name) and node.value.id == "self":
+                assert node.attr.endswith("_") and not node.attr.startswith("_"), (name, node.attr)
+
+
+def test_a_refit_replaces_the_fit_object_whole():
+    """Dense, then Nyström, then sparse, then dense again on one estimator: each fit leaves only its own
+    solver's state (nothing of the previous solver is deleted by name, nor left behind)."""
+    import numpy as np
+
+    from kncontrol import KoopmanNemytskii, sample_snapshots
+    from kncontrol.learning import solvers
+    from models import tank
+
+    p, f = tank.plant(), tank.policy_family()
+    data = sample_snapshots(p, f, 120, method="sobol", seed=0)
+    model = KoopmanNemytskii(scales="sparsity", regularization=1e-8)
+    seen = []
+    for solver, kind in (("dense", solvers.DenseEstimate), ("nystrom", solvers.NystromEstimate),
+                         ("sparse", solvers.SparseEstimate), ("dense", solvers.DenseEstimate)):
+        model.set_params(solver=solver, n_centers=60, n_neighbors=24).fit(data, family=f)
+        assert type(model.estimate_) is kind and model.solver_ == solver
+        assert all(e is not model.estimate_ for e in seen)
+        seen.append(model.estimate_)
+        assert hasattr(model, "Theta_") == (solver == "dense") and hasattr(model, "P_") == (solver != "sparse")
+        assert hasattr(model, "nystrom_") == (solver == "nystrom") and hasattr(model, "sparse_") == (solver == "sparse")
+        private = sorted(k for k in vars(model) if k.startswith("_"))
+        assert private == [], private
+        # the one-step prediction is the fit object's: C (k_X ∘ k_V) over its rows
+        x, v = np.array([[0.7]]), np.array([[0.1]])
+        np.testing.assert_array_equal(model.predict(x, v), model.estimate_.features(x, v) @ model.C_.T)
+    with pytest.raises(AttributeError, match="read-only"):
+        model.C_ = model.C_
