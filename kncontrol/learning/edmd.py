@@ -173,21 +173,6 @@ class _Fitted:
         obj.estimate_ = obj.estimate_.replace(**{self.field: value})
 
 
-class _Cache:
-    """A per-fit cache of the fit object (``formulation_checks_``, ``cost_ensembles_``): a refit empties it."""
-
-    def __init__(self, key: str, doc: str):
-        self.key, self.__doc__ = key, doc
-
-    def __get__(self, obj, objtype=None):
-        if obj is None:
-            return self
-        estimate = obj.__dict__.get("estimate_")
-        if estimate is None:
-            raise AttributeError(f"this {type(obj).__name__} is not fitted: it has no {self.key}_")
-        return estimate.cache.setdefault(self.key, {})
-
-
 class KernelEDMD(ParamsMixin):
     """Kernel EDMD of ``(x, w) -> y`` with a product kernel; base of both operators.
 
@@ -290,8 +275,6 @@ class KernelEDMD(ParamsMixin):
     solver_ = _Fitted("name", "The solver the model was fitted with: ``'dense'``, ``'nystrom'`` or ``'sparse'``.")
     _support = _Fitted("support", "The product kernel's support (``solver='sparse'``).")
     _sparse_system = _Fitted("system", "``G + m beta I`` with its solves (``solver='sparse'``).")
-    formulation_checks_ = _Cache("formulation_checks", "The measurements of :meth:`formulation_for`, per horizon.")
-    cost_ensembles_ = _Cache("cost_ensembles", "The cost ensembles built for ``return_std``.")
 
     # ------------------------------------------------------------ helpers
     @property
@@ -401,6 +384,8 @@ class KernelEDMD(ParamsMixin):
             condition_number=estimate.condition, jitter=estimate.jitter, n_dropped_origin=n_drop,
             gram_sparsity=estimate.sparsity, selection=sel.rows, grid_edges=list(sel.edges),
             seconds=time.perf_counter() - t0)
+        # caches of this fit (formulation_for's measurements, return_std's ensembles): a refit starts them anew
+        self.formulation_checks_, self.cost_ensembles_ = {}, {}
         self.validation_errors_ = None if batch is None else self._validation_errors(batch)
         self.validation_orbits_ = batch
         self.data_hash_ = snapshots.data_hash()

@@ -185,7 +185,7 @@ class PolicyEvaluation:
         form = self.formulation_for(cost.horizon) if formulation == "auto" else formulation
         key = (int(cost.horizon), float(cost.discount), cost.Q.tobytes(), cost.R.tobytes(), cost.Qf.tobytes(), form,
                self.data_hash_)
-        cache = self.cost_ensembles_
+        cache = self.__dict__.setdefault("cost_ensembles_", {})
         if key not in cache:
             cache.clear()                       # one at a time: each holds n_members fitted models
             cache[key] = fit_cost_ensemble(self, cost, seed=self.seed or 0, formulation=form)
@@ -231,7 +231,7 @@ class PolicyEvaluation:
         """
         self._check_fitted()
         horizon = check_steps(horizon)
-        cache = self.formulation_checks_
+        cache = self.__dict__.setdefault("formulation_checks_", {})
         if horizon not in cache:
             val = self.validation_errors_
             if not self.estimate_.forms_propagator:
