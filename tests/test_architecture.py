@@ -305,7 +305,6 @@ def test_no_getattr_with_a_default_on_self_in_learning():
 SOLVER_NAMES = {"dense", "nystrom", "sparse"}
 # solver branches outside kncontrol/learning/solvers/ that remain, with the reason
 ALLOWED_SOLVER_BRANCHES = {
-    "kncontrol/synthesis/adaptive.py": "synthesis/ is being rewritten on main (issue 23 section 2, its other half)",
     "kncontrol/synthesis/pessimism.py": "synthesis/ is being rewritten on main (issue 23 section 2, its other half)",
     "kncontrol/control/koopman_mpc.py": "control/ is outside this change; it asks the model's solver_ once",
 }
