@@ -221,7 +221,7 @@ def test_every_registered_plant_has_a_factory_that_reproduces_it(name):
 
 
 def test_orbit_panel_titles_fit_their_panels():
-    """The longest row name (the Koopman MPC's) wraps inside its panel instead of being cut."""
+    """The longest row name wraps inside its panel instead of being cut (the Koopman MPC's among them)."""
     from types import SimpleNamespace
 
     import numpy as np
@@ -235,7 +235,7 @@ def test_orbit_panel_titles_fit_their_panels():
     bench = BENCHMARKS["pendulum"]
     names = [s.name for s in default_strategies(bench)]
     longest = max(names, key=len)
-    assert "relift if the lifted recursion is unstable" in longest
+    assert any("relift if the lifted recursion is unstable" in n for n in names) and len(longest) > 60
     orbits = {f"k{i}": {"states": np.zeros((2, 5, 2))} for i in range(len(names))}
     rows = [SimpleNamespace(key=f"k{i}", name=n) for i, n in enumerate(names)]
     plt = pyplot()
