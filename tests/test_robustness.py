@@ -119,8 +119,13 @@ def test_the_lqr_disk_margin_keeps_the_discrete_return_difference_guarantee(law)
     zz = z[max(0, i - 50): i + 51]
     hand = min(abs(1 + (K @ np.linalg.solve(zi * np.eye(2) - A, B))[0, 0]) for zi in zz)
     assert dm.alpha >= bound
-    # python-control's grid (2000 frequencies) can only miss the minimum upwards, by O(h^2)
-    assert hand <= dm.alpha <= hand * (1 + 1e-4)
+    # python-control's grid (2000 frequencies) can only miss the minimum upwards, by O(h^2); where both
+    # grids hold the minimum's frequency (here the Nyquist one) the two paths evaluate the same point by
+    # different operations (CasADi's Jacobians against the hand matrices), so they may differ by the
+    # rounding of the 2 x 2 solve: a few ulps times its condition number at that point
+    zmin = zz[int(np.argmin([abs(1 + (K @ np.linalg.solve(zi * np.eye(2) - A, B))[0, 0]) for zi in zz]))]
+    rounding = 16 * np.finfo(float).eps * np.linalg.cond(zmin * np.eye(2) - A)
+    assert hand * (1 - rounding) <= dm.alpha <= hand * (1 + 1e-4)
     assert dm.gain_min == pytest.approx(1 / (1 + dm.alpha), rel=1e-12)
     assert dm.gain_max == pytest.approx(1 / (1 - dm.alpha), rel=1e-12)
     assert dm.phase_margin_deg == pytest.approx(math.degrees(2 * math.asin(dm.alpha / 2)), rel=1e-12)
