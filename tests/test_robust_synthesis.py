@@ -153,7 +153,7 @@ def test_refine_synthesis_respects_its_budget_exactly(tank_pf, budget):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = refine_synthesis(rig, f, COST, X0, budget=budget, rounds=2, n_candidates=32, progress=False)
-    n_val, L_val, n_c, steps, m0, rounds, _, _ = _plan(budget, COST.horizon, X0.shape[0], f.n_params, 2)
+    n_val, L_val, n_c, steps, m0, rounds, _ = _plan(budget, COST.horizon, X0.shape[0], f.n_params, 2)
     assert rig.rows <= budget
     assert rig.rows == res.rounds[-1]["n_snapshots"]
     # nothing is left but the price of a check skipped as a repeat of one already run

@@ -151,18 +151,11 @@ class _Check:
 def _measure(plant, family, cost, v, Xc, steps, label):
     """A check of ``v``: its measured costs from the check states, its in-box snapshots, the transitions."""
     snaps, S, A, spent = _orbits(plant, family, np.repeat(v[None], Xc.shape[0], axis=0), Xc, steps)
-    c = cost if steps == cost.horizon else _partial_cost(cost, steps)
+    c = cost.first_steps(steps)
     with np.errstate(all="ignore"):
         J = c.of_trajectory(np.nan_to_num(S, nan=np.inf), np.nan_to_num(A, nan=0.0))
     J = np.where(np.all(np.isfinite(S[:, -1]), axis=1) & np.isfinite(J), J, np.inf)
     return _Check(np.asarray(v, float).copy(), J, int(steps), label), snaps, spent
-
-
-def _partial_cost(cost, L):
-    from kncontrol.systems.cost import QuadraticCost
-
-    return QuadraticCost.create(cost.n_states, cost.n_actions, Q=cost.Q, R=cost.R, Qf=0.0, horizon=int(L),
-                                discount=cost.discount)
 
 
 def _corrected(model, family, cost, X0, Xc, checks):
@@ -174,7 +167,7 @@ def _corrected(model, family, cost, X0, Xc, checks):
         warnings.simplefilter("ignore", RuntimeWarning)
         J_all = model.evaluate(cost, V, X0, family=family, formulation=form).mean(axis=1)
         for c, j in zip(checks, J_all):
-            cc = cost if c.steps == cost.horizon else _partial_cost(cost, c.steps)
+            cc = cost.first_steps(c.steps)
             f = model.formulation_for(c.steps)
             j_rows = float(model.evaluate(cc, c.params[None], Xc, family=family, formulation=f).mean())
             measured = float(np.mean(c.costs))
@@ -218,7 +211,10 @@ def _ranking(rows, checks, limit):
 
 
 def _plan(B, T, n_x0, n_params, rounds):
-    """The budget's split: held-out orbits, check states and steps, round-0 snapshots, rounds, local snapshots."""
+    """The budget's split: held-out orbits, check states and steps, round-0 snapshots, rounds, the adaptive share.
+
+    Each round's local snapshots are what is left after the checks still to come (set as the rounds run).
+    """
     n_val = 8
     L_val = int(min(T, max(5, BUDGET_SHARES["validation"] * B // n_val)))
     adaptive = int(BUDGET_SHARES["adaptive"] * B)
@@ -231,9 +227,8 @@ def _plan(B, T, n_x0, n_params, rounds):
     check = n_c * steps
     if rounds is None:           # as many rounds as each pay for a check; what is left goes to local snapshots
         rounds = int(max(0, min(MAX_ROUNDS, (adaptive - 2 * check) // check)))
-    local = (adaptive - (2 + rounds) * check) // rounds if rounds else 0
     m0 = B - n_val * L_val - adaptive
-    return n_val, L_val, n_c, steps, m0, int(rounds), int(max(0, local)), adaptive
+    return n_val, L_val, n_c, steps, m0, int(rounds), adaptive
 
 
 def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, progress, synthesize_options):
@@ -249,7 +244,7 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
     t0 = time.perf_counter()
     B, T, n_x0 = int(budget), int(cost.horizon), X0.shape[0]
     rng = np.random.default_rng(seed)
-    n_val, L_val, n_c, steps, m0, rounds, local, adaptive = _plan(B, T, n_x0, family.n_params, rounds)
+    n_val, L_val, n_c, steps, m0, rounds, adaptive = _plan(B, T, n_x0, family.n_params, rounds)
     floor = max(50, 10 * family.n_params)
     if m0 < floor or steps < 1:
         raise ValueError(f"budget={B} is too small: round 0 would get {m0} snapshots after {n_val} held-out orbits "

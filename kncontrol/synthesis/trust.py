@@ -196,16 +196,6 @@ def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval
                             unstable_share=unstable)
 
 
-def _over_steps(cost, L):
-    """``cost`` over its first ``L`` steps (no terminal weight when ``L`` is short of the horizon)."""
-    if L >= cost.horizon:
-        return cost
-    from kncontrol.systems.cost import QuadraticCost
-
-    return QuadraticCost.create(cost.n_states, cost.n_actions, Q=cost.Q, R=cost.R, Qf=0.0, horizon=int(L),
-                                discount=cost.discount)
-
-
 def holdout_steps(model, cost, validation):
     """Steps the held-out cost error is measured over: the horizon, or the model's own shorter orbits."""
     batch = getattr(model, "validation_orbits_", None)
@@ -236,7 +226,7 @@ def _holdout_cost_error(model, family, cost, validation, eval_kw):
         if batch is None:
             return None
         # the model's own orbits, shorter than the horizon: the error of the cost over their length
-        cost = _over_steps(cost, min(cost.horizon, batch.states.shape[1] - 1))
+        cost = cost.first_steps(batch.states.shape[1] - 1)
     T = cost.horizon
     states, actions = batch.states[:, : T + 1], batch.actions[:, :T]
     true = cost.of_trajectory(states, actions)

@@ -94,6 +94,23 @@ class QuadraticCost:
             raise ValueError(f"discount must be in (0, 1]; got {discount}")
         object.__setattr__(self, "discount", float(discount))
 
+    def first_steps(self, steps: int) -> "QuadraticCost":
+        """The cost of the first ``steps`` steps: the same stage weights and discount, no terminal weight
+        (the cost itself when ``steps`` reaches the horizon). What an orbit shorter than the horizon can be
+        scored on.
+
+        Examples
+        --------
+        >>> c = QuadraticCost.create(1, 1, Q=2.0, R=0.5, Qf=3.0, horizon=10)
+        >>> s = c.first_steps(4)
+        >>> s.horizon, s.Qf.tolist(), s.Q.tolist(), c.first_steps(12) is c
+        (4, [[0.0]], [[2.0]], True)
+        """
+        steps = int(check_positive(steps, "steps", integer=True))
+        if steps >= self.horizon:
+            return self
+        return type(self)(self.Q, self.R, np.zeros_like(self.Qf), steps, self.discount)
+
     @property
     def n_states(self) -> int:
         return self.Q.shape[0]
