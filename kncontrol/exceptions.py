@@ -6,7 +6,7 @@ Every exception subclasses a built-in as well as :class:`KNControlError`, so
 from __future__ import annotations
 
 __all__ = ["KNControlError", "NotFittedError", "SolverError", "StateOutOfBoundsWarning", "TrustWarning",
-           "SelectionEdgeWarning"]
+           "SelectionEdgeWarning", "NonFiniteCostWarning"]
 
 
 class KNControlError(Exception):
@@ -39,4 +39,12 @@ class SelectionEdgeWarning(RuntimeWarning):
 
     ``fit_info_.grid_edges`` records which parameter, which end, and what was done (the scale
     searches are extended first; the warning comes when the optimum still lies beyond them).
+    """
+
+
+class NonFiniteCostWarning(RuntimeWarning):
+    """Some predicted costs of an ``evaluate`` overflowed (the values stay as they are, ``inf`` or ``nan``).
+
+    :func:`kncontrol.synthesize` filters this category, leaves such candidates out and counts them
+    (``diagnostics.n_excluded``); a caller may filter it the same way.
     """

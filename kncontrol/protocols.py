@@ -23,7 +23,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Controller", "ControllerStats", "PolicyFamilyType", "PredictionModel"]
+__all__ = ["COST_MODEL_MEMBERS", "Controller", "ControllerStats", "CostModel", "PolicyFamilyType", "PredictionModel",
+           "is_cost_model"]
 
 
 @dataclass
@@ -239,3 +240,63 @@ class PolicyFamilyType(abc.ABC):
     def from_dict(cls, d: dict):
         """The registered family class's ``from_dict(d)``."""
         return cls._family_class.from_dict(d)
+
+
+@runtime_checkable
+class CostModel(Protocol):
+    """A fitted model that predicts policies' accumulated costs: what :func:`~kncontrol.synthesize` asks of it.
+
+    Both operators implement it (:class:`~kncontrol.KoopmanNemytskii`, :class:`~kncontrol.InputStateKoopman`);
+    the synthesis layer asks these members instead of testing the model's class.
+
+    Attributes
+    ----------
+    policy_indexed : bool
+        ``True`` when the model is indexed by a family's policy parameters (its inputs are ``v``);
+        ``False`` when a family is composed with an action-indexed operator.
+    formulations : tuple of str
+        The formulations ``evaluate`` runs.
+    predicts_cost_std : bool
+        Whether ``evaluate(..., return_std=True)`` and ``cost_ensemble`` are offered.
+
+    Methods
+    -------
+    evaluate(cost, V, X0, family=None, ...)
+        Predicted accumulated costs ``(n_policies, n_x0)``.
+    resolve_formulation(horizon)
+        The formulation ``evaluate(formulation="auto")`` runs at that horizon.
+    support_count(v)
+        How many snapshots the policy kernel sees at ``v`` (``None``: no policy kernel).
+    spectral_radius(v)
+        The lifted propagator's spectral radius for ``v`` (``None``: not defined for the model).
+    """
+
+    policy_indexed: bool
+    formulations: tuple
+    predicts_cost_std: bool
+
+    def evaluate(self, cost, V, X0, family=None, **options) -> np.ndarray: ...
+
+    def resolve_formulation(self, horizon: int) -> str: ...
+
+    def support_count(self, v): ...
+
+    def spectral_radius(self, v): ...
+
+
+#: The members of :class:`CostModel`, for a check on the class (``isinstance`` on a runtime protocol reads
+#: each member on the instance, and an unfitted estimator's fitted properties raise).
+COST_MODEL_MEMBERS = ("policy_indexed", "formulations", "predicts_cost_std", "evaluate", "resolve_formulation",
+                      "support_count", "spectral_radius")
+
+
+def is_cost_model(model) -> bool:
+    """Whether ``model``'s class has every member of :class:`CostModel` (fitted or not).
+
+    Examples
+    --------
+    >>> from kncontrol import InputStateKoopman, KoopmanNemytskii
+    >>> is_cost_model(KoopmanNemytskii()), is_cost_model(InputStateKoopman()), is_cost_model("model")
+    (True, True, False)
+    """
+    return all(hasattr(type(model), name) for name in COST_MODEL_MEMBERS)

@@ -305,7 +305,6 @@ def test_no_getattr_with_a_default_on_self_in_learning():
 SOLVER_NAMES = {"dense", "nystrom", "sparse"}
 # solver branches outside kncontrol/learning/solvers/ that remain, with the reason
 ALLOWED_SOLVER_BRANCHES = {
-    "kncontrol/synthesis/pessimism.py": "synthesis/ is being rewritten on main (issue 23 section 2, its other half)",
     "kncontrol/control/koopman_mpc.py": "control/ is outside this change; it asks the model's solver_ once",
 }
 
@@ -395,3 +394,32 @@ def test_a_refit_replaces_the_fit_object_whole():
         np.testing.assert_array_equal(model.predict(x, v), model.estimate_.features(x, v) @ model.C_.T)
     with pytest.raises(AttributeError, match="read-only"):
         model.C_ = model.C_
+
+
+def _learning_classes_named(path: Path) -> list:
+    """Classes of ``kncontrol.learning`` that a module imports (at any level) or names as ``learning.X``."""
+    import importlib
+    import inspect
+
+    tree = ast.parse(path.read_text())
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("kncontrol.learning"):
+            mod = importlib.import_module(node.module)
+            out += [f"{path.relative_to(ROOT)}:{node.lineno}:{a.name}" for a in node.names
+                    if inspect.isclass(getattr(mod, a.name, None))]
+    return out
+
+
+def test_synthesis_names_no_learning_class():
+    """The synthesis layer asks a model what it can do (``kncontrol.protocols.CostModel``) instead of
+    testing its class: it imports no class from ``kncontrol.learning``."""
+    bad = [b for p in _sources("kncontrol/synthesis") for b in _learning_classes_named(p)]
+    assert bad == [], bad
+    probe = ROOT / "tests" / "_tmp_synthesis_probe.py"
+    try:
+        probe.write_text("def f(m):\n    from kncontrol.learning.policy_evaluation import PolicyEvaluation\n"
+                         "    from kncontrol.learning import default_estimator\n    return isinstance(m, PolicyEvaluation)\n")
+        assert _learning_classes_named(probe) == ["tests/_tmp_synthesis_probe.py:2:PolicyEvaluation"]
+    finally:
+        probe.unlink(missing_ok=True)

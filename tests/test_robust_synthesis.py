@@ -155,27 +155,27 @@ def test_refine_synthesis_respects_its_budget_exactly(tank_pf, budget):
         res = refine_synthesis(rig, f, COST, X0, budget=budget, rounds=2, n_candidates=32, progress=False)
     n_val, L_val, n_c, steps, m0, rounds, _ = _plan(budget, COST.horizon, X0.shape[0], f.n_params, 2)
     assert rig.rows <= budget
-    assert rig.rows == res.rounds[-1]["n_snapshots"]
+    assert rig.rows == res.rounds[-1].n_snapshots
     # nothing is left but the price of a check skipped as a repeat of one already run
     assert rig.rows >= budget - n_c * steps
-    assert len(res.rounds) == 3 and res.rounds[0]["n_snapshots"] < res.rounds[1]["n_snapshots"]
-    checked = res.rounds[-1]["checked"]
-    assert checked[0]["label"] == "centre" and checked[0]["params"] == f.bounds.mean(axis=1).tolist()
+    assert len(res.rounds) == 3 and res.rounds[0].n_snapshots < res.rounds[1].n_snapshots
+    checked = res.rounds[-1].checked
+    assert checked[0].label == "centre" and np.array_equal(checked[0].params, f.bounds.mean(axis=1))
     # every check ran the whole horizon from the same check states: its measured cost is the true
     # cost of the policy from those states, computed here independently on the plant
     Xc = X0[check_states(X0, n_c)]
-    assert steps == COST.horizon and res.rounds[-1]["check_states"] == Xc.tolist()
+    assert steps == COST.horizon and np.array_equal(res.rounds[-1].check_states, Xc)
     for c in checked:
-        ref = true_costs(p, f, COST, np.array(c["params"])[None], Xc).mean()
-        assert c["measured_cost"] == pytest.approx(ref, rel=1e-12)
-        assert c["corrected_cost"] == pytest.approx(c["predicted_cost"] + c["measured_error"], rel=1e-12)
+        ref = true_costs(p, f, COST, c.params[None], Xc).mean()
+        assert c.measured_cost == pytest.approx(ref, rel=1e-12)
+        assert c.corrected_cost == pytest.approx(c.predicted_cost + c.measured_error, rel=1e-12)
     # the answer is one of the checked policies: the smallest corrected cost where the model is within
     # 20% of every check, else the smallest measured cost
-    within = all(abs(c["predicted_cost_check_states"] - c["measured_cost"]) <= 0.2 * c["measured_cost"]
+    within = all(abs(c.predicted_cost_check_states - c.measured_cost) <= 0.2 * c.measured_cost
                  for c in checked)
     key = "corrected_cost" if within else "measured_cost"
-    assert res.rounds[-1]["chosen_by"] == key.split("_")[0]
-    np.testing.assert_array_equal(res.params, min(checked, key=lambda c: c[key])["params"])
+    assert res.rounds[-1].chosen_by == key.split("_")[0]
+    np.testing.assert_array_equal(res.params, min(checked, key=lambda c: getattr(c, key)).params)
 
 
 def test_refine_synthesis_warns_when_its_checks_contradict_the_model(tank_pf):
@@ -184,12 +184,12 @@ def test_refine_synthesis_warns_when_its_checks_contradict_the_model(tank_pf):
     biased = KoopmanNemytskii(scales="fixed", regularization=10.0)
     with pytest.warns(TrustWarning, match="off by .* on the plant's check orbits"):
         res = refine_synthesis(p, f, COST, X0, budget=777, rounds=1, n_candidates=32, progress=False, model=biased)
-    checked = res.rounds[-1]["checked"]
-    chosen = next(c for c in checked if c["params"] == res.params.tolist())
-    assert abs(chosen["measured_error"]) > 0.2 * chosen["measured_cost"]
+    checked = res.rounds[-1].checked
+    chosen = next(c for c in checked if np.array_equal(c.params, res.params))
+    assert abs(chosen.measured_error) > 0.2 * chosen.measured_cost
     # a model that far off does not rank the checks: their measured costs do
-    assert res.rounds[-1]["chosen_by"] == "measured"
-    assert chosen["measured_cost"] == min(c["measured_cost"] for c in checked)
+    assert res.rounds[-1].chosen_by == "measured"
+    assert chosen.measured_cost == min(c.measured_cost for c in checked)
 
 
 def test_refine_synthesis_refuses_a_budget_too_small(tank_pf):

@@ -9,6 +9,7 @@ import scipy.linalg as sla
 from kncontrol import (KoopmanNemytskii, PolicyFamily, QuadraticCost, TrustWarning, best_in_family, refine_synthesis,
                        regret, sample_snapshots, sample_trajectories, synthesize)
 from kncontrol.learning.diagnostics import true_costs
+from kncontrol.synthesis.trust import TRUST_LIMITS
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.data.snapshots import sample_box
 from models import cstr
@@ -302,8 +303,8 @@ def test_refinement_on_a_rig_improves_towards_the_family_optimum():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", TrustWarning)
         res = refine_synthesis(rig, f, cost, X0, rounds=2, m_per_round=300, n_candidates=64)
-    assert [r["n_snapshots"] for r in res.rounds] == [300, 600, 900]
-    assert [r["round"] for r in res.rounds] == [0, 1, 2]
+    assert [r.n_snapshots for r in res.rounds] == [300, 600, 900]
+    assert [r.round for r in res.rounds] == [0, 1, 2]
     # true costs recomputed here by hand on the rig
     def J(v):
         x, tot = X0.copy(), 0.0
@@ -313,10 +314,10 @@ def test_refinement_on_a_rig_improves_towards_the_family_optimum():
             x = rig.step(x, a)
         return float(np.mean(tot + np.sum(x ** 2, 1)))
     for r in res.rounds:
-        assert r["true_cost"] == pytest.approx(J(np.asarray(r["params"])), rel=1e-12)
+        assert r.true_cost == pytest.approx(J(r.params), rel=1e-12)
     # later rounds search a box around the incumbent, inside the family's box
     for r in res.rounds[1:]:
-        box = np.asarray(r["box"])
+        box = r.box
         assert np.all(box[:, 0] >= f.bounds[:, 0]) and np.all(box[:, 1] <= f.bounds[:, 1])
         assert np.all(box[:, 1] - box[:, 0] < f.bounds[:, 1] - f.bounds[:, 0])
     from scipy.optimize import minimize
@@ -324,7 +325,7 @@ def test_refinement_on_a_rig_improves_towards_the_family_optimum():
     grid = sample_box(f.bounds, 256, "sobol", 0)
     v0 = grid[int(np.argmin([J(v) for v in grid]))]
     ref = minimize(lambda v: J(v), v0, method="Nelder-Mead", options={"xatol": 1e-6, "fatol": 1e-10})
-    assert J(res.params) <= min(r["true_cost"] for r in res.rounds) + 1e-12
+    assert J(res.params) <= min(r.true_cost for r in res.rounds) + 1e-12
     assert J(res.params) / ref.fun - 1 < 0.01
     with pytest.raises(TypeError, match="lacks"):
         refine_synthesis(object(), f, cost, X0)
@@ -368,3 +369,48 @@ def test_overflow_is_a_named_condition(cstr_fit):
     assert not np.any(np.isfinite(J))
     with pytest.warns(RuntimeWarning, match="the operator recursion overflowed for 3 of 3 initial states"):
         bad.rollout(X0[:3], [-0.5, 0.1], 400)
+
+
+class _DriftedRig(_Rig):
+    """The same rig after its actuator lost half its gain: the model fitted on the first is wrong here."""
+
+    B = 0.5 * _Rig.B
+
+
+def test_synthesize_checks_its_answer_on_a_given_plant():
+    """``plant=``: the law's cost is measured on the plant (against a hand simulation) and a model that is
+    wrong about that plant is flagged with the plant's figures; a right one is not."""
+    from kncontrol.synthesis.plant_data import box_snapshots
+
+    rig = _Rig()
+    f = PolicyFamily.linear(2, [(-8.0, -1.0), (-8.0, -1.0)])
+    cost = QuadraticCost.create(2, 1, Q=1.0, R=0.1, Qf=1.0, horizon=30)
+    X0 = sample_box(np.array([[-0.6, 0.6], [-0.6, 0.6]]), 12, "uniform", 0)
+    model = KoopmanNemytskii().fit(box_snapshots(rig, f, 600, f.bounds, 0, method="sobol"), family=f)
+
+    def J(plant, v):                      # by hand on the rig, actions clipped as the plant clips them
+        x, tot = X0.copy(), 0.0
+        for t in range(cost.horizon):
+            a = np.clip(x @ v[:, None], -2, 2)
+            tot = tot + np.sum(x ** 2, 1) + 0.1 * a[:, 0] ** 2
+            x = plant.step(x, a)
+        return float(np.mean(tot + np.sum(x ** 2, 1)))
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = synthesize(model, f, cost, X0, n_candidates=64, plant=rig)
+    d = res.diagnostics
+    assert d.plant_cost == pytest.approx(J(rig, res.params), rel=1e-12)
+    assert d.plant_cost_error == pytest.approx(abs(res.predicted_cost - d.plant_cost) / d.plant_cost, rel=1e-12)
+    assert d.plant_cost_error <= TRUST_LIMITS["holdout_cost_error"]
+    assert not [w for w in caught if "on the plant" in str(w.message)]
+    assert d.to_dict()["plant_cost"] == d.plant_cost
+    drifted = _DriftedRig()
+    with pytest.warns(TrustWarning, match=r"on the plant, the law's mean cost from x0 is .* off by \d+%.*remedy: "
+                                          r"refine_synthesis"):
+        res2 = synthesize(model, f, cost, X0, n_candidates=64, plant=drifted)
+    assert np.array_equal(res2.params, res.params)          # the same model proposes the same law
+    assert res2.diagnostics.plant_cost == pytest.approx(J(drifted, res.params), rel=1e-12)
+    assert res2.diagnostics.plant_cost_error > TRUST_LIMITS["holdout_cost_error"]
+    with pytest.raises(TypeError, match="plant must have step"):
+        synthesize(model, f, cost, X0, n_candidates=64, plant="rig")

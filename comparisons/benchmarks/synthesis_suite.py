@@ -3,7 +3,9 @@
 For every plant it learns the KN operator from ``m`` closed-loop snapshots
 (:func:`kncontrol.sample_snapshots`, :class:`kncontrol.KoopmanNemytskii` with
 its defaults) and synthesises a law (:func:`kncontrol.synthesize`, defaults: the
-upper-bound objective). At the **same total** of ``m`` plant transitions it then
+upper-bound objective, with ``plant=`` so that the answer is checked on the plant: that changes no
+law, but sets the ``trust_warning`` column from the measured error, and its ``n_x0 * horizon``
+transitions are not counted in ``m``). At the **same total** of ``m`` plant transitions it then
 runs the budgeted adaptive refinement (:func:`kncontrol.refine_synthesis` with
 ``budget=m``), and optionally at larger budgets (``--budgets``). The SINDy peer
 tuned on the identified model (``comparisons.peers.sindy.build_sindy_tuned``) gets
@@ -132,7 +134,7 @@ def run_problem(pb: Problem, refine: bool = True, seed: int = 0, sindy: bool = T
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         t1 = time.perf_counter()
-        res = synthesize(model, pb.family, pb.cost, X_syn)
+        res = synthesize(model, pb.family, pb.cost, X_syn, plant=pb.plant)   # the answer checked on the plant
         synth_s = time.perf_counter() - t1
     trust = _trust_reasons(caught)
     starts = [res.params]
@@ -181,13 +183,13 @@ def run_problem(pb: Problem, refine: bool = True, seed: int = 0, sindy: bool = T
         "objective": res.objective, "upper_bound": res.upper_bound, "std_at_v": res.predicted_std,
         "adaptive_regret": None if a_main is None else float(regret(mean_true(a_main["result"].params), best.cost)),
         "adaptive_s": None if a_main is None else a_main["seconds"],
-        "adaptive_snapshots": None if a_main is None else int(a_main["result"].rounds[-1]["n_snapshots"]),
+        "adaptive_snapshots": None if a_main is None else int(a_main["result"].rounds[-1].n_snapshots),
         "adaptive_trust_warning": None if a_main is None else bool(a_main["trust"]),
         "adaptive_stage": None if a_main is None else a_main["result"].stage,
-        "adaptive_chosen_by": None if a_main is None else a_main["result"].rounds[-1].get("chosen_by"),
-        "adaptive_checks": None if a_main is None else len(a_main["result"].rounds[-1].get("checked", ())),
+        "adaptive_chosen_by": None if a_main is None else a_main["result"].rounds[-1].chosen_by,
+        "adaptive_checks": None if a_main is None else len(a_main["result"].rounds[-1].checked),
         "budgets": {str(B): {"regret": float(regret(mean_true(a["result"].params), best.cost)),
-                             "seconds": a["seconds"], "snapshots": int(a["result"].rounds[-1]["n_snapshots"]),
+                             "seconds": a["seconds"], "snapshots": int(a["result"].rounds[-1].n_snapshots),
                              "trust_warning": bool(a["trust"])} for B, a in adaptive.items()},
         "sindy_tuned_regret": (None if sindy_row is None or "error" in sindy_row
                                else float(regret(mean_true(sindy_row["params"]), best.cost))),

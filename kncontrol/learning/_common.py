@@ -55,13 +55,15 @@ def values_of(g, Y: np.ndarray) -> np.ndarray:
 
 
 
-def report_non_finite(J: np.ndarray, formulation: str) -> np.ndarray:
-    """Warn, naming the condition, when predicted costs overflowed; the values stay as they are."""
+def report_non_finite(J: np.ndarray, formulation: str, owner: str = "KoopmanNemytskii") -> np.ndarray:
+    """Warn (:class:`~kncontrol.NonFiniteCostWarning`) when predicted costs overflowed; the values stay as they are."""
+    from kncontrol.exceptions import NonFiniteCostWarning
+
     bad = int(np.count_nonzero(~np.isfinite(J)))
     if bad:
-        warnings.warn(f"KoopmanNemytskii.evaluate: {bad} of {J.size} predicted costs are not finite (the {formulation} "
+        warnings.warn(f"{owner}.evaluate: {bad} of {J.size} predicted costs are not finite (the {formulation} "
                       "prediction overflowed); synthesize leaves such candidates out and counts them",
-                      RuntimeWarning, stacklevel=3)
+                      NonFiniteCostWarning, stacklevel=3)
     return J
 
 

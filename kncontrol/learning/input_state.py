@@ -123,6 +123,29 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
     }
     _chunk_columns = 2048
 
+    # -------------------------------------------------- what the model can do (kncontrol.protocols.CostModel)
+    #: The operator is indexed by actions: a policy family is composed with it, so it has no policy kernel.
+    policy_indexed = False
+    #: The formulations ``evaluate`` runs (besides ``"auto"``).
+    formulations = ("lifted", "relift")
+    #: No cross-fitted cost ensemble: ``evaluate(..., return_std=True)`` is refused.
+    predicts_cost_std = False
+
+    def resolve_formulation(self, horizon: int) -> str:
+        """The formulation ``evaluate(formulation="auto")`` runs: the composed lifted recursion, or relift
+        for a fit without a propagator (``solver="sparse"``, where a lifted step is a sparse solve).
+        The horizon does not enter."""
+        self._check_fitted()
+        return "lifted" if self.estimate_.forms_propagator else "relift"
+
+    def support_count(self, v) -> None:
+        """``None``: every policy is composed with the same operator; no policy kernel limits its support."""
+        return None
+
+    def spectral_radius(self, v) -> None:
+        """``None``: the composed recursion's propagator depends on the predicted states, not on ``v`` alone."""
+        return None
+
     def __init__(self, *, state_kernel=None, action_kernel=None, regularization="auto", rank=None,
                  reduced_rank=False, scales="auto", sparsity_target=0.5, scale_factors=(0.5, 1.0, 2.0, 4.0, 8.0),
                  regularization_grid=(1e-10, 1e-7, 1e-4), drop_origin=True, selection_subsample=600,

@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from kncontrol._params import check_is_fitted
-from kncontrol._validation import as_batch
-from kncontrol.learning._common import (ACTION_COST_READINGS, accumulate_cost, resolve_batch_size,
-                                        resolve_method)
+from kncontrol.learning._common import accumulate_cost, report_non_finite
+from kncontrol.learning.evaluation_args import EVALUATE_DEFAULTS, check_evaluate_args
 
 __all__ = ["EVALUATE_FORMULATIONS", "evaluate", "lifted_costs", "relift_costs", "reference_costs"]
 
@@ -30,38 +28,14 @@ def evaluate(model, cost, V, X0, family=None, action_cost=None, batch_size=None,
 
     The body of :meth:`~kncontrol.InputStateKoopman.evaluate` (arguments and defaults documented there).
     """
-    from kncontrol.systems.cost import QuadraticCost
-
     if return_std is not False:
         raise ValueError("InputStateKoopman.evaluate: return_std must be False; the input-state operator "
                          f"has no cost ensemble to state an uncertainty with (got return_std={return_std!r}). "
                          "Use KoopmanNemytskii for predicted costs with a std")
-    from kncontrol.policies.family import PolicyFamily
-
-    check_is_fitted(model)
-    if not isinstance(cost, QuadraticCost):
-        raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
-    if family is None:
-        raise ValueError("evaluate needs the policy family to compose with the input-state model: "
-                         "pass family=")
-    if not isinstance(family, PolicyFamily):
-        raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
-    if family.n_states != model.n_states_ or family.n_actions != model.n_inputs_:
-        raise ValueError(f"family {family.name!r} maps {family.n_states} states to {family.n_actions} "
-                         f"actions; the model has {model.n_states_} states and {model.n_inputs_} actions")
-    cost.check_dims(model.n_states_, model.n_inputs_, "evaluate")
-    if action_cost is None:
-        action_cost = "plugin"
-    if action_cost not in ACTION_COST_READINGS:
-        raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS} or None; got {action_cost!r}")
-    method = resolve_method(method)
-    batch_size = resolve_batch_size(batch_size, 64)
-    Vb = family.check_params(V, "V")
-    X0b, _ = as_batch(X0, "X0", model.n_states_, allow_1d_as="point")
-    if formulation not in EVALUATE_FORMULATIONS:
-        raise ValueError(f"formulation must be one of {EVALUATE_FORMULATIONS}; got {formulation!r}")
-    if formulation == "auto":
-        formulation = "lifted" if model.estimate_.forms_propagator else "relift"   # else a solve per lifted step
+    a = check_evaluate_args(model, cost, V, X0, family, action_cost, batch_size, method, formulation)
+    family, Vb, X0b, method, batch_size = a.family, a.V, a.X0, a.method, a.batch_size
+    action_cost = a.action_cost or EVALUATE_DEFAULTS[False]["lifted_action_cost"]
+    formulation = model.resolve_formulation(cost.horizon) if a.formulation == "auto" else a.formulation
     if formulation == "relift" and (action_cost != "plugin" or method != "auto"):
         raise ValueError("formulation='relift' has no lifted coefficients to read: it takes "
                          f"action_cost='plugin' and method='auto'; got action_cost={action_cost!r}, "
@@ -70,7 +44,7 @@ def evaluate(model, cost, V, X0, family=None, action_cost=None, batch_size=None,
     if method == "reference":
         for p in range(Vb.shape[0]):
             out[p] = reference_costs(model, cost, Vb[p], X0b, family, action_cost)
-        return out
+        return report_non_finite(out, "lifted", "InputStateKoopman")
     chunks = range(0, Vb.shape[0], int(batch_size))
     if progress:
         from kncontrol._progress import progress_bar
@@ -86,7 +60,7 @@ def evaluate(model, cost, V, X0, family=None, action_cost=None, batch_size=None,
             out[s:s + Vc.shape[0]] = est.lifted_costs(cost, Vc, X0b, family, action_cost, False)
         else:
             out[s:s + Vc.shape[0]] = lifted_costs(model, cost, Vc, X0b, KX0, family, action_cost)
-    return out
+    return report_non_finite(out, formulation, "InputStateKoopman")
 
 
 def relift_costs(model, cost, Vc, X0, family, rows: int = 256):

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from kncontrol._validation import as_batch
-from kncontrol.learning._common import (ACTION_COST_READINGS, FORMULATIONS, accumulate_cost, check_steps,
-                                        report_non_finite, resolve_batch_size, resolve_method)
+from kncontrol.learning._common import accumulate_cost, check_steps, report_non_finite
+from kncontrol.learning.evaluation_args import EVALUATE_DEFAULTS, check_evaluate_args
 from kncontrol.learning.solvers.base import ARPACK_RESTARTS  # noqa: F401  (the spectral radius' restarts)
 
 __all__ = ["PolicyEvaluation"]
@@ -19,6 +19,35 @@ __all__ = ["PolicyEvaluation"]
 
 class PolicyEvaluation:
     """Policy evaluation of a fitted Koopman–Nemytskii operator (a base class; see the module docstring)."""
+
+    # -------------------------------------------------- what the model can do (kncontrol.protocols.CostModel)
+    #: The operator is indexed by policy parameters: ``evaluate``'s ``V`` are the rows it was fitted on.
+    policy_indexed = True
+    #: The formulations ``evaluate`` runs (besides ``"auto"``).
+    formulations = ("lifted", "relift")
+
+    def resolve_formulation(self, horizon: int) -> str:
+        """The formulation ``evaluate(formulation="auto")`` runs at this horizon (:meth:`formulation_for`)."""
+        return self.formulation_for(horizon)
+
+    def support_count(self, v) -> int:
+        """How many snapshots the policy kernel sees at ``v``: the nonzero entries of ``k_V(v, V_data)``.
+
+        The Wendland policy kernel has compact support, so a policy far from the sampled ones has no
+        data behind its prediction (the count is 0 outside the data's policy box).
+        """
+        self._check_fitted()
+        Vb, _ = as_batch(v, "v", self.n_inputs_, allow_1d_as="point")
+        if Vb.shape[0] != 1:
+            raise ValueError(f"v must be one policy parameter vector of length {self.n_inputs_}; got {Vb.shape[0]} rows")
+        return int(np.count_nonzero(self.input_kernel_.gram(Vb, self.W_)[0]))
+
+    @property
+    def predicts_cost_std(self) -> bool:
+        """Whether ``evaluate(..., return_std=True)`` is offered (a cross-fitted cost ensemble; not with the
+        sparse solver)."""
+        self._check_fitted()
+        return self.estimate_.states_cost_std
 
     # -------------------------------------------------- policy evaluation
     def evaluate(self, cost, V, X0, family=None, action_cost: str | None = None,
@@ -98,8 +127,6 @@ class PolicyEvaluation:
         >>> bool(np.array_equal(auto, model.evaluate(cost, V, X0, formulation=model.formulation_for(8))))
         True
         """
-        from kncontrol.systems.cost import QuadraticCost
-
         self._check_fitted()
         if not isinstance(return_std, (bool, np.bool_)):
             raise TypeError(f"return_std must be True or False; got {return_std!r}")
@@ -115,27 +142,9 @@ class PolicyEvaluation:
             fam = family if family is not None else self.family_
             std = calibrated_std(self.cost_ensemble(cost, formulation=form), J, cost, V, X0, fam, form)
             return J, std
-        if not isinstance(cost, QuadraticCost):
-            raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
-        family = family if family is not None else self.family_
-        if family is None:
-            raise ValueError("evaluate needs the policy family: pass family= here or to fit()")
-        from kncontrol.policies.family import PolicyFamily
-
-        if not isinstance(family, PolicyFamily):
-            raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
-        if family.n_params != self.n_inputs_:
-            raise ValueError(f"family {family.name!r} has {family.n_params} parameters; "
-                             f"the model was fitted on {self.n_inputs_}")
-        cost.check_dims(self.n_states_, family.n_actions, "evaluate")
-        if action_cost is not None and action_cost not in ACTION_COST_READINGS:
-            raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS} or None; got {action_cost!r}")
-        method = resolve_method(method)
-        if formulation not in FORMULATIONS:
-            raise ValueError(f"formulation must be one of {FORMULATIONS}; got {formulation!r}")
-        batch_size = resolve_batch_size(batch_size, 256)
-        Vb = family.check_params(V, "V")
-        X0b, _ = as_batch(X0, "X0", self.n_states_, allow_1d_as="point")
+        a = check_evaluate_args(self, cost, V, X0, family, action_cost, batch_size, method, formulation)
+        family, Vb, X0b, method, batch_size = a.family, a.V, a.X0, a.method, a.batch_size
+        formulation = a.formulation
         if formulation == "auto":
             # a lifted-only reading or method asked for explicitly means the lifted recursion
             lifted_only = action_cost == "observable" or method != "auto"
@@ -146,7 +155,7 @@ class PolicyEvaluation:
                                  f"action_cost='plugin' (or None) and method='auto'; got action_cost={action_cost!r}, "
                                  f"method={method!r}")
             return report_non_finite(self._evaluate_relift(cost, Vb, X0b, family, progress), "relift")
-        action_cost = action_cost or "observable"
+        action_cost = action_cost or EVALUATE_DEFAULTS[True]["lifted_action_cost"]
         if method != "reference" and not self.estimate_.forms_propagator:   # its own recursion, by solves
             return report_non_finite(self.estimate_.lifted_costs(cost, Vb, X0b, family, action_cost, True), "lifted")
         if method == "reference":

@@ -160,7 +160,7 @@ def _measure(plant, family, cost, v, Xc, steps, label):
 
 def _corrected(model, family, cost, X0, Xc, checks):
     """Per check: ``(corrected cost, predicted cost on x0, predicted cost on the check states)``."""
-    form = model.formulation_for(cost.horizon)
+    form = model.resolve_formulation(cost.horizon)
     V = np.array([c.params for c in checks])
     rows = []
     with np.errstate(all="ignore"), warnings.catch_warnings():
@@ -168,7 +168,7 @@ def _corrected(model, family, cost, X0, Xc, checks):
         J_all = model.evaluate(cost, V, X0, family=family, formulation=form).mean(axis=1)
         for c, j in zip(checks, J_all):
             cc = cost.first_steps(c.steps)
-            f = model.formulation_for(c.steps)
+            f = model.resolve_formulation(c.steps)
             j_rows = float(model.evaluate(cc, c.params[None], Xc, family=family, formulation=f).mean())
             measured = float(np.mean(c.costs))
             corr = float(j + (measured - j_rows)) if np.isfinite(measured) else np.inf
@@ -238,6 +238,7 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
     from kncontrol._validation import TrustWarning
     from kncontrol.data.snapshots import sample_box
     from kncontrol.synthesis.plant_data import box_snapshots as _snapshots
+    from kncontrol.synthesis.rounds import CheckedLaw, RefinementRound
     from kncontrol.synthesis.synthesizer import synthesize
     from kncontrol.synthesis.trust import TRUST_LIMITS
 
@@ -278,7 +279,7 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
         fam, opts = family, dict(synthesize_options)
         if box is not None:         # a trust region: as many candidates per volume as over the whole box
             fam = family.with_bounds(box)
-            n = _region_candidates(est.formulation_for(T), np.prod((box[:, 1] - box[:, 0]) / width))
+            n = _region_candidates(est.resolve_formulation(T), np.prod((box[:, 1] - box[:, 0]) / width))
             opts.setdefault("n_candidates", max(n, family.n_params + 2))
             opts.setdefault("polish_evaluations", n)
         return est, synthesize(est, fam, cost, X0, seed=seed, **opts)
@@ -312,18 +313,15 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
         half = radius * 0.5 * width
         box = np.stack([np.maximum(checks[i].params - half, fb[:, 0]),
                         np.minimum(checks[i].params + half, fb[:, 1])], axis=1)
-        history.append({"round": r, "params": res.params.copy(), "predicted_cost": float(res.predicted_cost),
-                        "true_cost": float(np.mean(checks[-1].costs)) if new else None,
-                        "n_snapshots": int(used), "box": searched.tolist(), "stage": res.stage,
-                        "upper_bound": res.upper_bound, "predicted_std": res.predicted_std,
-                        "trust_warnings": list(res.diagnostics.warnings) if res.diagnostics else []})
+        history.append(RefinementRound(r, res.params.copy(), float(res.predicted_cost),
+                                       float(np.mean(checks[-1].costs)) if new else None, int(used),
+                                       np.array(searched, float), res.stage, res.upper_bound, res.predicted_std,
+                                       tuple(res.diagnostics.warnings) if res.diagnostics else ()))
     i, rows = incumbent(est)
     chk = checks[i]
-    history[-1]["checked"] = [{"params": c.params.tolist(), "label": c.label, "measured_cost": float(np.mean(c.costs)),
-                               "corrected_cost": a, "predicted_cost": b, "predicted_cost_check_states": d,
-                               "measured_error": float(np.mean(c.costs)) - d} for c, (a, b, d) in zip(checks, rows)]
-    history[-1]["check_states"] = Xc.tolist()
-    history[-1]["chosen_by"] = _ranking(rows, checks, TRUST_LIMITS["holdout_cost_error"])[1]
+    checked = tuple(CheckedLaw(c.params.copy(), c.label, float(np.mean(c.costs)), a, b, d, float(np.mean(c.costs)) - d)
+                    for c, (a, b, d) in zip(checks, rows))
+    chosen_by = _ranking(rows, checks, TRUST_LIMITS["holdout_cost_error"])[1]
     final = res
     if not np.array_equal(chk.params, res.params):
         meta = dict(res.controller.metadata, stage="refinement-check", predicted_cost=rows[i][1])
@@ -342,6 +340,7 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
                       TrustWarning, stacklevel=3)
     if used > B:                                           # the accounting above forbids it
         raise RuntimeError(f"refine_synthesis spent {used} plant transitions of a budget of {B}")
-    history[-1]["n_snapshots"] = int(used)
-    return dataclasses.replace(final, rounds=history, seconds=dict(final.seconds,
-                                                                   refinement_total=time.perf_counter() - t0))
+    history[-1] = dataclasses.replace(history[-1], n_snapshots=int(used), checked=checked, check_states=Xc.copy(),
+                                      chosen_by=chosen_by)
+    return dataclasses.replace(final, rounds=tuple(history), seconds=dict(final.seconds,
+                                                                          refinement_total=time.perf_counter() - t0))

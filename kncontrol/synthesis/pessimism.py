@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kncontrol.learning.policy_evaluation import PolicyEvaluation
 from kncontrol.learning.uncertainty import calibrated_std, upper_bound
 
 __all__ = ["Bound", "pessimistic_choice"]
@@ -60,8 +59,8 @@ def pessimistic_choice(model, family, cost, X0, objective, confidence, n_screen,
     With ``exact`` (the candidates' costs ``J`` were screened on a subsample of ``X0``) the pool is
     judged on all of ``X0`` for either objective, and the answer always comes from that judgement.
     """
-    no_std = not isinstance(model, PolicyEvaluation) or model.solver_ == "sparse"
-    form = eval_kw.get("formulation", "lifted" if no_std else model.formulation_for(cost.horizon))
+    no_std = not model.predicts_cost_std
+    form = eval_kw.get("formulation", model.resolve_formulation(cost.horizon))
     if no_std or model.cost_ensemble(cost, formulation=form) is None:      # a model that states no uncertainty
         return _mean_on_all_states(model, family, cost, X0, eval_kw, V_ok, J, stage_points, v_mean, stage_mean,
                                    n_screen) if exact else Bound("mean")

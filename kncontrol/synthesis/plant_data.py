@@ -9,7 +9,7 @@ import numpy as np
 
 from kncontrol._validation import as_box
 
-__all__ = ["clip_actions", "step_plant", "box_snapshots"]
+__all__ = ["clip_actions", "step_plant", "box_snapshots", "check_plant_like", "plant_cost", "PlantRig"]
 
 
 def clip_actions(plant, A):
@@ -34,3 +34,38 @@ def box_snapshots(plant, family, n, v_box, seed, method="uniform"):
     meta = {"plant": getattr(plant, "name", type(plant).__name__), "family": family.name, "method": method,
             "seed": seed, "box": np.vstack([xb, v_box]).tolist(), "clip": True}
     return Snapshots(X, V, A, Y, "closed-loop", meta).check_finite()
+
+
+def check_plant_like(plant, family):
+    """A ``TypeError``/``ValueError`` unless ``plant`` steps like a :class:`~kncontrol.Plant` for ``family``."""
+    missing = [a for a in ("step", "x_bounds", "a_bounds", "n_states", "n_actions") if not hasattr(plant, a)]
+    if missing:
+        raise TypeError(f"plant must have step(x, a), x_bounds, a_bounds, n_states and n_actions like "
+                        f"kncontrol.Plant; {type(plant).__name__} lacks {missing}")
+    from kncontrol.policies.family import PolicyFamily
+
+    if not isinstance(family, PolicyFamily):
+        raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
+    if family.n_states != plant.n_states or family.n_actions != plant.n_actions:
+        raise ValueError(f"family {family.name!r} maps {family.n_states} states to {family.n_actions} actions; "
+                         f"the plant has {plant.n_states} states and {plant.n_actions} actions")
+
+
+class PlantRig:
+    """What :func:`~kncontrol.learning.diagnostics.true_costs` needs of a plant, for any ``step(x, a)`` object."""
+
+    def __init__(self, plant):
+        self.plant, self.n_states, self.n_actions = plant, plant.n_states, plant.n_actions
+
+    def clip_actions(self, A):
+        return clip_actions(self.plant, A)
+
+    def step_unchecked(self, X, A):
+        return step_plant(self.plant, X, A)
+
+
+def plant_cost(plant, family, cost, v, X0) -> float:
+    """Mean accumulated cost of the law ``u(. | v)`` from ``X0`` on the plant (one batched run)."""
+    from kncontrol.learning.diagnostics import true_costs
+
+    return float(true_costs(PlantRig(plant), family, cost, np.asarray(v, float)[None, :], X0).mean())

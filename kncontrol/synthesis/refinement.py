@@ -19,44 +19,10 @@ import numpy as np
 from kncontrol._params import ParamsMixin, clone
 from kncontrol._validation import as_batch, as_box, check_in_box, check_no_kwargs, check_positive, check_seed
 from kncontrol.synthesis.plant_data import box_snapshots as _snapshots  # noqa: F401 (the rounds' sampler)
-from kncontrol.synthesis.plant_data import clip_actions as _clip
-from kncontrol.synthesis.plant_data import step_plant as _step
+from kncontrol.synthesis.plant_data import check_plant_like, plant_cost
+from kncontrol.synthesis.rounds import RefinementRound
 
 __all__ = ["refine_synthesis"]
-
-
-def _check_plant_like(plant, family):
-    missing = [a for a in ("step", "x_bounds", "a_bounds", "n_states", "n_actions") if not hasattr(plant, a)]
-    if missing:
-        raise TypeError(f"plant must have step(x, a), x_bounds, a_bounds, n_states and n_actions like "
-                        f"kncontrol.Plant; {type(plant).__name__} lacks {missing}")
-    from kncontrol.policies.family import PolicyFamily
-
-    if not isinstance(family, PolicyFamily):
-        raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
-    if family.n_states != plant.n_states or family.n_actions != plant.n_actions:
-        raise ValueError(f"family {family.name!r} maps {family.n_states} states to {family.n_actions} actions; "
-                         f"the plant has {plant.n_states} states and {plant.n_actions} actions")
-
-
-class _Rig:
-    """What :func:`~kncontrol.learning.diagnostics.true_costs` needs of a plant, for any ``step(x, a)`` object."""
-
-    def __init__(self, plant):
-        self.plant, self.n_states, self.n_actions = plant, plant.n_states, plant.n_actions
-
-    def clip_actions(self, A):
-        return _clip(self.plant, A)
-
-    def step_unchecked(self, X, A):
-        return _step(self.plant, X, A)
-
-
-def _true_cost(plant, family, cost, v, X0) -> float:
-    """Mean accumulated cost of the law ``u(. | v)`` from ``X0`` on the plant (one batched run)."""
-    from kncontrol.learning.diagnostics import true_costs
-
-    return float(true_costs(_Rig(plant), family, cost, v[None, :], X0).mean())
 
 
 def _concat(parts):
@@ -133,18 +99,18 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
     >>> cost = QuadraticCost.create(1, 1, horizon=10)
     >>> res = refine_synthesis(p, f, cost, [[-1.5], [1.0], [1.8]], rounds=1, m_per_round=150,
     ...                        n_candidates=32)
-    >>> [r["n_snapshots"] for r in res.rounds]
+    >>> [r.n_snapshots for r in res.rounds]
     [150, 300]
-    >>> bool(res.rounds[-1]["true_cost"] <= res.rounds[0]["true_cost"] + 1e-12) or len(res.rounds) == 2
+    >>> bool(res.rounds[-1].true_cost <= res.rounds[0].true_cost + 1e-12) or len(res.rounds) == 2
     True
     """
-    from kncontrol.learning.koopman_nemytskii import KoopmanNemytskii
+    from kncontrol.learning import default_estimator
     from kncontrol.synthesis.synthesizer import synthesize
 
     check_no_kwargs({k: v for k, v in synthesize_options.items() if k in ("x0", "family", "cost", "model")},
                     "refine_synthesis")
     t0 = time.perf_counter()
-    _check_plant_like(plant, family)
+    check_plant_like(plant, family)
     if rounds is not None:
         rounds = int(check_positive(rounds, "rounds", strict=False, integer=True))
     m_per_round = int(check_positive(m_per_round, "m_per_round", integer=True))
@@ -153,7 +119,7 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
         raise ValueError(f"shrink must be in (0, 1); got {shrink}")
     check_seed(seed, allow_none=False)                  # every round's sampler is seeded from it
     if model is None:
-        model = KoopmanNemytskii()
+        model = default_estimator()
     if not isinstance(model, ParamsMixin):
         raise TypeError(f"model must be an estimator with get_params() and fit(); got {type(model).__name__}")
     X0, _ = as_batch(x0, "x0", plant.n_states, allow_1d_as="point")
@@ -185,10 +151,10 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
         est = clone(model)
         est.fit(data, family=family)
         res = synthesize(est, family.with_bounds(box) if r > 0 else family, cost, X0, seed=seed, **synthesize_options)
-        true = _true_cost(plant, family, cost, res.params, X0)
-        history.append({"round": r, "params": res.params.copy(), "predicted_cost": float(res.predicted_cost),
-                        "true_cost": true, "n_snapshots": int(data.n), "box": box.tolist(), "stage": res.stage,
-                        "trust_warnings": list(res.diagnostics.warnings) if res.diagnostics else []})
+        true = plant_cost(plant, family, cost, res.params, X0)
+        history.append(RefinementRound(r, res.params.copy(), float(res.predicted_cost), true, int(data.n),
+                                       box.copy(), res.stage, res.upper_bound, res.predicted_std,
+                                       tuple(res.diagnostics.warnings) if res.diagnostics else ()))
         results.append(res)
         improved = best is None or true < best[0]
         if improved:
@@ -199,5 +165,5 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
         w = half * shrink ** level
         box = np.stack([np.maximum(incumbent - w, fb[:, 0]), np.minimum(incumbent + w, fb[:, 1])], axis=1)
     final = best[1]
-    return dataclasses.replace(final, rounds=history,
+    return dataclasses.replace(final, rounds=tuple(history),
                                seconds=dict(final.seconds, refinement_total=time.perf_counter() - t0))

@@ -17,12 +17,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kncontrol._params import check_is_fitted
-from kncontrol.learning.policy_evaluation import PolicyEvaluation
+from kncontrol.exceptions import NonFiniteCostWarning
 from kncontrol._validation import (SolverError, TrustWarning, as_batch, check_in_box, check_no_kwargs,
                                   check_positive, check_seed)
 from kncontrol.learning.uncertainty import upper_bound
 from kncontrol.policies.explicit import ExplicitController
+from kncontrol.protocols import is_cost_model
 from kncontrol.synthesis.pessimism import pessimistic_choice
+from kncontrol.synthesis.plant_data import check_plant_like, plant_cost
 from kncontrol.synthesis.trust import TRUST_LIMITS, TrustDiagnostics, trust_diagnostics  # noqa: F401 (re-exported)
 
 __all__ = ["synthesize", "SynthesisResult", "TrustDiagnostics", "OPTIMIZERS", "TRUST_LIMITS"]
@@ -61,7 +63,8 @@ class SynthesisResult:
     confidence : the upper bound's confidence level (``None`` for ``"mean"``).
     predicted_std, upper_bound : the calibrated std of the predicted cost (mean over ``x0``) at
         ``params`` and ``predicted_cost + Phi^{-1}(confidence) predicted_std`` (``None`` for ``"mean"``).
-    rounds : one dict per round of :func:`~kncontrol.refine_synthesis` (empty for one shot).
+    rounds : tuple of :class:`~kncontrol.synthesis.rounds.RefinementRound`, one per round of
+        :func:`~kncontrol.refine_synthesis` (empty for one shot).
     """
 
     params: np.ndarray
@@ -74,7 +77,7 @@ class SynthesisResult:
     sos_predicted_cost: float
     polish: str
     seconds: dict = field(default_factory=dict)
-    rounds: list = field(default_factory=list)
+    rounds: tuple = ()
     stage: str = "best-sample"
     stage_costs: dict = field(default_factory=dict)
     diagnostics: TrustDiagnostics | None = None
@@ -94,10 +97,7 @@ class SynthesisResult:
             text += (f"\nupper bound ({self.confidence:.0%}) {self.upper_bound:.6g} = mean {self.predicted_cost:.6g}"
                      f" + z std {self.predicted_std:.3g}")
         if self.rounds:
-            text += "\n" + "\n".join(
-                f"round {r['round']}: v* = ({', '.join(f'{x:.4f}' for x in r['params'])}), predicted "
-                f"{r['predicted_cost']:.6g}, true {r['true_cost']:.6g}, {r['n_snapshots']} snapshots"
-                for r in self.rounds)
+            text += "\n" + "\n".join(r.summary() for r in self.rounds)
         if self.diagnostics is not None:
             text += "\n" + self.diagnostics.summary()
         return text
@@ -118,18 +118,16 @@ class SynthesisResult:
                 "seconds": {k: num(v) for k, v in self.seconds.items()},
                 "optimizer_result": None if opt is None else opt.to_dict(),
                 "diagnostics": None if self.diagnostics is None else self.diagnostics.to_dict(),
-                "rounds": [{k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
-                           for r in self.rounds]}
+                "rounds": [r.to_dict() for r in self.rounds]}
 
     def __repr__(self) -> str:
         return f"SynthesisResult({self.summary()})"
 
 
 def _check_model(model, family):
-    from kncontrol.learning.edmd import KernelEDMD
-
-    if not isinstance(model, KernelEDMD):
-        raise TypeError(f"model must be a fitted KoopmanNemytskii or InputStateKoopman; got {type(model).__name__}")
+    if not is_cost_model(model):
+        raise TypeError(f"model must be a fitted KoopmanNemytskii or InputStateKoopman (a kncontrol.protocols."
+                        f"CostModel); got {type(model).__name__}")
     check_is_fitted(model)
     from kncontrol.policies.family import PolicyFamily
 
@@ -137,7 +135,7 @@ def _check_model(model, family):
         raise TypeError(f"family must be a PolicyFamily; got {type(family).__name__}")
     if family.n_states != model.n_states_:
         raise ValueError(f"family {family.name!r} acts on {family.n_states} states; the model has {model.n_states_}")
-    closed_loop = isinstance(model, PolicyEvaluation)
+    closed_loop = bool(model.policy_indexed)
     expected = family.n_params if closed_loop else family.n_actions
     if model.n_inputs_ != expected:
         what = "policy parameters" if closed_loop else "actions"
@@ -150,7 +148,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
                candidates=None, progress: bool = False, polish_evaluations: int | str = "auto",
                polish_iterations: int = 8, evaluate_options: dict | None = None,
                restrict_to_data: bool = True, validation=None, objective: str = "upper",
-               confidence: float = 0.9, n_screen: int = 32, **kwargs) -> SynthesisResult:
+               confidence: float = 0.9, n_screen: int = 32, plant=None, **kwargs) -> SynthesisResult:
     """Synthesise an explicit feedback law ``u(. | v*)`` from a learned operator.
 
     Parameters
@@ -194,6 +192,13 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
         input–state operator, the sparse solver) use ``"mean"``, and the diagnostics say so.
     confidence : float in (0.5, 1), default 0.9 — of the upper bound.
     n_screen : int, default 32 — candidates (best by the mean) screened by the upper bound.
+    plant : optional — the plant (a :class:`~kncontrol.Plant`, or anything with ``step(x, a)``,
+        ``x_bounds``, ``a_bounds``, ``n_states`` and ``n_actions``, such as a rig). The answer is then
+        checked on it before it is returned: the law runs from every row of ``x0`` over the horizon
+        (``n_x0 * horizon`` transitions), ``diagnostics.plant_cost`` and ``plant_cost_error`` record the
+        measured cost and the prediction's error, and a :class:`~kncontrol.TrustWarning` fires when the
+        error is above ``TRUST_LIMITS["holdout_cost_error"]``. The law itself is not changed
+        (:func:`~kncontrol.refine_synthesis` chooses among laws the plant has run).
     validation : optional held-out trajectory snapshots
         (:func:`~kncontrol.sample_trajectories`) of this family: the median relative
         error of the predicted horizon cost on their orbits is reported as
@@ -227,6 +232,8 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
 
     t0 = time.perf_counter()
     _check_model(model, family)
+    if plant is not None:
+        check_plant_like(plant, family)
     if not isinstance(cost, QuadraticCost):
         raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
     cost.check_dims(model.n_states_, family.n_actions, "synthesize")
@@ -254,11 +261,11 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
         raise TypeError(f"evaluate_options must be a dict of model.evaluate keywords; "
                         f"got {type(evaluate_options).__name__}")
     eval_kw = dict(evaluate_options or {})
-    closed_loop = isinstance(model, PolicyEvaluation)
+    closed_loop = bool(model.policy_indexed)
     formulation = eval_kw.get("formulation", "auto")
     if formulation == "auto":
-        formulation = model.formulation_for(cost.horizon) if isinstance(model, PolicyEvaluation) else "lifted"
-    if isinstance(model, PolicyEvaluation) or "formulation" in eval_kw:
+        formulation = model.resolve_formulation(cost.horizon)
+    if closed_loop or "formulation" in eval_kw:
         eval_kw["formulation"] = formulation
     budget = 256 if formulation == "relift" else 512
     n_candidates = budget if isinstance(n_candidates, str) and n_candidates == "auto" else n_candidates
@@ -283,14 +290,14 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
 
     # relift costs O(m) per policy, state and step: screen on a seeded subsample of the states, then
     # judge the pool of stage points and best candidates on all of them (pessimistic_choice)
-    screened = formulation == "relift" and X0.shape[0] > SCREEN_STATES and isinstance(model, PolicyEvaluation)
+    screened = formulation == "relift" and X0.shape[0] > SCREEN_STATES and closed_loop
     X0s = (X0[np.sort(np.random.default_rng(0 if seed is None else seed).choice(X0.shape[0], SCREEN_STATES,
                                                                                  replace=False))]
            if screened else X0)
 
     def predicted(Vq):
         with warnings.catch_warnings():   # overflowed candidates are counted below, not warned one batch at a time
-            warnings.filterwarnings("ignore", message="KoopmanNemytskii.evaluate", category=RuntimeWarning)
+            warnings.simplefilter("ignore", NonFiniteCostWarning)
             return model.evaluate(cost, Vq, X0s, family=family, **eval_kw).mean(axis=1)
 
     t1 = time.perf_counter()
@@ -362,8 +369,10 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     t_ucb = time.perf_counter() - t5
 
     t4 = time.perf_counter()
+    with np.errstate(all="ignore"):         # a diverging orbit is an inf cost, reported as such
+        measured = None if plant is None else plant_cost(plant, family, cost, v_star, X0)
     diagnostics = trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval_kw, n_excluded,
-                                     len(J_all), search_box, shrunk, validation, opt_result, bound)
+                                     len(J_all), search_box, shrunk, validation, opt_result, bound, measured)
     t_diag = time.perf_counter() - t4
     meta = {"source": f"kncontrol.synthesize ({type(model).__name__}, {optimizer})",
             "data_hash": getattr(model, "data_hash_", None), "predicted_cost": J_star,

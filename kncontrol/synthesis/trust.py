@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kncontrol._validation import TrustWarning
-from kncontrol.learning.policy_evaluation import PolicyEvaluation
+from kncontrol.exceptions import NonFiniteCostWarning
 from kncontrol.synthesis.pessimism import Bound
 
 __all__ = ["TrustDiagnostics", "TRUST_LIMITS", "trust_diagnostics"]
@@ -54,6 +54,9 @@ class TrustDiagnostics:
         (``None``: no std, objective ``"mean"``).
     unstable_share : float or None — share of the candidates whose predicted cost was non-finite or
         absurd: the part of the box the model sees as diverging.
+    plant_cost : float or None — with ``synthesize(..., plant=...)``: the law's mean accumulated cost
+        from ``x0`` measured on the plant (``inf``: an orbit diverged); ``None`` without a plant.
+    plant_cost_error : float or None — ``|J_hat(v*) - plant_cost| / plant_cost``.
     """
 
     formulation: str
@@ -70,6 +73,8 @@ class TrustDiagnostics:
     remedies: tuple = ()
     std_calibrated: bool | None = None
     unstable_share: float | None = None
+    plant_cost: float | None = None
+    plant_cost_error: float | None = None
 
     @property
     def trusted(self) -> bool:
@@ -80,6 +85,8 @@ class TrustDiagnostics:
         lines = [f"formulation {self.formulation}; lifted-relift gap {f(self.relift_gap)}; "
                  f"spectral radius {f(self.spectral_radius)}; in support {self.in_support}; "
                  f"held-out cost error {f(self.holdout_cost_error)}; excluded candidates {self.n_excluded}"
+                 + (f"; on the plant {f(self.plant_cost)} (off by {f(self.plant_cost_error)})"
+                    if self.plant_cost is not None else "")
                  + ("; search box cut to the data" if self.box_shrunk else "")
                  + (f"; kernel-SoS checks failed: {list(self.sos_failed_checks)}" if self.sos_failed_checks else "")]
         lines += [f"TrustWarning: {w}" for w in self.warnings] or ["no trust warning"]
@@ -93,7 +100,8 @@ class TrustDiagnostics:
                 "search_box": np.asarray(self.search_box).tolist(), "box_shrunk": bool(self.box_shrunk),
                 "warnings": list(self.warnings), "sos_failed_checks": list(self.sos_failed_checks),
                 "n_sos_outliers": int(self.n_sos_outliers), "remedies": list(self.remedies),
-                "std_calibrated": self.std_calibrated, "unstable_share": self.unstable_share}
+                "std_calibrated": self.std_calibrated, "unstable_share": self.unstable_share,
+                "plant_cost": self.plant_cost, "plant_cost_error": self.plant_cost_error}
 
 
 def _remedies(reasons_kind, model, family, cost, v_star, search_box, bound, validation, unstable_share):
@@ -107,6 +115,9 @@ def _remedies(reasons_kind, model, family, cost, v_star, search_box, bound, vali
     if unstable_share is not None and unstable_share > 0.5:
         out.append(f"the family's box is mostly unstable ({unstable_share:.0%} of the candidates are predicted to "
                    "diverge): shrink it about a stabilising law (e.g. PolicyFamily.linear_around the LQR gain)")
+    if "plant" in reasons_kind:
+        out.append("refine_synthesis(plant, family, cost, x0, budget=...): the laws it proposes are checked on the "
+                   "plant, and the one returned is the best the plant ran")
     if reasons_kind & {"gap", "holdout", "support", "std", "spectral"}:
         out.append(f"spend {max(m, 500)} more snapshots in the policy box {np.round(local, 6).tolist()} about v* "
                    "(refine_synthesis(plant, family, cost, x0, budget=...) does this adaptively)")
@@ -121,34 +132,35 @@ def _remedies(reasons_kind, model, family, cost, v_star, search_box, bound, vali
 
 
 def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval_kw, n_excluded, n_candidates,
-                       search_box, shrunk, validation, opt_result=None, bound=None) -> TrustDiagnostics:
-    """Measure, at ``v*``, what the model can vouch for; raise a :class:`TrustWarning` where it cannot."""
+                       search_box, shrunk, validation, opt_result=None, bound=None,
+                       plant_cost=None) -> TrustDiagnostics:
+    """Measure, at ``v*``, what the model can vouch for; raise a :class:`TrustWarning` where it cannot.
+
+    ``plant_cost``: the law's mean cost from ``X0`` measured on the plant, when one was given.
+    """
     reasons = []
-    closed_loop = isinstance(model, PolicyEvaluation)
+    closed_loop = bool(model.policy_indexed)
     v1 = v_star[None, :]
-    # the other formulation of the same model at v*
+    # the other formulation of the same model at v* (for an action-indexed model, when one was asked for)
     gap = None
-    if isinstance(model, PolicyEvaluation) or "formulation" in eval_kw:
-        other = "relift" if formulation == "lifted" else "lifted"
+    other = "relift" if formulation == "lifted" else "lifted"
+    if (closed_loop or "formulation" in eval_kw) and other in model.formulations:
         kw = {k: v for k, v in eval_kw.items() if k not in ("formulation", "action_cost", "method")}
-        if not isinstance(model, PolicyEvaluation):
+        if not closed_loop:
             kw["action_cost"] = "plugin"
-        try:
-            with np.errstate(all="ignore"):
-                J_other = float(model.evaluate(cost, v1, X0, family=family, formulation=other, **kw).mean())
-        except (ValueError, TypeError):   # a model without that formulation
-            J_other = None
-        if J_other is not None:
-            J_rel = J_star if formulation == "relift" else J_other
-            gap = float(abs(J_star - J_other) / max(abs(J_rel), 1e-300)) if np.isfinite(J_other) else float("inf")
-    rho = model.spectral_radius(v_star) if isinstance(model, PolicyEvaluation) else None
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", NonFiniteCostWarning)     # an overflow is the gap's inf below
+            J_other = float(model.evaluate(cost, v1, X0, family=family, formulation=other, **kw).mean())
+        J_rel = J_star if formulation == "relift" else J_other
+        gap = float(abs(J_star - J_other) / max(abs(J_rel), 1e-300)) if np.isfinite(J_other) else float("inf")
+    rho = model.spectral_radius(v_star)
     in_support = True
     if closed_loop:
         data_box = getattr(model, "input_box_", None)
         if data_box is not None:
             in_support = bool(np.all(v_star >= data_box[:, 0] - 1e-12) and np.all(v_star <= data_box[:, 1] + 1e-12))
-        kv = model.input_kernel_.gram(v1, model.W_)[0]
-        in_support = in_support and int(np.count_nonzero(kv)) >= family.n_params + 1
+    n_support = model.support_count(v_star)
+    in_support = in_support and (n_support is None or n_support >= family.n_params + 1)
     holdout = _holdout_cost_error(model, family, cost, validation, eval_kw)
     limits = TRUST_LIMITS
     kinds = set()
@@ -180,6 +192,16 @@ def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval
         kinds.add("std")
         reasons.append(f"the calibrated std of the predicted cost at v* is {bound.std / abs(J_star):.1%} of it "
                        f"(limit {limits['relative_std']:.0%})")
+    plant_error = None
+    if plant_cost is not None:
+        plant_cost = float(plant_cost) if np.isfinite(plant_cost) else float("inf")
+        plant_error = (float(abs(J_star - plant_cost) / max(abs(plant_cost), 1e-300)) if np.isfinite(plant_cost)
+                       else float("inf"))
+        if plant_error > limits["holdout_cost_error"]:
+            kinds.add("plant")
+            reasons.append(f"on the plant, the law's mean cost from x0 is {plant_cost:.4g} against {J_star:.4g} "
+                           f"predicted: off by {plant_error:.0%} (limit {limits['holdout_cost_error']:.0%}), so "
+                           "its regret to the family's optimum is not vouched for")
     unstable = float(n_excluded / n_candidates) if n_candidates else None
     remedies = _remedies(kinds, model, family, cost, np.asarray(v_star, float), search_box, bound, validation,
                          unstable) if reasons else ()
@@ -193,7 +215,7 @@ def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval
                             holdout_cost_error=holdout, n_excluded=n_excluded, search_box=search_box,
                             box_shrunk=shrunk, warnings=tuple(reasons), sos_failed_checks=sos_failed,
                             n_sos_outliers=n_out, remedies=remedies, std_calibrated=bound.calibrated,
-                            unstable_share=unstable)
+                            unstable_share=unstable, plant_cost=plant_cost, plant_cost_error=plant_error)
 
 
 def holdout_steps(model, cost, validation):

@@ -87,6 +87,8 @@ class Estimate:
     name: ClassVar[str] = "dense"
     #: the estimate forms the propagator ``P`` (and so the recursions on it)
     forms_propagator: ClassVar[bool] = True
+    #: its refits on folds form a cross-fitted cost ensemble (the std of a predicted cost)
+    states_cost_std: ClassVar[bool] = True
     #: (policy, state) rows per block of the input-state relift evaluation
     relift_block: ClassVar[int] = 256
 

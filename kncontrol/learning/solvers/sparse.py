@@ -31,6 +31,7 @@ class SparseEstimate(Estimate):
 
     name = "sparse"
     forms_propagator = False
+    states_cost_std = False
     relift_block = 8192
 
     sparse: sg.SparseFit
