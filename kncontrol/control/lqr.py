@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from kncontrol._validation import check_no_kwargs
 from kncontrol.control.checks import check_prediction_model, check_weights, describe_model
 
 __all__ = ["lqr", "lqr_gain"]
@@ -73,7 +72,7 @@ def lqr_gain(plant, Q=1.0, R=1.0, kind: str = "continuous"):
     return np.asarray(K, float), np.asarray(S, float), np.asarray(E)
 
 
-def lqr(plant, Q=1.0, R=1.0, kind: str = "continuous", *, name: str | None = None, **kwargs):
+def lqr(plant, Q=1.0, R=1.0, kind: str = "continuous", *, name: str | None = None):
     """The LQR law ``a = -K x`` as an :class:`~kncontrol.ExplicitController`.
 
     Parameters
@@ -108,7 +107,6 @@ def lqr(plant, Q=1.0, R=1.0, kind: str = "continuous", *, name: str | None = Non
 
     from kncontrol.policies.family import PolicyFamily
 
-    check_no_kwargs(kwargs, "lqr")
     K, S, E = lqr_gain(plant, Q, R, kind)
     nx, na = plant.n_states, plant.n_actions
     Q, R = check_weights(Q, R, nx, na)

@@ -38,8 +38,7 @@ class PolicyFamily:
     array([-0.4])
     """
 
-    def __init__(self, x, v, expr, bounds, name: str = "policy", saturation=None, **kwargs):
-        check_no_kwargs(kwargs, "PolicyFamily")
+    def __init__(self, x, v, expr, bounds, name: str = "policy", saturation=None):
         for sym, nm in ((x, "x"), (v, "v")):
             if not isinstance(sym, ca.SX) or not sym.is_symbolic() or sym.shape[1] != 1:
                 raise TypeError(f"{nm} must be a purely symbolic CasADi SX column vector; got {sym!r}")

@@ -18,7 +18,7 @@ import numpy as np
 
 from kncontrol._params import check_is_fitted
 from kncontrol.exceptions import NonFiniteCostWarning
-from kncontrol._validation import (SolverError, TrustWarning, as_batch, check_in_box, check_no_kwargs,
+from kncontrol._validation import (SolverError, TrustWarning, as_batch, check_in_box,
                                   check_positive, check_seed)
 from kncontrol.learning.uncertainty import upper_bound
 from kncontrol.policies.explicit import ExplicitController
@@ -148,7 +148,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
                candidates=None, progress: bool = False, polish_evaluations: int | str = "auto",
                polish_iterations: int = 8, evaluate_options: dict | None = None,
                restrict_to_data: bool = True, validation=None, objective: str = "upper",
-               confidence: float = 0.9, n_screen: int = 32, plant=None, **kwargs) -> SynthesisResult:
+               confidence: float = 0.9, n_screen: int = 32, plant=None) -> SynthesisResult:
     """Synthesise an explicit feedback law ``u(. | v*)`` from a learned operator.
 
     Parameters
@@ -226,7 +226,6 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     >>> res.diagnostics.formulation, res.diagnostics.in_support
     ('lifted', True)
     """
-    check_no_kwargs(kwargs, "synthesize")
     from kncontrol.systems.cost import QuadraticCost
     from kncontrol.data.snapshots import sample_box
 

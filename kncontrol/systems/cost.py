@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kncontrol._validation import as_array, check_no_kwargs, check_positive
+from kncontrol._validation import as_array, check_positive
 
 __all__ = ["QuadraticCost"]
 
@@ -61,7 +61,7 @@ class QuadraticCost:
 
     @classmethod
     def create(cls, n_states: int, n_actions: int, Q=1.0, R=1.0, Qf=0.0, horizon: int = 25,
-               discount: float = 1.0, **kwargs) -> "QuadraticCost":
+               discount: float = 1.0) -> "QuadraticCost":
         """Build with scalars standing for multiples of the identity; shapes and PSD are checked.
 
         Examples
@@ -75,7 +75,6 @@ class QuadraticCost:
             ...
         ValueError: Q must be positive semidefinite; its smallest eigenvalue is -1
         """
-        check_no_kwargs(kwargs, "QuadraticCost.create")
         n_states = int(check_positive(n_states, "n_states", integer=True))
         n_actions = int(check_positive(n_actions, "n_actions", integer=True))
         return cls(_psd(Q, n_states, "Q"), _psd(R, n_actions, "R"), _psd(Qf, n_states, "Qf"),

@@ -22,7 +22,6 @@ from kncontrol._validation import (
     as_box,
     check_finite,
     check_in_box,
-    check_no_kwargs,
     check_positive,
 )
 
@@ -279,8 +278,7 @@ class Plant:
     @classmethod
     def continuous(cls, x, a, rhs, dt, x_bounds, a_bounds, *, name: str = "plant",
                    integrator: str = "rk4", substeps: int = 1, equilibrium=None,
-                   tol: float = 1e-9, on_out_of_bounds: str = "warn", source: str = "",
-                   **kwargs) -> "Plant":
+                   tol: float = 1e-9, on_out_of_bounds: str = "warn", source: str = "") -> "Plant":
         """Zero-order-hold discretisation of ``dx/dt = rhs(x, a)`` over ``dt``.
 
         Parameters
@@ -317,7 +315,6 @@ class Plant:
         >>> q.x_bounds.tolist(), float(q.step([0.0], [0.0])[0])
         ([[-1.0, 1.0]], 0.0)
         """
-        check_no_kwargs(kwargs, "Plant.continuous")
         x, a = _sym_vector(x, "x"), _sym_vector(a, "a")
         rhs = ca.vec(rhs) if isinstance(rhs, (ca.SX, ca.MX)) else None
         if rhs is None:
@@ -356,7 +353,7 @@ class Plant:
     @classmethod
     def discrete(cls, x, a, x_next, x_bounds, a_bounds, *, name: str = "plant", dt: float = 1.0,
                  equilibrium=None, tol: float = 1e-9, on_out_of_bounds: str = "warn",
-                 source: str = "", **kwargs) -> "Plant":
+                 source: str = "") -> "Plant":
         """A discrete-time plant ``x+ = x_next(x, a)`` from CasADi symbols.
 
         Examples
@@ -378,7 +375,6 @@ class Plant:
         >>> q.x_bounds.tolist(), q.step([0.5], [0.25]).tolist()
         ([[-2.0, 2.0]], [0.5])
         """
-        check_no_kwargs(kwargs, "Plant.discrete")
         x, a = _sym_vector(x, "x"), _sym_vector(a, "a")
         if not isinstance(x_next, (ca.SX, ca.MX)):
             raise TypeError("x_next must be a CasADi expression in x and a")
