@@ -423,3 +423,43 @@ def test_synthesis_names_no_learning_class():
         assert _learning_classes_named(probe) == ["tests/_tmp_synthesis_probe.py:2:PolicyEvaluation"]
     finally:
         probe.unlink(missing_ok=True)
+
+
+#: Functions allowed a body over MAX_FUNCTION_LINES (docstring excluded), with the reason. The issue's goal is
+#: an empty table; each entry is a split still to do.
+LONG_FUNCTIONS = {
+    "kncontrol/optimize/kernel_sos.py:_minimize": "the kernel-SoS solve; to be split into its named steps",
+    "kncontrol/learning/nystrom.py:nystrom_fit": "being reworked for the streamed (chunked) Nyström fit",
+    "kncontrol/cli.py:build_parser": "one argparse table; to be generated from declared options",
+    "kncontrol/control/koopman_mpc.py:__init__": "its checks are to move to a declared constraint table",
+}
+MAX_FUNCTION_LINES = 80
+
+
+def _long_functions(path: Path, limit: int) -> dict:
+    """``{"path:name": body lines}`` of the functions in ``path`` whose body (docstring excluded) exceeds ``limit``."""
+    out = {}
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            first = body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str):
+                if len(body) == 1:
+                    continue
+                first = body[1]
+            n = node.end_lineno - first.lineno + 1
+            if n > limit:
+                out[f"{path.relative_to(ROOT)}:{node.name}"] = n
+    return out
+
+
+def test_function_bodies_are_at_most_80_lines():
+    found = {k: v for p in _sources("kncontrol") for k, v in _long_functions(p, MAX_FUNCTION_LINES).items()}
+    assert set(found) - set(LONG_FUNCTIONS) == set(), {k: found[k] for k in set(found) - set(LONG_FUNCTIONS)}
+    assert set(LONG_FUNCTIONS) - set(found) == set(), "stale exemptions: " + str(set(LONG_FUNCTIONS) - set(found))
+    probe = ROOT / "tests" / "_tmp_long.py"
+    try:
+        probe.write_text('def f():\n    """Doc."""\n' + "    x = 1\n" * 3 + "\n\ndef g():\n    pass\n")
+        assert _long_functions(probe, 2) == {"tests/_tmp_long.py:f": 3}
+    finally:
+        probe.unlink(missing_ok=True)

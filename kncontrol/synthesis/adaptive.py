@@ -231,26 +231,92 @@ def _plan(B, T, n_x0, n_params, rounds):
     return n_val, L_val, n_c, steps, m0, int(rounds), adaptive
 
 
+def _checked_plan(B, T, n_x0, n_params, rounds):
+    """:func:`_plan`, refused with a ``ValueError`` naming the least budget when round 0 would get too few snapshots."""
+    n_val, L_val, n_c, steps, m0, rounds, adaptive = plan = _plan(B, T, n_x0, n_params, rounds)
+    floor = max(50, 10 * n_params)
+    if m0 < floor or steps < 1:
+        raise ValueError(f"budget={B} is too small: round 0 would get {m0} snapshots after {n_val} held-out orbits "
+                         f"of {L_val} steps and {adaptive} transitions of checks and rounds; give at least "
+                         f"{int(np.ceil((n_val * L_val + floor) / (1 - BUDGET_SHARES['adaptive'])))}")
+    return plan
+
+
+def _round_record(r, res, true_cost, used, searched):
+    """The :class:`~kncontrol.synthesis.rounds.RefinementRound` of round ``r``, whose synthesis gave ``res``."""
+    from kncontrol.synthesis.rounds import RefinementRound
+
+    return RefinementRound(r, res.params.copy(), float(res.predicted_cost), true_cost, int(used),
+                           np.array(searched, float), res.stage, res.upper_bound, res.predicted_std,
+                           tuple(res.diagnostics.warnings) if res.diagnostics else ())
+
+
+def _last_round(last, checks, rows, Xc, used, limit):
+    """The last round's record with every checked law, the check states, what ranked them and the total spent."""
+    from kncontrol.synthesis.rounds import CheckedLaw
+
+    checked = tuple(CheckedLaw(c.params.copy(), c.label, float(np.mean(c.costs)), a, b, d, float(np.mean(c.costs)) - d)
+                    for c, (a, b, d) in zip(checks, rows))
+    return dataclasses.replace(last, n_snapshots=int(used), checked=checked, check_states=Xc.copy(),
+                               chosen_by=_ranking(rows, checks, limit)[1])
+
+
+def _fit_and_synthesize(model, data, val, family, box, cost, X0, seed, synthesize_options):
+    """A clone of ``model`` fitted on ``data`` (``val`` held out), and its synthesis over the family's box or, in a
+    trust region ``box``, with as many candidates per volume as over the whole box."""
+    from kncontrol._params import clone
+    from kncontrol.synthesis.synthesizer import synthesize
+
+    est = clone(model).fit(data, family=family, validation=val)
+    fam, opts = family, dict(synthesize_options)
+    if box is not None:
+        fb = np.asarray(family.bounds, float)
+        fam = family.with_bounds(box)
+        share = np.prod((box[:, 1] - box[:, 0]) / (fb[:, 1] - fb[:, 0]))
+        n = _region_candidates(est.resolve_formulation(cost.horizon), share)
+        opts.setdefault("n_candidates", max(n, family.n_params + 2))
+        opts.setdefault("polish_evaluations", n)
+    return est, synthesize(est, fam, cost, X0, seed=seed, **opts)
+
+
+def _returned_law(res, chk, predicted, family):
+    """The last round's result, carrying the chosen checked law ``chk`` when it is not that round's answer."""
+    if np.array_equal(chk.params, res.params):
+        return res
+    meta = dict(res.controller.metadata, stage="refinement-check", predicted_cost=predicted)
+    return dataclasses.replace(res, params=chk.params.copy(), predicted_cost=predicted,
+                               controller=family.fixed(chk.params, name=f"{family.name}-synthesised", metadata=meta),
+                               stage="refinement-check", predicted_std=None, upper_bound=None)
+
+
+def _warn_if_off(chk, predicted_on_checks, n_check_states, n_checks, B, limit):
+    """A :class:`~kncontrol.TrustWarning` when the model's cost at the returned law is off by more than ``limit``
+    on the plant's check orbits."""
+    from kncontrol._validation import TrustWarning
+
+    measured = float(np.mean(chk.costs))
+    err = (abs(predicted_on_checks - measured) / abs(measured) if np.isfinite(measured) and measured != 0
+           else np.inf)
+    if err > limit:
+        warnings.warn(f"refine_synthesis: the model's cost at the returned law is off by {err:.0%} on the plant's "
+                      f"check orbits ({predicted_on_checks:.4g} predicted, {measured:.4g} measured from "
+                      f"{n_check_states} check states); the law is the best of {n_checks} policies the plant ran "
+                      f"({chk.label}), chosen by their measured costs, and its regret to the family's optimum is not "
+                      f"vouched for. remedy: a larger budget (budget={2 * B}), or a family box about a better "
+                      f"nominal design", TrustWarning, stacklevel=4)
+
+
 def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, progress, synthesize_options):
     """The budgeted refinement of :func:`~kncontrol.refine_synthesis` (see the module docstring)."""
-    from kncontrol._params import clone
     from kncontrol._progress import progress_bar
-    from kncontrol._validation import TrustWarning
     from kncontrol.data.snapshots import sample_box
     from kncontrol.synthesis.plant_data import box_snapshots as _snapshots
-    from kncontrol.synthesis.rounds import CheckedLaw, RefinementRound
-    from kncontrol.synthesis.synthesizer import synthesize
     from kncontrol.synthesis.trust import TRUST_LIMITS
 
     t0 = time.perf_counter()
     B, T, n_x0 = int(budget), int(cost.horizon), X0.shape[0]
     rng = np.random.default_rng(seed)
-    n_val, L_val, n_c, steps, m0, rounds, adaptive = _plan(B, T, n_x0, family.n_params, rounds)
-    floor = max(50, 10 * family.n_params)
-    if m0 < floor or steps < 1:
-        raise ValueError(f"budget={B} is too small: round 0 would get {m0} snapshots after {n_val} held-out orbits "
-                         f"of {L_val} steps and {adaptive} transitions of checks and rounds; give at least "
-                         f"{int(np.ceil((n_val * L_val + floor) / (1 - BUDGET_SHARES['adaptive'])))}")
+    n_val, L_val, n_c, steps, m0, rounds, _ = _checked_plan(B, T, n_x0, family.n_params, rounds)
     fb = np.asarray(family.bounds, float)
     width = fb[:, 1] - fb[:, 0]
     Xc = X0[check_states(X0, n_c)]
@@ -273,17 +339,6 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
         if snaps is not None:
             parts.append(_plain(snaps))
 
-    def fit_and_synthesize(box):
-        est = clone(model).fit(_concat(parts, family, np.vstack([plant.x_bounds, fb])), family=family,
-                               validation=val)
-        fam, opts = family, dict(synthesize_options)
-        if box is not None:         # a trust region: as many candidates per volume as over the whole box
-            fam = family.with_bounds(box)
-            n = _region_candidates(est.resolve_formulation(T), np.prod((box[:, 1] - box[:, 0]) / width))
-            opts.setdefault("n_candidates", max(n, family.n_params + 2))
-            opts.setdefault("polish_evaluations", n)
-        return est, synthesize(est, fam, cost, X0, seed=seed, **opts)
-
     def incumbent(est):
         rows = _corrected(est, family, cost, X0, Xc, checks)
         i = int(np.argmin(_ranking(rows, checks, TRUST_LIMITS["holdout_cost_error"])[0]))
@@ -301,7 +356,8 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
                 parts.append(_snapshots(plant, family, n_loc, box, seed + 1000 * r, method="sobol"))
                 used += n_loc
         searched = fb if box is None else box
-        est, res = fit_and_synthesize(box)
+        est, res = _fit_and_synthesize(model, _concat(parts, family, np.vstack([plant.x_bounds, fb])), val, family,
+                                       box, cost, X0, seed, synthesize_options)
         if r == 0:                  # the family's nominal design (its box centre) is checked once
             run_check(fb.mean(axis=1), "centre")
         n_before = len(checks)
@@ -313,34 +369,13 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
         half = radius * 0.5 * width
         box = np.stack([np.maximum(checks[i].params - half, fb[:, 0]),
                         np.minimum(checks[i].params + half, fb[:, 1])], axis=1)
-        history.append(RefinementRound(r, res.params.copy(), float(res.predicted_cost),
-                                       float(np.mean(checks[-1].costs)) if new else None, int(used),
-                                       np.array(searched, float), res.stage, res.upper_bound, res.predicted_std,
-                                       tuple(res.diagnostics.warnings) if res.diagnostics else ()))
+        history.append(_round_record(r, res, float(np.mean(checks[-1].costs)) if new else None, used, searched))
     i, rows = incumbent(est)
     chk = checks[i]
-    checked = tuple(CheckedLaw(c.params.copy(), c.label, float(np.mean(c.costs)), a, b, d, float(np.mean(c.costs)) - d)
-                    for c, (a, b, d) in zip(checks, rows))
-    chosen_by = _ranking(rows, checks, TRUST_LIMITS["holdout_cost_error"])[1]
-    final = res
-    if not np.array_equal(chk.params, res.params):
-        meta = dict(res.controller.metadata, stage="refinement-check", predicted_cost=rows[i][1])
-        final = dataclasses.replace(res, params=chk.params.copy(), predicted_cost=rows[i][1],
-                                    controller=family.fixed(chk.params, name=f"{family.name}-synthesised",
-                                                            metadata=meta),
-                                    stage="refinement-check", predicted_std=None, upper_bound=None)
-    measured, pred_rows = float(np.mean(chk.costs)), rows[i][2]
-    err = abs(pred_rows - measured) / abs(measured) if np.isfinite(measured) and measured != 0 else np.inf
-    if err > TRUST_LIMITS["holdout_cost_error"]:
-        warnings.warn(f"refine_synthesis: the model's cost at the returned law is off by {err:.0%} on the plant's "
-                      f"check orbits ({pred_rows:.4g} predicted, {measured:.4g} measured from {Xc.shape[0]} check "
-                      f"states); the law is the best of {len(checks)} policies the plant ran ({chk.label}), chosen "
-                      f"by their measured costs, and its regret to the family's optimum is not vouched for. remedy: "
-                      f"a larger budget (budget={2 * B}), or a family box about a better nominal design",
-                      TrustWarning, stacklevel=3)
+    final = _returned_law(res, chk, rows[i][1], family)
+    _warn_if_off(chk, rows[i][2], Xc.shape[0], len(checks), B, TRUST_LIMITS["holdout_cost_error"])
     if used > B:                                           # the accounting above forbids it
         raise RuntimeError(f"refine_synthesis spent {used} plant transitions of a budget of {B}")
-    history[-1] = dataclasses.replace(history[-1], n_snapshots=int(used), checked=checked, check_states=Xc.copy(),
-                                      chosen_by=chosen_by)
+    history[-1] = _last_round(history[-1], checks, rows, Xc, used, TRUST_LIMITS["holdout_cost_error"])
     return dataclasses.replace(final, rounds=tuple(history), seconds=dict(final.seconds,
                                                                           refinement_total=time.perf_counter() - t0))

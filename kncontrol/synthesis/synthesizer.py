@@ -18,19 +18,18 @@ import numpy as np
 
 from kncontrol._params import check_is_fitted
 from kncontrol.exceptions import NonFiniteCostWarning
-from kncontrol._validation import (SolverError, TrustWarning, as_batch, check_in_box,
-                                  check_positive, check_seed)
+from kncontrol._validation import SolverError
 from kncontrol.learning.uncertainty import upper_bound
 from kncontrol.policies.explicit import ExplicitController
 from kncontrol.protocols import is_cost_model
 from kncontrol.synthesis.pessimism import pessimistic_choice
-from kncontrol.synthesis.plant_data import check_plant_like, plant_cost
+from kncontrol.synthesis.plant_data import plant_cost
+from kncontrol.synthesis.synthesis_steps import (OBJECTIVES, OPTIMIZERS, candidate_policies,  # noqa: F401
+                                                 check_options, evaluation_plan, optimiser_stages)
 from kncontrol.synthesis.trust import TRUST_LIMITS, TrustDiagnostics, trust_diagnostics  # noqa: F401 (re-exported)
 
 __all__ = ["synthesize", "SynthesisResult", "TrustDiagnostics", "OPTIMIZERS", "TRUST_LIMITS"]
 
-OPTIMIZERS = ("kernel-sos", "best-sample")
-OBJECTIVES = ("upper", "mean")
 
 #: A predicted cost above this multiple of the largest cost of an orbit that stays in the
 #: data's state box (and action range) is absurd: the prediction left the model's domain.
@@ -226,66 +225,16 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     >>> res.diagnostics.formulation, res.diagnostics.in_support
     ('lifted', True)
     """
-    from kncontrol.systems.cost import QuadraticCost
-    from kncontrol.data.snapshots import sample_box
-
     t0 = time.perf_counter()
     _check_model(model, family)
-    if plant is not None:
-        check_plant_like(plant, family)
-    if not isinstance(cost, QuadraticCost):
-        raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
-    cost.check_dims(model.n_states_, family.n_actions, "synthesize")
-    X0, _ = as_batch(x0, "x0", model.n_states_, allow_1d_as="point")
-    box = getattr(model, "state_box_", None)
-    if box is not None:
-        check_in_box(X0, box, "x0", "error", tol=1e-9)
-    if optimizer not in OPTIMIZERS:
-        raise ValueError(f"optimizer must be one of {OPTIMIZERS}; got {optimizer!r}")
-    if polish not in ("model", "none"):
-        raise ValueError(f"polish must be 'model' or 'none'; got {polish!r}")
-    if not isinstance(restrict_to_data, (bool, np.bool_)):
-        raise TypeError(f"restrict_to_data must be True or False; got {restrict_to_data!r}")
-    polish_iterations = check_positive(polish_iterations, "polish_iterations", integer=True)
-    check_seed(seed)
-    if sos_options is not None and not isinstance(sos_options, dict):
-        raise TypeError(f"sos_options must be a dict of kernel_sos_minimize keywords; got {type(sos_options).__name__}")
-    if objective not in OBJECTIVES:
-        raise ValueError(f"objective must be one of {OBJECTIVES}; got {objective!r}")
-    confidence = float(check_positive(confidence, "confidence"))
-    if not 0.5 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0.5, 1); got {confidence}")
-    n_screen = int(check_positive(n_screen, "n_screen", integer=True))
-    if evaluate_options is not None and not isinstance(evaluate_options, dict):
-        raise TypeError(f"evaluate_options must be a dict of model.evaluate keywords; "
-                        f"got {type(evaluate_options).__name__}")
-    eval_kw = dict(evaluate_options or {})
+    X0, polish_iterations, confidence, n_screen, eval_kw = check_options(
+        model, family, cost, x0, plant, optimizer, polish, restrict_to_data, polish_iterations, seed, sos_options,
+        objective, confidence, n_screen, evaluate_options)
     closed_loop = bool(model.policy_indexed)
-    formulation = eval_kw.get("formulation", "auto")
-    if formulation == "auto":
-        formulation = model.resolve_formulation(cost.horizon)
-    if closed_loop or "formulation" in eval_kw:
-        eval_kw["formulation"] = formulation
-    budget = 256 if formulation == "relift" else 512
-    n_candidates = budget if isinstance(n_candidates, str) and n_candidates == "auto" else n_candidates
-    polish_evaluations = (budget if isinstance(polish_evaluations, str) and polish_evaluations == "auto"
-                          else polish_evaluations)
-    polish_evaluations = check_positive(polish_evaluations, "polish_evaluations", integer=True)
-
+    formulation, n_candidates, polish_evaluations = evaluation_plan(model, cost, eval_kw, n_candidates,
+                                                                    polish_evaluations)
     search_box, shrunk = _search_box(model, family, restrict_to_data and closed_loop)
-    if candidates is None:
-        n_candidates = check_positive(n_candidates, "n_candidates", integer=True)
-        if n_candidates < family.n_params + 2:
-            raise ValueError(f"n_candidates must be at least n_params + 2 = {family.n_params + 2}; got {n_candidates}")
-        V = sample_box(search_box, n_candidates, "sobol", seed)
-    else:
-        V = family.check_params(candidates, "candidates")
-        if V.shape[0] < family.n_params + 2:
-            raise ValueError(f"candidates must hold at least n_params + 2 = {family.n_params + 2} policies; "
-                             f"got {V.shape[0]}")
-        if np.unique(V, axis=0).shape[0] < V.shape[0]:
-            raise ValueError(f"candidates has {V.shape[0] - np.unique(V, axis=0).shape[0]} duplicate row(s); "
-                             "give distinct policies")
+    V = candidate_policies(family, search_box, candidates, n_candidates, seed)
 
     # relift costs O(m) per policy, state and step: screen on a seeded subsample of the states, then
     # judge the pool of stage points and best candidates on all of them (pessimistic_choice)
@@ -316,29 +265,9 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
         return np.where(np.isfinite(Jq) & (Jq <= limit), Jq, np.inf)
 
     t2 = time.perf_counter()
-    opt_result = None
-    lo, hi = search_box[:, 0], search_box[:, 1]
-    i_best = int(np.argmin(J))
-    stage_points = {"best-sample": V_ok[i_best]}
-    if optimizer == "kernel-sos":
-        from kncontrol.optimize import kernel_sos_minimize
-
-        opts = {"bounds": search_box, "polish": True}
-        opts.update(sos_options or {})
-        with warnings.catch_warnings():
-            # a failed check is recorded in the result (failed_checks) and in the diagnostics;
-            # every stage's point is judged on the model below anyway
-            warnings.simplefilter("ignore", RuntimeWarning)
-            opt_result = kernel_sos_minimize(V_ok, J, **opts)
-        if opt_result.success and opt_result.sos_centre is not None:
-            stage_points["kernel-sos"] = opt_result.sos_centre
-        polished = opt_result.polished_minimizer
-        if polished is not None:   # the optimiser's local polish on its interpolant: a second start
-            stage_points["sos-interpolant"] = polished
-    stage_points = {k: np.clip(np.asarray(v, float), lo, hi) for k, v in stage_points.items()}
+    opt_result, stage_points, stage_costs = optimiser_stages(V_ok, J, search_box, optimizer, sos_options,
+                                                             predicted_safe)
     names = list(stage_points)
-    Js = predicted_safe(np.stack([stage_points[k] for k in names]))
-    stage_costs = {k: float(j) for k, j in zip(names, Js)}
     z_name = "kernel-sos" if "kernel-sos" in stage_points else "best-sample"
     z, Jz = stage_points[z_name], stage_costs[z_name]
     start_name = min(names, key=lambda k: (stage_costs[k], names.index(k)))
@@ -359,12 +288,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     bound = pessimistic_choice(model, family, cost, X0, objective, confidence, n_screen, eval_kw, V_ok, J,
                                 dict(stage_points, **({"polish": v_star} if stage == "polish" else {})),
                                 v_star, stage, exact=screened)
-    if bound.chosen is not None:
-        v_star, J_star, stage = bound.chosen, bound.mean, bound.stage
-    elif bound.std is not None and bound.objective == "upper":
-        bound = dataclasses.replace(bound, mean=J_star, upper=float(upper_bound(J_star, bound.std, confidence)))
-    elif bound.std is not None:
-        bound = dataclasses.replace(bound, mean=J_star)
+    v_star, J_star, stage, bound = _apply_bound(bound, v_star, J_star, stage, confidence)
     t_ucb = time.perf_counter() - t5
 
     t4 = time.perf_counter()
@@ -373,6 +297,26 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     diagnostics = trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval_kw, n_excluded,
                                      len(J_all), search_box, shrunk, validation, opt_result, bound, measured)
     t_diag = time.perf_counter() - t4
+    return _result(model, family, cost, X0, optimizer, evaluate_options, V, J_all, opt_result, z, Jz, polish,
+                   v_star, J_star, stage, stage_costs, diagnostics, bound, confidence,
+                   {"evaluate": t_eval, "optimize": t_opt, "polish": t_pol, "upper_bound": t_ucb,
+                    "diagnostics": t_diag}, t0)
+
+
+def _apply_bound(bound, v_star, J_star, stage, confidence):
+    """The pessimistic screen's answer where it chose one; else the mean's, with its bound filled in."""
+    if bound.chosen is not None:
+        return bound.chosen, bound.mean, bound.stage, bound
+    if bound.std is not None and bound.objective == "upper":
+        bound = dataclasses.replace(bound, mean=J_star, upper=float(upper_bound(J_star, bound.std, confidence)))
+    elif bound.std is not None:
+        bound = dataclasses.replace(bound, mean=J_star)
+    return v_star, J_star, stage, bound
+
+
+def _result(model, family, cost, X0, optimizer, evaluate_options, V, J_all, opt_result, z, Jz, polish, v_star,
+            J_star, stage, stage_costs, diagnostics, bound, confidence, seconds, t0) -> "SynthesisResult":
+    """The law (with its provenance in the controller's metadata) and the :class:`SynthesisResult`."""
     meta = {"source": f"kncontrol.synthesize ({type(model).__name__}, {optimizer})",
             "data_hash": getattr(model, "data_hash_", None), "predicted_cost": J_star,
             "cost": {"horizon": cost.horizon, "discount": cost.discount, "Q": cost.Q.tolist(),
@@ -388,8 +332,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
                            diagnostics=diagnostics, objective=bound.objective,
                            confidence=confidence if bound.objective == "upper" else None,
                            predicted_std=bound.std, upper_bound=bound.upper,
-                           seconds={"evaluate": t_eval, "optimize": t_opt, "polish": t_pol, "upper_bound": t_ucb,
-                                    "diagnostics": t_diag, "total": time.perf_counter() - t0})
+                           seconds=dict(seconds, total=time.perf_counter() - t0))
 
 
 def _search_box(model, family, restrict: bool):
