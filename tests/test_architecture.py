@@ -305,7 +305,6 @@ def test_no_getattr_with_a_default_on_self_in_learning():
 SOLVER_NAMES = {"dense", "nystrom", "sparse"}
 # solver branches outside kncontrol/learning/solvers/ that remain, with the reason
 ALLOWED_SOLVER_BRANCHES = {
-    "kncontrol/control/koopman_mpc.py": "control/ is outside this change; it asks the model's solver_ once",
 }
 
 
@@ -431,7 +430,6 @@ LONG_FUNCTIONS = {
     "kncontrol/optimize/kernel_sos.py:_minimize": "the kernel-SoS solve; to be split into its named steps",
     "kncontrol/learning/nystrom.py:nystrom_fit": "being reworked for the streamed (chunked) Nyström fit",
     "kncontrol/cli.py:build_parser": "one argparse table; to be generated from declared options",
-    "kncontrol/control/koopman_mpc.py:__init__": "its checks are to move to a declared constraint table",
 }
 MAX_FUNCTION_LINES = 80
 

@@ -99,6 +99,30 @@ _PROPAGATORS = ("full", "reduced")
 _ALLOWED = {"sqp": ("line_search",), "ipopt": ("ipopt_options", "hessian_approximation")}
 
 
+def _check_construction(model, formulation, solver, options, propagator, plant, nx, na):
+    """:class:`KoopmanMPC`'s checks of the formulation, solver, its options, the propagator and the plant."""
+    if formulation not in _FORMULATIONS:
+        raise ValueError(f"formulation must be one of {_FORMULATIONS}; got {formulation!r}")
+    if solver not in _SOLVERS:
+        raise ValueError(f"solver must be one of {_SOLVERS}; got {solver!r}")
+    if formulation == "lifted" and not model.estimate_.forms_propagator:
+        raise ValueError("formulation='lifted' needs the model's propagator P_, which an InputStateKoopman fitted "
+                         "with solver='sparse' does not form; use formulation='relift', or fit with "
+                         "solver='dense' or 'nystrom'")
+    validate_options(options, f"KoopmanMPC(solver={solver!r})", _ALLOWED[solver])
+    if propagator not in _PROPAGATORS:
+        raise ValueError(f"propagator must be one of {_PROPAGATORS}; got {propagator!r}")
+    if propagator == "reduced" and (formulation, solver) != ("lifted", "sqp"):
+        raise ValueError("propagator='reduced' reduces the lifted recursion for the SQP: it needs "
+                         f"formulation='lifted' and solver='sqp'; got formulation={formulation!r}, "
+                         f"solver={solver!r}")
+    if plant is not None and not isinstance(plant, Plant):
+        raise TypeError(f"plant must be a kncontrol.Plant or None; got {type(plant).__name__}")
+    if plant is not None and (plant.n_states, plant.n_actions) != (nx, na):
+        raise ValueError(f"plant {plant.name!r} has {plant.n_states} states and {plant.n_actions} actions; "
+                         f"the model has {nx} and {na}")
+
+
 class KoopmanMPC(MPCController):
     """MPC on a learned :class:`~kncontrol.InputStateKoopman` model; ``mpc(x) -> a``.
 
@@ -202,26 +226,7 @@ class KoopmanMPC(MPCController):
             raise TypeError(f"model must be an InputStateKoopman; got {type(model).__name__}")
         predictor = model
         nx, na = predictor.n_states, predictor.n_actions          # NotFittedError before fit
-        if formulation not in _FORMULATIONS:
-            raise ValueError(f"formulation must be one of {_FORMULATIONS}; got {formulation!r}")
-        if solver not in _SOLVERS:
-            raise ValueError(f"solver must be one of {_SOLVERS}; got {solver!r}")
-        if formulation == "lifted" and getattr(model, "solver_", "dense") == "sparse":
-            raise ValueError("formulation='lifted' needs the model's propagator P_, which an InputStateKoopman fitted "
-                             "with solver='sparse' does not form; use formulation='relift', or fit with "
-                             "solver='dense' or 'nystrom'")
-        validate_options(options, f"KoopmanMPC(solver={solver!r})", _ALLOWED[solver])
-        if propagator not in _PROPAGATORS:
-            raise ValueError(f"propagator must be one of {_PROPAGATORS}; got {propagator!r}")
-        if propagator == "reduced" and (formulation, solver) != ("lifted", "sqp"):
-            raise ValueError("propagator='reduced' reduces the lifted recursion for the SQP: it needs "
-                             f"formulation='lifted' and solver='sqp'; got formulation={formulation!r}, "
-                             f"solver={solver!r}")
-        if plant is not None and not isinstance(plant, Plant):
-            raise TypeError(f"plant must be a kncontrol.Plant or None; got {type(plant).__name__}")
-        if plant is not None and (plant.n_states, plant.n_actions) != (nx, na):
-            raise ValueError(f"plant {plant.name!r} has {plant.n_states} states and {plant.n_actions} actions; "
-                             f"the model has {nx} and {na}")
+        _check_construction(model, formulation, solver, options, propagator, plant, nx, na)
         if a_bounds is not None:
             box = as_box(a_bounds, "a_bounds", na)
         else:
