@@ -163,10 +163,12 @@ def test_refine_synthesis_respects_its_budget_exactly(tank_pf, budget):
     assert checked[0].label == "centre" and np.array_equal(checked[0].params, f.bounds.mean(axis=1))
     # every check ran the whole horizon from the same check states: its measured cost is the true
     # cost of the policy from those states, computed here independently on the plant
-    Xc = X0[check_states(X0, n_c)]
+    rows_c, w = check_states(X0, n_c)
+    Xc = X0[rows_c]
     assert steps == COST.horizon and np.array_equal(res.rounds[-1].check_states, Xc)
+    assert np.array_equal(res.rounds[-1].check_weights, w) and w.sum() == pytest.approx(1.0, abs=1e-15)
     for c in checked:
-        ref = true_costs(p, f, COST, c.params[None], Xc).mean()
+        ref = true_costs(p, f, COST, c.params[None], Xc)[0] @ w      # the shares of x0 the states stand for
         assert c.measured_cost == pytest.approx(ref, rel=1e-12)
         assert c.corrected_cost == pytest.approx(c.predicted_cost + c.measured_error, rel=1e-12)
     # the answer is one of the checked policies: the smallest corrected cost where the model is within

@@ -11,8 +11,9 @@ proposes and the plant decides:
    policy's effect when one step barely moves the state) and the std of the predicted cost is
    calibrated on them;
 3. **checks and trust-region rounds** (the rest). A *check* runs a policy on the plant over the
-   whole horizon from the same few *check states* (rows of ``x0`` spread by farthest-point
-   sampling; common to every check, so two checks differ by the policy only). The family's box
+   whole horizon from the same few *check states* (representative rows of ``x0``, the medoids of a
+   k-means partition, each weighted by the share of ``x0`` it stands for: :func:`check_states`;
+   common to every check, so two checks differ by the policy only). The family's box
    centre (its nominal design) and the model's upper-bound optimum are checked first. Each later
    round samples Sobol snapshots in a box about the incumbent (the checked policy with the smallest
    corrected cost, below), refits on all data (the check orbits included), synthesises inside that
@@ -53,27 +54,42 @@ SAME_POLICY = 0.02
 
 
 def check_states(X0, n):
-    """``n`` rows of ``X0`` spread by farthest-point sampling (standardised), the first farthest from the mean.
+    """``n`` representative rows of ``X0``: the medoids of a k-means partition of the standardised states,
+    largest cluster first, with the share of ``X0`` each stands for.
 
-    The most extreme state comes first: the mean cost over ``x0`` is carried by its large states, and a
-    law that fails there must not win its checks on small ones.
+    A check's cost is the shares' weighted sum of its costs from these states: a stratified estimate
+    of the mean over ``x0``, so that two checks are ranked as their mean costs would rank them (the
+    trust page measures this against the most extreme states and those nearest the mean). The
+    partition is k-means++ with a fixed seed.
+
+    Returns
+    -------
+    rows : ndarray of int (n,)
+    weights : ndarray (n,) — the share of ``X0``'s rows nearest each (sums to 1).
 
     Examples
     --------
-    >>> X0 = np.array([[0.0, 0.0], [1.0, 0.0], [-1.2, 0.0], [0.1, 0.0]])
-    >>> check_states(X0, 3).tolist()
-    [2, 1, 0]
+    >>> X0 = np.array([[0.0, 0.0], [0.3, 0.0], [0.1, 0.1], [0.1, 0.05], [5.0, 5.0], [5.2, 5.0], [5.1, 5.1]])
+    >>> rows, w = check_states(X0, 2)
+    >>> rows.tolist(), np.round(w, 4).tolist()
+    ([3, 6], [0.5714, 0.4286])
     """
+    from scipy.cluster.vq import kmeans2
+
     X0 = np.asarray(X0, float)
+    n = int(min(n, X0.shape[0]))
     sd = X0.std(axis=0)
     Z = (X0 - X0.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
-    rows = [int(np.argmax(np.sum(Z ** 2, axis=1)))]
-    d = np.sum((Z - Z[rows[0]]) ** 2, axis=1)
-    while len(rows) < min(n, X0.shape[0]):
-        i = int(np.argmax(d))
-        rows.append(i)
-        d = np.minimum(d, np.sum((Z - Z[i]) ** 2, axis=1))
-    return np.array(rows)
+    centres, _ = kmeans2(Z, n, seed=np.random.default_rng(0), minit="++")
+    rows = []
+    for c in centres:                      # the medoid: the row nearest each centre (distinct rows)
+        d = np.sum((Z - c) ** 2, axis=1)
+        d[rows] = np.inf
+        rows.append(int(np.argmin(d)))
+    near = np.argmin(np.sum((Z[:, None, :] - Z[rows][None]) ** 2, axis=2), axis=1)
+    weights = np.bincount(near, minlength=n) / X0.shape[0]
+    order = np.argsort(-weights, kind="stable")
+    return np.array(rows)[order], weights[order]
 
 
 def _orbits(plant, family, V, X0, steps, cut_at_box=True):
@@ -146,16 +162,22 @@ class _Check:
     costs: np.ndarray            # (n_check_states,) measured accumulated costs (inf: diverged)
     steps: int
     label: str                   # "centre", "round r"
+    weights: np.ndarray          # (n_check_states,) the share of x0 each check state stands for
+
+    @property
+    def measured(self) -> float:
+        """The stratified estimate of the mean cost over ``x0``: the weighted sum of the costs."""
+        return float(self.costs @ self.weights) if np.all(np.isfinite(self.costs)) else float("inf")
 
 
-def _measure(plant, family, cost, v, Xc, steps, label):
+def _measure(plant, family, cost, v, Xc, wc, steps, label):
     """A check of ``v``: its measured costs from the check states, its in-box snapshots, the transitions."""
     snaps, S, A, spent = _orbits(plant, family, np.repeat(v[None], Xc.shape[0], axis=0), Xc, steps)
     c = cost.first_steps(steps)
     with np.errstate(all="ignore"):
         J = c.of_trajectory(np.nan_to_num(S, nan=np.inf), np.nan_to_num(A, nan=0.0))
     J = np.where(np.all(np.isfinite(S[:, -1]), axis=1) & np.isfinite(J), J, np.inf)
-    return _Check(np.asarray(v, float).copy(), J, int(steps), label), snaps, spent
+    return _Check(np.asarray(v, float).copy(), J, int(steps), label, wc), snaps, spent
 
 
 def _corrected(model, family, cost, X0, Xc, checks):
@@ -169,8 +191,8 @@ def _corrected(model, family, cost, X0, Xc, checks):
         for c, j in zip(checks, J_all):
             cc = cost.first_steps(c.steps)
             f = model.resolve_formulation(c.steps)
-            j_rows = float(model.evaluate(cc, c.params[None], Xc, family=family, formulation=f).mean())
-            measured = float(np.mean(c.costs))
+            j_rows = float(model.evaluate(cc, c.params[None], Xc, family=family, formulation=f)[0] @ c.weights)
+            measured = c.measured
             corr = float(j + (measured - j_rows)) if np.isfinite(measured) else np.inf
             rows.append((corr if np.isfinite(corr) else np.inf, float(j), j_rows))
     return rows
@@ -201,7 +223,7 @@ def _ranking(rows, checks, limit):
 
     Returns the key per check and ``"corrected"`` or ``"measured"``.
     """
-    measured = np.array([float(np.mean(c.costs)) for c in checks])
+    measured = np.array([c.measured for c in checks])
     on_rows = np.array([r[2] for r in rows])
     with np.errstate(all="ignore"):
         ok = np.all(np.isfinite(measured)) and np.all(np.abs(on_rows - measured) <= limit * np.abs(measured))
@@ -252,12 +274,14 @@ def _round_record(r, res, true_cost, used, searched):
 
 
 def _last_round(last, checks, rows, Xc, used, limit):
-    """The last round's record with every checked law, the check states, what ranked them and the total spent."""
+    """The last round's record with every checked law, the check states and weights, what ranked them and the
+    total spent."""
     from kncontrol.synthesis.rounds import CheckedLaw
 
-    checked = tuple(CheckedLaw(c.params.copy(), c.label, float(np.mean(c.costs)), a, b, d, float(np.mean(c.costs)) - d)
+    checked = tuple(CheckedLaw(c.params.copy(), c.label, c.measured, a, b, d, c.measured - d)
                     for c, (a, b, d) in zip(checks, rows))
     return dataclasses.replace(last, n_snapshots=int(used), checked=checked, check_states=Xc.copy(),
+                               check_weights=checks[0].weights.copy() if checks else None,
                                chosen_by=_ranking(rows, checks, limit)[1])
 
 
@@ -294,7 +318,7 @@ def _warn_if_off(chk, predicted_on_checks, n_check_states, n_checks, B, limit):
     on the plant's check orbits."""
     from kncontrol._validation import TrustWarning
 
-    measured = float(np.mean(chk.costs))
+    measured = chk.measured
     err = (abs(predicted_on_checks - measured) / abs(measured) if np.isfinite(measured) and measured != 0
            else np.inf)
     if err > limit:
@@ -319,7 +343,8 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
     n_val, L_val, n_c, steps, m0, rounds, _ = _checked_plan(B, T, n_x0, family.n_params, rounds)
     fb = np.asarray(family.bounds, float)
     width = fb[:, 1] - fb[:, 0]
-    Xc = X0[check_states(X0, n_c)]
+    rows_c, wc = check_states(X0, n_c)
+    Xc = X0[rows_c]
     val, _, _, spent_val = _orbits(plant, family, sample_box(fb, n_val, "sobol", seed + 100),
                                    X0[rng.choice(n_x0, n_val, replace=n_val > n_x0)], L_val)
     parts = [_snapshots(plant, family, m0, fb, seed, method="sobol")]
@@ -333,7 +358,7 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
             return
         if used + Xc.shape[0] * steps > B:
             return
-        chk, snaps, spent = _measure(plant, family, cost, np.asarray(v, float), Xc, steps, label)
+        chk, snaps, spent = _measure(plant, family, cost, np.asarray(v, float), Xc, wc, steps, label)
         checks.append(chk)
         used += spent
         if snaps is not None:
@@ -369,7 +394,7 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
         half = radius * 0.5 * width
         box = np.stack([np.maximum(checks[i].params - half, fb[:, 0]),
                         np.minimum(checks[i].params + half, fb[:, 1])], axis=1)
-        history.append(_round_record(r, res, float(np.mean(checks[-1].costs)) if new else None, used, searched))
+        history.append(_round_record(r, res, checks[-1].measured if new else None, used, searched))
     i, rows = incumbent(est)
     chk = checks[i]
     final = _returned_law(res, chk, rows[i][1], family)

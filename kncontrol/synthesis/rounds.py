@@ -37,11 +37,12 @@ class CheckedLaw(_FieldDict):
     ----------
     params : ndarray (n_params,)
     label : str — ``"centre"`` (the family box's centre) or ``"round r"`` (that round's answer).
-    measured_cost : float — its mean accumulated cost on the plant from the check states (``inf``: diverged).
+    measured_cost : float — its accumulated cost on the plant from the check states, weighted by the share of
+        ``x0`` each stands for (``inf``: diverged).
     corrected_cost : float — the final model's prediction over all of ``x0`` plus its measured error on the
         check states (a control variate).
     predicted_cost : float — the final model's prediction, mean over ``x0``.
-    predicted_cost_check_states : float — the final model's prediction, mean over the check states.
+    predicted_cost_check_states : float — the final model's prediction over the check states, weighted alike.
     measured_error : float — ``measured_cost - predicted_cost_check_states``.
     """
 
@@ -72,6 +73,8 @@ class RefinementRound(_FieldDict):
     trust_warnings : tuple of str — the round's synthesis warnings.
     checked : tuple of :class:`CheckedLaw` — on the last round of a budgeted refinement: every law the plant ran.
     check_states : ndarray (n_check, n_states) or None — the states the checks ran from (last budgeted round).
+    check_weights : ndarray (n_check,) or None — the share of ``x0`` each check state stands for: a check's
+        measured cost is the weighted sum of its costs from the check states.
     chosen_by : str or None — ``"corrected"`` or ``"measured"``: what ranked the checked laws (last budgeted round).
     """
 
@@ -87,6 +90,7 @@ class RefinementRound(_FieldDict):
     trust_warnings: tuple = ()
     checked: tuple = ()
     check_states: np.ndarray | None = None
+    check_weights: np.ndarray | None = None
     chosen_by: str | None = None
 
     def summary(self) -> str:
