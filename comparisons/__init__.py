@@ -1,14 +1,18 @@
-"""The experiments layer: the benchmark engine, the registered benchmarks, studies, the artefact cache, the suite.
+"""The experiments layer, sorted by kind: ``engine/`` (the benchmark engine, its registry, cache and suite),
+``peers/`` (the pipelines a user would pick instead), ``studies/`` (the paper's studies and the suites that
+score synthesis), ``benchmarks/`` (timings against a reference), ``investigations/`` (one script per docs
+page it backs). Developer tools live outside the package, in the repository's ``tools/``.
 
-``comparisons.compare(benchmark, ...)`` runs a table (the module :mod:`comparisons.compare` is
-callable, and keeps the CSTR job's old names); ``comparisons.BENCHMARKS`` holds the registered
-benchmarks; ``comparisons.Benchmark`` describes a new one. Names are imported on first use.
+``comparisons.compare(benchmark, ...)`` (:func:`comparisons.engine.api.compare`) runs a table;
+``comparisons.BENCHMARKS`` holds the registered benchmarks; ``comparisons.Benchmark`` describes a new
+one. Names are imported on first use.
 """
 from __future__ import annotations
 
 import importlib
 
 _LAZY = {
+    "compare": "comparisons.engine.api",
     "Benchmark": "comparisons.engine.benchmark",
     "BENCHMARKS": "comparisons.engine.registry",
     "ComparisonRow": "comparisons.engine.rows",
@@ -19,12 +23,10 @@ _LAZY = {
     "SuiteResult": "comparisons.engine.suite",
 }
 
-__all__ = sorted([*_LAZY, "compare"])
+__all__ = sorted(_LAZY)
 
 
 def __getattr__(name):
-    if name == "compare":                 # the callable module (importing it binds the attribute)
-        return importlib.import_module("comparisons.compare")
     mod = _LAZY.get(name)
     if mod is None:
         raise AttributeError(f"module 'comparisons' has no attribute {name!r}")

@@ -40,14 +40,15 @@ def _is_module(dotted: str) -> bool:
 
 
 def test_import_linter_layer_contracts_hold():
-    """``lint-imports`` (import-linter) keeps every contract of pyproject.toml: the layer order, and no
-    import of ``comparisons`` or ``models`` from the library except the CLI's lazy ones."""
+    """``lint-imports`` (import-linter) keeps every contract of pyproject.toml: the layer order, no
+    import of ``comparisons`` or ``models`` from the library except the CLI's lazy ones, the rooms of
+    ``comparisons/`` in their order, and no import circle inside ``comparisons/``."""
     exe = shutil.which("lint-imports")
     assert exe is not None, "import-linter is part of the test extra: pip install -e '.[test]'"
     run = subprocess.run([exe, "--config", str(ROOT / "pyproject.toml")], cwd=ROOT, capture_output=True,
                          text=True, timeout=300)
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
-    assert "0 broken" in run.stdout and "3 kept" in run.stdout, run.stdout[-2000:]
+    assert "0 broken" in run.stdout and "5 kept" in run.stdout, run.stdout[-2000:]
 
 
 def test_import_linter_would_catch_an_upward_import(tmp_path):
@@ -64,6 +65,28 @@ def test_import_linter_would_catch_an_upward_import(tmp_path):
                          env={"PYTHONPATH": str(tmp_path), "PATH": str(Path(exe).parent)})
     assert run.returncode != 0
     assert "kncontrol.systems.plant -> kncontrol.control" in run.stdout, run.stdout[-3000:]
+
+
+@pytest.mark.parametrize("planted, broken", [
+    ("comparisons/engine/outputs.py", "- .outputs -> .api"),
+    ("comparisons/peers/_common.py", "comparisons.peers._common -> comparisons.engine.api"),
+])
+def test_comparisons_contracts_would_catch_a_circle_or_an_upward_import(tmp_path, planted, broken):
+    """The ``comparisons/`` contracts are not vacuous: a function-level import of the engine's ``api`` from
+    ``outputs`` (the circle that was) or from the peers (upwards) fails ``lint-imports``."""
+    exe = shutil.which("lint-imports")
+    assert exe is not None
+    for pkg in PACKAGES:
+        shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    target = tmp_path / planted
+    target.write_text(target.read_text() + "\n\ndef _planted():\n    from comparisons.engine.api import compare\n"
+                      "    return compare\n")
+    run = subprocess.run([exe, "--config", str(tmp_path / "pyproject.toml"), "--no-cache"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300,
+                         env={"PYTHONPATH": str(tmp_path), "PATH": str(Path(exe).parent)})
+    assert run.returncode != 0
+    assert broken in run.stdout, run.stdout[-3000:]
 
 
 def _private_imports(path: Path) -> list[str]:
@@ -254,6 +277,16 @@ def test_no_import_circle_in_the_library():
     modules = {_module_name(p) for p in paths}
     graph = {_module_name(p): _module_imports(p, modules) for p in paths}
     assert graph["kncontrol.learning.surrogate"] and graph["kncontrol.policies.family"]   # the scan sees imports
+    assert _import_cycles(graph) == []
+
+
+def test_no_import_circle_in_the_experiments_layer():
+    """The same check over ``comparisons/`` (the engine's circles were ``api`` <-> ``outputs`` and
+    ``benchmark`` <-> ``registry`` <-> ``cstr``; import-linter's ``acyclic_siblings`` contract keeps it too)."""
+    paths = list(_sources("comparisons"))
+    modules = {_module_name(p) for p in paths}
+    graph = {_module_name(p): _module_imports(p, modules) for p in paths}
+    assert "comparisons.engine.outputs" in graph["comparisons.engine.sweep"]       # the scan sees imports
     assert _import_cycles(graph) == []
 
 

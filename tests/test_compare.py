@@ -9,7 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from comparisons.compare import DEFAULT_KEYS, KEYS, run_comparison
+from comparisons import BENCHMARKS, compare
+from comparisons.engine.strategies import select, strategy_set
+
+CSTR = BENCHMARKS["cstr"]
+KEYS = [s.key for s in strategy_set(CSTR) if not s.peer]          # every CSTR row but the peers'
+DEFAULT_KEYS = [s.key for s in select(CSTR)]                       # the paper's 11 rows
 
 TINY = ["--orbits", "2", "--steps", "5", "--m", "120", "--candidates", "32", "--no-figures"]
 FAST = "lqr,lqr_discrete,kn_synthesis_2,linear_mpc_osqp,nmpc_casadi"
@@ -92,15 +97,15 @@ def test_default_koopman_mpc_rows_within_half_a_percent_of_the_full_propagator_r
 
 
 def test_same_seed_same_results(tmp_path):
-    kw = dict(orbits=2, steps=4, m=100, n_candidates=16, only=FAST.split(","), figures=False, verbose=False,
+    kw = dict(orbits=2, steps=4, m=100, n_candidates=16, strategies=FAST.split(","), figures=False, progress=False,
               regret=False)
-    a = run_comparison(out=tmp_path / "a", **kw)
-    b = run_comparison(out=tmp_path / "b", **kw)
+    a = compare("cstr", out=tmp_path / "a", **kw)
+    b = compare("cstr", out=tmp_path / "b", **kw)
     ra = json.loads((tmp_path / "a" / "results.json").read_text())
     rb = json.loads((tmp_path / "b" / "results.json").read_text())
     for sa, sb in zip(ra["strategies"], rb["strategies"]):
         assert sa["key"] == sb["key"] and sa["cost"] == sb["cost"] and sa["params"] == sb["params"]
-    c = run_comparison(**{**kw, "only": ["lqr"], "seed": 1})
+    c = compare("cstr", **{**kw, "strategies": ["lqr"], "seed": 1})
     assert c.row("lqr").cost != a.row("lqr").cost
 
 
@@ -113,8 +118,8 @@ def test_injected_failing_strategy_is_reported_not_raised(tmp_path):
             raise RuntimeError("solver exploded")
         return np.array([0.0])
 
-    res = run_comparison(orbits=2, steps=4, m=100, n_candidates=16, only=["lqr"], figures=False, verbose=False,
-                         out=tmp_path, extra_strategies={"broken": ("Broken controller", broken)}, regret=False)
+    res = compare("cstr", orbits=2, steps=4, m=100, n_candidates=16, strategies=["lqr"], figures=False, progress=False,
+                  out=tmp_path, extra_strategies={"broken": ("Broken controller", broken)}, regret=False)
     row = res.row("broken")
     assert row.failures == 5 and row.cost > 0        # 10 calls, every second one raised
     assert "solver exploded" in row.failure_messages[0]
@@ -142,12 +147,12 @@ def test_dask_local_cluster_gives_the_local_table(tmp_path):
     """``--dask ADDRESS`` runs the same task graph on a dask.distributed cluster: same rows as in-process."""
     distributed = pytest.importorskip("distributed", reason="the optional dask extra is not installed")
     only = ["lqr", "kn_synthesis_2", "ol_synthesis_2", "koopman_mpc_linear_radial"]
-    kw = dict(orbits=2, steps=4, m=100, n_candidates=16, only=only, figures=False, verbose=False)
-    local = run_comparison(workers=1, **kw)
+    kw = dict(orbits=2, steps=4, m=100, n_candidates=16, strategies=only, figures=False, progress=False)
+    local = compare("cstr", workers=1, **kw)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:
         with distributed.get_task_stream(client) as stream:
-            remote = run_comparison(dask=cluster.scheduler_address, out=tmp_path, **kw)
+            remote = compare("cstr", dask=cluster.scheduler_address, out=tmp_path, **kw)
     ran = {t["key"].split("-")[0] for t in stream.data}       # the cluster ran the tasks, not this process
     assert {"_learn_task", "_worker"} <= ran, ran
     assert sum(1 for t in stream.data if t["key"].startswith("_worker")) == len(only)
@@ -171,8 +176,9 @@ def test_failed_learning_task_fails_its_rows_only(monkeypatch):
         return real(source, task, settings, deps)
 
     monkeypatch.setattr(sched, "_learn_task", flaky)
-    res = run_comparison(orbits=2, steps=4, m=100, n_candidates=16, only=["lqr", "kn_synthesis_2", "kn_synthesis_3"],
-                         workers=1, figures=False, verbose=False, regret=False)
+    res = compare("cstr", orbits=2, steps=4, m=100, n_candidates=16,
+                  strategies=["lqr", "kn_synthesis_2", "kn_synthesis_3"], workers=1, figures=False, progress=False,
+                  regret=False)
     assert res.row("kn_synthesis_2").cost is None and res.row("kn_synthesis_2").status == "failed"
     assert "learning kn_synthesis_2 failed: LinAlgError: Gram matrix" in res.row("kn_synthesis_2").error
     assert res.row("kn_synthesis_3").cost > 0 and res.row("lqr").cost > 0
@@ -183,33 +189,40 @@ def test_cache_reuses_learned_artefacts_by_data_hash(tmp_path):
     """A second run with ``cache=`` reads every learned artefact back (same rows); another seed misses;
     a damaged entry is reported and recomputed."""
     only = ["kn_synthesis_2", "koopman_mpc_linear_radial"]
-    kw = dict(orbits=2, steps=4, m=100, n_candidates=16, only=only, workers=1, figures=False, verbose=False,
+    kw = dict(orbits=2, steps=4, m=100, n_candidates=16, strategies=only, workers=1, figures=False, progress=False,
               cache=tmp_path / "cache", regret=False)
-    first = run_comparison(**kw)
+    first = compare("cstr", **kw)
     entries = sorted(p.name for p in (tmp_path / "cache").glob("*.pkl"))
     assert [e.split("-")[0] for e in entries] == ["kn_synthesis_2", "ol_linear_radial"]
-    second = run_comparison(out=tmp_path / "out", **kw)
+    second = compare("cstr", out=tmp_path / "out", **kw)
     log = (tmp_path / "out" / "run.log").read_text()
     assert log.count("from the cache") == 2
     for a, b in zip(first.rows, second.rows):
         assert a.params == b.params and a.orbit_costs == b.orbit_costs
-    run_comparison(**{**kw, "seed": 1, "only": ["kn_synthesis_2"]})
+    compare("cstr", **{**kw, "seed": 1, "strategies": ["kn_synthesis_2"]})
     assert len(list((tmp_path / "cache").glob("kn_synthesis_2-*.pkl"))) == 2
     (tmp_path / "cache" / entries[0]).write_bytes(b"not a pickle")
     with pytest.warns(RuntimeWarning, match="unreadable"):
-        third = run_comparison(**{**kw, "only": ["kn_synthesis_2"]})
+        third = compare("cstr", **{**kw, "strategies": ["kn_synthesis_2"]})
     assert third.row("kn_synthesis_2").params == first.row("kn_synthesis_2").params
 
 
-def test_task_graph_dependencies():
-    from comparisons.compare import task_graph
+def _cstr_task_graph(keys) -> dict:
+    """``("learn" | "run", key) -> dependencies`` of the CSTR strategies ``keys`` (regret tasks left out)."""
+    from comparisons.engine.api import prepare_job
+    from comparisons.engine.scheduler import task_graph
 
-    g = task_graph(["ol_synthesis_2", "lqr"])
+    job, _ = prepare_job("cstr", list(keys), regret=False)
+    return {n[1:]: tuple(d[1:] for d in deps) for n, deps in task_graph([job]).items()}
+
+
+def test_task_graph_dependencies():
+    g = _cstr_task_graph(["ol_synthesis_2", "lqr"])
     assert g == {("learn", "ol_synthesis_2"): (("learn", "ol_linear_radial"),),
                  ("learn", "ol_linear_radial"): (),
                  ("run", "ol_synthesis_2"): (("learn", "ol_synthesis_2"),),
                  ("run", "lqr"): ()}
-    full = task_graph(KEYS)
+    full = _cstr_task_graph(KEYS)
     assert sum(1 for n in full if n[0] == "run") == len(KEYS)
     assert sorted(n[1] for n in full if n[0] == "learn") == sorted(
         ["ol_radial", "ol_linear_radial", "ol_synthesis_2", "ol_synthesis_3", "kn_synthesis_2", "kn_synthesis_3",
@@ -232,7 +245,7 @@ def test_longest_chains_start_first():
 
 
 def test_cache_rejects_an_empty_folder_name():
-    from comparisons.cache import ArtefactCache
+    from comparisons.engine.cache import ArtefactCache
 
     with pytest.raises(ValueError, match="cache folder must be a path; got ''"):
         ArtefactCache("")
@@ -240,9 +253,9 @@ def test_cache_rejects_an_empty_folder_name():
 
 def test_extended_rows_relift_variants(tmp_path):
     """``extended=True`` adds the relift variants of the open-loop rows, on the same learned models."""
-    res = run_comparison(orbits=2, steps=4, m=100, n_candidates=16, workers=1, figures=False, verbose=False,
-                         only=["lqr", "ol_synthesis_2", "ol_synthesis_2_relift", "koopman_mpc_radial",
-                               "koopman_mpc_radial_relift"], out=tmp_path, regret=False)
+    res = compare("cstr", orbits=2, steps=4, m=100, n_candidates=16, workers=1, figures=False, progress=False,
+                  strategies=["lqr", "ol_synthesis_2", "ol_synthesis_2_relift", "koopman_mpc_radial",
+                              "koopman_mpc_radial_relift"], out=tmp_path, regret=False)
     for r in res.rows:
         assert r.error is None and r.cost > 0, (r.key, r.error)
     assert res.row("ol_synthesis_2_relift").params != res.row("ol_synthesis_2").params
@@ -253,10 +266,10 @@ def test_extended_rows_relift_variants(tmp_path):
 
 
 def test_sweep_aggregates_the_per_seed_tables(tmp_path):
-    from comparisons.compare import sweep
+    from comparisons.engine.sweep import sweep
 
-    res = sweep([0, 1, 2], tmp_path, orbits=2, steps=4, m=100, n_candidates=16, only=["lqr", "lqr_discrete"],
-                workers=1, figures=False, verbose=False, regret=False)
+    res = sweep([0, 1, 2], tmp_path, "cstr", orbits=2, steps=4, m=100, n_candidates=16,
+                strategies=["lqr", "lqr_discrete"], workers=1, figures=False, progress=False, regret=False)
     ratios = [json.loads((tmp_path / f"seed-{s}" / "results.json").read_text())["strategies"][1]["cost_vs_lqr"]
               for s in (0, 1, 2)]
     d = {a["key"]: a for a in res["strategies"]}["lqr_discrete"]
@@ -282,9 +295,9 @@ def test_failed_dependency_names_the_learning_task(monkeypatch):
         return real(source, task, settings, deps)
 
     monkeypatch.setattr(sched, "_learn_task", flaky)
-    res = run_comparison(orbits=2, steps=4, m=100, n_candidates=16, workers=1, figures=False, verbose=False,
-                         only=["lqr", "ol_synthesis_2", "koopman_mpc_linear_radial", "koopman_mpc_radial"],
-                         regret=False)
+    res = compare("cstr", orbits=2, steps=4, m=100, n_candidates=16, workers=1, figures=False, progress=False,
+                  strategies=["lqr", "ol_synthesis_2", "koopman_mpc_linear_radial", "koopman_mpc_radial"],
+                  regret=False)
     for key in ("ol_synthesis_2", "koopman_mpc_linear_radial"):
         assert res.row(key).cost is None
         assert "learning ol_linear_radial failed: MemoryError: no room for the Gram matrix" in res.row(key).error
@@ -295,25 +308,25 @@ def test_in_process_run_leaves_the_callers_blas_threads_alone():
     from threadpoolctl import threadpool_info
 
     before = [p["num_threads"] for p in threadpool_info()]
-    run_comparison(orbits=1, steps=2, only=["lqr"], workers=2, figures=False, verbose=False, regret=False)
+    compare("cstr", orbits=1, steps=2, strategies=["lqr"], workers=2, figures=False, progress=False, regret=False)
     assert [p["num_threads"] for p in threadpool_info()] == before
 
 
-def test_bad_only_and_cache_arguments(tmp_path):
-    with pytest.raises(ValueError, match="only: expected at least one strategy key"):
-        run_comparison(only=[], figures=False, verbose=False)
+def test_bad_strategies_and_cache_arguments(tmp_path):
+    with pytest.raises(ValueError, match="strategies: expected at least one strategy key"):
+        compare("cstr", strategies=[], figures=False, progress=False)
     with pytest.raises(ValueError, match="extended=True adds the extended rows"):
-        run_comparison(only=["lqr"], extended=True, figures=False, verbose=False)
-    with pytest.raises(TypeError, match="only must be a list of strategy keys, not a string"):
-        run_comparison(only="lqr", figures=False, verbose=False)
+        compare("cstr", strategies=["lqr"], extended=True, figures=False, progress=False)
+    with pytest.raises(TypeError, match="strategies must be 'default' or a list of strategy keys, not a string"):
+        compare("cstr", strategies="lqr", figures=False, progress=False)
     a_file = tmp_path / "not-a-folder"
     a_file.write_text("x")
     with pytest.raises(ValueError, match="cache: expected a writable folder; got '.*not-a-folder'"):
-        run_comparison(only=["lqr"], cache=a_file, figures=False, verbose=False)
+        compare("cstr", strategies=["lqr"], cache=a_file, figures=False, progress=False)
 
 
 def test_cache_key_changes_with_settings_and_put_leaves_nothing_half_written(tmp_path):
-    from comparisons.cache import ArtefactCache
+    from comparisons.engine.cache import ArtefactCache
 
     c = ArtefactCache(tmp_path)
     k1 = c.key("kn_synthesis_2", "abc", {"m": 1000, "n_candidates": 512})
@@ -345,14 +358,13 @@ def test_small_table_orders_and_ratios_against_independent_references():
     import control
 
     from models import cstr
-    from comparisons.compare import initial_states
 
     keys = ["lqr", "lqr_discrete", "nmpc_casadi", "linear_mpc_osqp", "kn_synthesis_2"]
-    res = run_comparison(orbits=3, steps=30, m=400, n_candidates=64, only=keys, figures=False, verbose=False)
+    res = compare("cstr", orbits=3, steps=30, m=400, n_candidates=64, strategies=keys, figures=False, progress=False)
     p = cstr.plant()
     lin = p.linearize()
     K, _, _ = control.dlqr(np.asarray(lin.A), np.asarray(lin.B), np.eye(2), np.eye(1))
-    x0 = initial_states(3, 0)
+    x0 = CSTR.initial_states(3, 0)
     row = res.row("lqr_discrete")
     hand = []
     for x in x0:

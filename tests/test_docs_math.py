@@ -30,7 +30,8 @@ pytestmark = pytest.mark.skipif(
     bool(_missing), reason=f"the docs toolchain is not installed ({', '.join(_missing)}); "
                            'pip install -e ".[docs]"')
 
-from comparisons import docs_math_check as check  # noqa: E402  (stdlib only at import)
+sys.path.insert(0, str(ROOT / "tools"))              # tools/ is the repository's, not an installed package
+import docs_math_check as check  # noqa: E402  (stdlib only at import)
 
 needs_chromium = pytest.mark.skipif(check.chromium_executable() is None,
                                     reason="chromium is not installed (apt-get install chromium)")

@@ -14,7 +14,7 @@ from scipy.optimize import minimize_scalar
 
 from kncontrol import Plant, PolicyFamily, QuadraticCost
 from comparisons import BENCHMARKS, Benchmark, ComparisonRow, Strategy, compare
-from comparisons.engine.benchmark import BenchmarkTargetError, load_target
+from comparisons.engine.targets import BenchmarkTargetError, load_target
 from comparisons.engine.rows import COLUMNS, row_json, write_csv
 
 # A four-state plant that is not in models/: two carts on a rail coupled by a hardening spring, the force

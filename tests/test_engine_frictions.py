@@ -5,7 +5,7 @@ import sys
 import pytest
 
 from comparisons import compare
-from comparisons.engine.benchmark import load_target
+from comparisons.engine.targets import load_target
 
 SIBLING = '''
 from kncontrol import QuadraticCost
@@ -227,7 +227,7 @@ def test_orbit_panel_titles_fit_their_panels():
     import numpy as np
 
     from comparisons.engine.outputs import orbit_axes
-    from comparisons.studies._common import pyplot
+    from comparisons.engine.outputs import pyplot
     from comparisons.engine.registry import BENCHMARKS
 
     from comparisons.engine.strategies import default_strategies

@@ -12,7 +12,7 @@ import pytest
 
 from kncontrol import QuadraticCost
 from comparisons import Benchmark, compare
-from comparisons.engine.benchmark import load_target
+from comparisons.engine.targets import load_target
 from comparisons.engine.strategies import default_strategies
 from comparisons.engine.tasks import geomean, orbit_costs
 from models import tank

@@ -1112,7 +1112,6 @@ class UsageExit(ValueError):
 
 
 def _stub_work(monkeypatch):
-    import comparisons.compare as compare
     import comparisons.studies.cstr_synthesis as s1
     import comparisons.studies.landau_stuart as s2
     import comparisons.studies.tank as s3
@@ -1245,7 +1244,10 @@ XFAIL_CASES = [
 def test_synthesize_with_an_unstable_open_loop_model_raises_no_linalg_error():
     """Valid input (an input-state model fitted on m = 120 open-loop snapshots, the 3-parameter family):
     synthesize must return, or raise a named error, never numpy's LinAlgError."""
-    from comparisons.compare import mpc_cost
+    from kncontrol.systems.cost import QuadraticCost
+
+    def mpc_cost(horizon):                       # the CSTR's cost: |x|^2 + a^2 per stage, 3|x|^2 terminal
+        return QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=horizon)
 
     model = InputStateKoopman(state_kernel=LinearRadialKernel(k=2)).fit(
         sample_open_loop(cstr.plant(), 120, seed=7))
@@ -1330,7 +1332,7 @@ def _partial_writer(fail_with):
 
 def _break_file_writes(monkeypatch, fail_with):
     """Every file opened for writing through ``pathlib`` writes half of what it is given, then raises
-    ``fail_with``: ``Path.open`` (so :func:`comparisons.cache.atomic_write`) returns a :class:`_HalfWriter`,
+    ``fail_with``: ``Path.open`` (so :func:`comparisons.engine.cache.atomic_write`) returns a :class:`_HalfWriter`,
     and ``Path.write_text``/``write_bytes`` write half the data. Whatever way a writer goes, it is stopped
     with bytes on disk."""
     real_open = Path.open
@@ -1393,7 +1395,7 @@ def test_controller_save_onto_a_folder_leaves_nothing_behind(ctx, tmp_path):
 
 @pytest.mark.parametrize("interrupt", INTERRUPTS)
 def test_study_json_write_interrupted_leaves_no_partial_file(tmp_path, monkeypatch, interrupt):
-    from comparisons.studies._common import write_json
+    from comparisons.engine.outputs import write_json
 
     write_json(tmp_path / "results.json", {"a": 1})
     before = _folder_state(tmp_path)
@@ -1476,7 +1478,7 @@ def test_atomic_write_interrupted_mid_file_keeps_the_old_file(tmp_path, interrup
 def test_cache_put_interrupted_mid_pickle_leaves_no_entry(tmp_path, monkeypatch, interrupt):
     import pickle
 
-    from comparisons.cache import ArtefactCache
+    from comparisons.engine.cache import ArtefactCache
 
     cache = ArtefactCache(tmp_path)
     key = cache.key("kn_synthesis_2", "abc", {"m": 10})
@@ -1524,14 +1526,15 @@ def test_compare_outputs_interrupted_mid_file_leave_no_partial_file(tmp_path, mo
     """``write_outputs`` of ``kncontrol compare`` stopped half-way through each of its files in turn (a
     full disk, Ctrl-C): every file is then the previous run's, complete; nothing else is left."""
     from comparisons import compare
+    from comparisons.engine.outputs import write_outputs
 
-    res = compare.run_comparison(orbits=2, steps=3, only=["lqr"], figures=True, verbose=False, workers=1)
-    compare.write_outputs(res, tmp_path / "second", True, ["second run"])
+    res = compare("cstr", orbits=2, steps=3, strategies=["lqr"], figures=True, progress=False, workers=1)
+    write_outputs(res, tmp_path / "second", True, ["second run"])
     second = _folder_state(tmp_path / "second")
     folder = tmp_path / "out"
     real_open = Path.open
     for victim in sorted(second):
-        compare.write_outputs(res, folder, True, ["first run"])
+        write_outputs(res, folder, True, ["first run"])
         first = _folder_state(folder)
         assert sorted(first) == ["orbits.png", "results.json", "run.log", "run_log.json", "table.csv", "table.md"]
 
@@ -1543,7 +1546,7 @@ def test_compare_outputs_interrupted_mid_file_leave_no_partial_file(tmp_path, mo
 
         monkeypatch.setattr(Path, "open", open_half)
         with pytest.raises(type(interrupt)):
-            compare.write_outputs(res, folder, True, ["second run"])
+            write_outputs(res, folder, True, ["second run"])
         monkeypatch.undo()
         now = _folder_state(folder)
         assert sorted(now) == sorted(first), (victim, sorted(now))          # no temporary left
@@ -1590,8 +1593,8 @@ def test_compare_out_in_a_read_only_folder_fails_before_any_work(ctx, monkeypatc
             run_cli(["compare", "cstr", "--cache", str(out)])
     with pytest.raises(UsageExit, match=r"--out: expected a writable folder"):
         run_cli(["study", "tank", "--out", str(ro / "tank")])
-    from comparisons.compare import run_comparison
+    from comparisons import compare
 
     with pytest.raises(ValueError, match=r"out: expected a writable folder"):
-        run_comparison(only=["lqr"], out=ro / "x", verbose=False)
+        compare("cstr", strategies=["lqr"], out=ro / "x", progress=False)
     assert list(ro.iterdir()) == []

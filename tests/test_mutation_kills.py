@@ -1,4 +1,4 @@
-"""Tests that close the gaps a mutation run found (comparisons/mutation_run.py, docs/mutation.md).
+"""Tests that close the gaps a mutation run found (tools/mutation_run.py, docs/mutation.md).
 
 Each test asserts a value against an independent reference (a closed form, a hand solve, a
 documented constant) in a place where a mutant of the code computed a wrong answer that no

@@ -3,9 +3,9 @@
 The site's TeX is turned into MathML at build time (docs/hooks/tex_mathml.py), so a page needs
 neither MathJax nor a CDN. This script checks that end to end::
 
-    python comparisons/docs_math_check.py                 # build into a temp dir, check every page
-    python comparisons/docs_math_check.py --site site     # check an existing build
-    python comparisons/docs_math_check.py --screenshot out.png --pages concepts/kernels/index.html
+    python tools/docs_math_check.py                 # build into a temp dir, check every page
+    python tools/docs_math_check.py --site site     # check an existing build
+    python tools/docs_math_check.py --screenshot out.png --pages concepts/kernels/index.html
 
 1. ``mkdocs build --strict`` (unless ``--site``); a formula the hook cannot convert fails it.
 2. Every HTML file: no ``<script src>`` from another host, no TeX delimiters ``\\(``/``\\[``, TeX

@@ -4,7 +4,7 @@ Run as a script, not in CI (docs/mutation.md has the figures and the list of equ
 
     python -m venv --system-site-packages /tmp/mut/venv
     /tmp/mut/venv/bin/pip install cosmic-ray==8.9.0
-    /tmp/mut/venv/bin/python comparisons/mutation_run.py --sample 20 --seed 0 --json /tmp/mut/run.json
+    /tmp/mut/venv/bin/python tools/mutation_run.py --sample 20 --seed 0 --json /tmp/mut/run.json
 
 Mutants come from cosmic-ray's core operators (its parso-based mutation generator,
 ``cosmic_ray.mutating.mutate_code``); this script only chooses, applies and tests them, so
@@ -100,7 +100,7 @@ def _require_cosmic_ray():
 
     if importlib.util.find_spec("cosmic_ray") is None:  # pragma: no cover - depends on the environment
         raise SystemExit(
-            "comparisons/mutation_run.py needs cosmic-ray (pip install cosmic-ray==8.9.0, best in a venv "
+            "tools/mutation_run.py needs cosmic-ray (pip install cosmic-ray==8.9.0, best in a venv "
             "made with --system-site-packages); it is not installed for " + sys.executable
         )
 

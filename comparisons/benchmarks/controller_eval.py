@@ -15,7 +15,7 @@ repeat times each candidate once, in turn, so that machine load hits all alike):
   ``x[0]``, ``x[1]`` wrapped in ``np.array([...])``;
 * ``casadi_s``: the exported CasADi Function called on one state (``DM`` in and out);
 * ``table_step_s``: median per-step time of the law inside the comparison table's
-  path (``comparisons.compare.run_orbits``: ``Plant.simulate(..., batch=False)``,
+  path (``comparisons.engine.tasks.run_orbits``: ``Plant.simulate(..., batch=False)``,
   12 orbits of 51 steps), with ``table_step_mean_s``, the table's statistic;
 * ``c_s``: the C code from ``generate_c``, compiled with ``cc -O3``, timed by a
   C driver looping over 10^6 states (no Python in the loop);
@@ -79,10 +79,15 @@ def per_call_interleaved(fns: dict, n=20000, repeats=7) -> dict:
 
 def table_path(ctrl) -> tuple[float, float]:
     """Median and mean per-step seconds of ``ctrl`` in the comparison table's simulation path."""
-    from comparisons.compare import Settings, initial_states, run_orbits
+    from comparisons.engine.registry import BENCHMARKS
+    from comparisons.engine.scheduler import Settings
+    from comparisons.engine.strategies import Artefacts, strategy_set
+    from comparisons.engine.tasks import run_orbits
 
-    settings = Settings()
-    out = run_orbits("kn_synthesis_3", {}, settings, initial_states(settings.orbits, settings.seed), controller=ctrl)
+    bench, settings = BENCHMARKS["cstr"], Settings()
+    strategy = {s.key: s for s in strategy_set(bench)}["kn_synthesis_3"]
+    out = run_orbits(strategy, bench, Artefacts({}), settings, bench.initial_states(settings.orbits, settings.seed),
+                     controller=ctrl)
     return float(np.median(out["times"])), float(np.mean(out["times"]))
 
 

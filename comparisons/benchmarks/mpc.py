@@ -33,6 +33,7 @@ except ImportError:  # run from a checkout without installation
 from kncontrol import QuadraticCost  # noqa: E402
 from kncontrol.baselines import LinearMPC, MPCController, NonlinearMPC, lqr, lqr_gain  # noqa: E402
 from models import cstr  # noqa: E402
+from comparisons.engine.registry import BENCHMARKS  # noqa: E402
 
 
 def closed_loop(plant, controller, x0, steps):
@@ -50,10 +51,6 @@ def closed_loop(plant, controller, x0, steps):
 
 def geomean(v):
     return float(np.exp(np.mean(np.log(np.asarray(v, float)))))
-
-
-def initial_states(n, seed):
-    return np.random.default_rng(seed).uniform(-0.25, 0.25, (n, 2))
 
 
 def run(controllers: dict, plant, X0, steps):
@@ -96,7 +93,7 @@ def benchmark(n_orbits=4, steps=50, horizon=25, seed=0, jit=False, extra=True):
     # warm-up call (imports, first factorisations) outside the measurement
     for c in ctrls.values():
         c(np.array([0.01, 0.01]))
-    X0 = initial_states(n_orbits, seed)
+    X0 = BENCHMARKS["cstr"].initial_states(n_orbits, seed)
     res = run(ctrls, plant, X0, steps)
     g = {k: geomean(v["costs"]) for k, v in res.items()}
     med = {k: float(np.median(v["times"])) if v["times"] else float("nan") for k, v in res.items()}
@@ -136,7 +133,7 @@ def benchmark(n_orbits=4, steps=50, horizon=25, seed=0, jit=False, extra=True):
 def study(n_orbits=12, steps=50, seed=1):
     """Closed-loop costs of NMPC variants against LQR (docs/nmpc_vs_lqr.md)."""
     plant = cstr.plant()
-    X0 = initial_states(n_orbits, seed)
+    X0 = BENCHMARKS["cstr"].initial_states(n_orbits, seed)
     S = lqr_gain(plant, 1.0, 1.0, kind="discrete")[1]
     rows = []
     ref = {}

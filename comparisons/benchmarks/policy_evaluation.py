@@ -94,11 +94,12 @@ def main(argv=None):
 
     from kncontrol import KoopmanNemytskii, QuadraticCost, sample_snapshots
     from models import cstr
+    from comparisons.engine.registry import BENCHMARKS
 
     plant, family = cstr.plant(), cstr.policy_family(2)
     data = sample_snapshots(plant, family, 1000, method="uniform", seed=0)
     cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=25)
-    X0 = np.random.default_rng(1).uniform(-0.25, 0.25, (50, 2))
+    X0 = BENCHMARKS["cstr"].initial_states(50, 1)
     g1, g2 = np.meshgrid(np.linspace(-1, 1, 45), np.linspace(-1, 1, 40))
     V = np.column_stack([g1.ravel(), g2.ravel()])
     results = {}

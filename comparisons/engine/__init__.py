@@ -1,9 +1,12 @@
 """The benchmark engine: benchmarks and strategies as data, one task graph, typed rows, the suite.
 
-Modules: ``benchmark`` (:class:`Benchmark`, file targets), ``registry`` (:data:`BENCHMARKS`),
-``cstr`` (the paper's table), ``strategies`` (:class:`Strategy`, the default set, the peers'
-rows), ``tasks`` (:class:`LearnTask`, the learning and the simulation of a row),
-``scheduler`` (the task graph on a local pool or dask), ``rows`` (:class:`ComparisonRow`, the
-column list), ``api`` (:func:`compare`), ``outputs`` (files, figure, seed sweep), ``suite``
-(``kncontrol suite``) and ``cli`` (what ``kncontrol compare`` and ``kncontrol suite`` call).
+Modules, bottom-up (none imports one above it): ``benchmark`` (:class:`Benchmark`,
+:class:`BenchmarkSource`), ``cstr`` (the paper's table) and ``registry`` (:data:`BENCHMARKS`),
+``targets`` (a name or ``file.py:function`` to a benchmark; a worker's source back to one),
+``tasks`` (:class:`LearnTask`, the learning and the simulation of a row), ``strategies``
+(:class:`Strategy`, the default set, the peers' rows), ``scheduler`` (the task graph on a local
+pool or dask), ``rows`` (:class:`ComparisonRow`, the column list), ``outputs`` (files, figure,
+aggregates), ``api`` (:func:`compare`), ``sweep`` (one benchmark over seeds), ``suite``
+(``kncontrol suite``), ``cli`` (what ``kncontrol compare`` and ``kncontrol suite`` call) and
+``cache`` (the artefact cache).
 """

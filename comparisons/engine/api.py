@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from kncontrol._validation import check_bool, check_positive, check_writable_folder
-from comparisons.engine.benchmark import Benchmark, load_target, source_of
+from comparisons.engine.benchmark import Benchmark, source_of
+from comparisons.engine.targets import load_target
 from comparisons.engine.rows import ComparisonRow, robustness_notes, to_markdown, warning_notes
 from comparisons.engine import scheduler
 from comparisons.engine.scheduler import Job, Settings, InProcess, default_workers, status_line
@@ -227,7 +228,7 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
             m: int | None = None, seed: int | None = None, n_candidates: int = 512, figures: bool = True,
             regret: bool = True, extra_strategies: dict | None = None, peer_budget: int | None = None,
             full_propagator: bool = False, regularization="auto", robustness: bool = False, perturb: float = 0.1,
-            robustness_plants: int = 16, _name: str = "strategies") -> ComparisonResult:
+            robustness_plants: int = 16) -> ComparisonResult:
     """Run a benchmark's strategies side by side and return the table.
 
     Parameters
@@ -243,7 +244,7 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
     dask : str, optional
         A dask.distributed scheduler address: run the task graph there.
     cache : path, optional
-        Reuse learned artefacts stored there (:class:`comparisons.cache.ArtefactCache`).
+        Reuse learned artefacts stored there (:class:`comparisons.engine.cache.ArtefactCache`).
     progress : bool
         Print the log lines and a progress bar.
     peers, extended : bool
@@ -281,7 +282,7 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
         raise TypeError(f"extra_strategies must be a dict key -> (name, controller); "
                         f"got {type(extra_strategies).__name__}")
     if cache is not None:
-        from comparisons.cache import ArtefactCache
+        from comparisons.engine.cache import ArtefactCache
 
         ArtefactCache(cache)          # a bad folder fails here, not after minutes of learning
     workers = default_workers() if workers is None else workers
@@ -289,7 +290,7 @@ def compare(benchmark, strategies="default", out=None, workers=None, dask=None, 
                                m=m, seed=seed, n_candidates=n_candidates, workers=workers, dask=dask, cache=cache,
                                regret=regret, peer_budget=peer_budget, full_propagator=full_propagator,
                                regularization=regularization, robustness=robustness, perturb=perturb,
-                               robustness_plants=robustness_plants, name=_name)
+                               robustness_plants=robustness_plants)
     lines: list = []
     log = make_logger(lines, t_start, progress)
     s = job.settings

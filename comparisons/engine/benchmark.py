@@ -4,39 +4,32 @@ A benchmark holds everything the CSTR job used to hard-code: the plant, the
 cost whose horizon is the MPC and synthesis horizon, the policy families, the
 box the orbits start in, the orbit cost and the run sizes. Build one in Python,
 take one from :data:`comparisons.BENCHMARKS` by name, or load one from a file
-(``kncontrol compare path/to/file.py:function``, :func:`load_target`).
+(``kncontrol compare path/to/file.py:function``, :func:`comparisons.engine.targets.load_target`).
 
 Worker processes rebuild the benchmark from its :class:`BenchmarkSource` (a
-registered name or a file and function), so nothing CasADi-made is pickled.
+registered name or a file and function; :func:`comparisons.engine.targets.load_source`), so
+nothing CasADi-made is pickled. This module is the bottom of the engine: it imports no other
+engine module (the initial states are :func:`comparisons.peers._common.initial_states`).
 """
 from __future__ import annotations
 
-import difflib
 import hashlib
-import importlib.util
 import pickle
 import re
-import sys
-from contextlib import contextmanager
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from kncontrol._validation import as_batch, as_box, check_in_box, check_positive
-from kncontrol.exceptions import KNControlError
+from comparisons.peers._common import initial_states
 
-__all__ = ["Benchmark", "BenchmarkSource", "BenchmarkTargetError", "load_target", "source_of"]
+__all__ = ["Benchmark", "BenchmarkSource", "source_of", "with_source", "loaded"]
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _FAMILY_KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_]*$")
 N_SYNTHESIS_X0 = 50          # synthesis states drawn in x0_box when synthesis_x0 is None
 SYNTHESIS_SEED_OFFSET = 10_000
-
-
-class BenchmarkTargetError(KNControlError, ValueError):
-    """A benchmark name or ``file.py:function`` target that cannot be loaded (one line, naming it)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,18 +176,14 @@ class Benchmark:
         ((3, 2), True)
         """
         orbits = self.orbits if orbits is None else orbits
-        seed = self.seed if seed is None else seed
-        box = self.x0_box
-        return np.random.default_rng(seed).uniform(box[:, 0], box[:, 1], (orbits, box.shape[0]))
+        return initial_states(self.x0_box, orbits, self.seed if seed is None else seed)
 
     def synthesis_states(self, seed: int | None = None) -> np.ndarray:
         """``synthesis_x0``, or 50 states uniform in ``x0_box`` with seed ``seed + 10000``."""
         if self.synthesis_x0 is not None:
             return self.synthesis_x0
         seed = self.seed if seed is None else seed
-        box = self.x0_box
-        return np.random.default_rng(seed + SYNTHESIS_SEED_OFFSET).uniform(
-            box[:, 0], box[:, 1], (N_SYNTHESIS_X0, box.shape[0]))
+        return initial_states(self.x0_box, N_SYNTHESIS_X0, seed + SYNTHESIS_SEED_OFFSET)
 
     @property
     def orbit_cost(self):
@@ -222,28 +211,14 @@ class Benchmark:
 @dataclass(frozen=True)
 class BenchmarkSource:
     """How a worker process rebuilds a benchmark: ``("registry", name)``, ``("file", (path, function))``
-    or ``("pickle", bytes)``."""
+    or ``("pickle", bytes)`` (:func:`comparisons.engine.targets.load_source` rebuilds it)."""
 
     kind: str
     ref: Any
 
-    def load(self) -> Benchmark:
-        """The benchmark (built once per process)."""
-        key = (self.kind, self.ref if self.kind != "pickle" else hashlib.sha256(self.ref).hexdigest())
-        hit = _LOADED.get(key)
-        if hit is None:
-            if self.kind == "registry":
-                from comparisons.engine.registry import BENCHMARKS
-
-                hit = BENCHMARKS[self.ref]
-            elif self.kind == "file":
-                hit = load_target(f"{self.ref[0]}:{self.ref[1]}")
-            elif self.kind == "pickle":
-                hit = pickle.loads(self.ref)
-            else:
-                raise ValueError(f"BenchmarkSource: kind must be 'registry', 'file' or 'pickle'; got {self.kind!r}")
-            _LOADED[key] = hit
-        return hit
+    def key(self) -> tuple:
+        """The key of the per-process cache of built benchmarks."""
+        return (self.kind, self.ref if self.kind != "pickle" else hashlib.sha256(self.ref).hexdigest())
 
     def label(self) -> str:
         return {"registry": lambda: self.ref, "file": lambda: f"{self.ref[0]}:{self.ref[1]}",
@@ -251,6 +226,11 @@ class BenchmarkSource:
 
 
 _LOADED: dict = {}
+
+
+def loaded(source: BenchmarkSource) -> Benchmark | None:
+    """The benchmark this process already built from ``source``, or ``None``."""
+    return _LOADED.get(source.key())
 
 
 def source_of(benchmark: Benchmark) -> BenchmarkSource | None:
@@ -266,106 +246,7 @@ def source_of(benchmark: Benchmark) -> BenchmarkSource | None:
 
 
 def with_source(benchmark: Benchmark, source: BenchmarkSource) -> Benchmark:
+    """Tag ``benchmark`` with its source, and remember it as this process's build of that source."""
     object.__setattr__(benchmark, "_source", source)
-    _LOADED[(source.kind, source.ref)] = benchmark
+    _LOADED[source.key()] = benchmark
     return benchmark
-
-
-# ----------------------------------------------------------------- targets
-def load_target(target: str) -> Benchmark:
-    """A registered benchmark name, or ``path/to/file.py:function`` (called with no argument).
-
-    The file is loaded the way ``python file.py`` would run it: its own directory is first on
-    ``sys.path`` while the file runs and while the function is called, so it can import a module
-    beside it (``sys.path`` is restored afterwards; worker processes load it the same way).
-
-    Raises :class:`BenchmarkTargetError` with one line naming the file or the function and
-    what was expected.
-
-    Examples
-    --------
-    >>> load_target("nosuch.py:bench")
-    Traceback (most recent call last):
-        ...
-    comparisons.engine.benchmark.BenchmarkTargetError: benchmark file 'nosuch.py' does not exist (expected path/to/file.py:function)
-    """
-    if not isinstance(target, str) or not target.strip():
-        raise BenchmarkTargetError(f"benchmark: expected a registered name or path/to/file.py:function; "
-                                   f"got {target!r}")
-    target = target.strip()
-    path, sep, func = target.rpartition(":")
-    if not sep or not path or "/" in func or "\\" in func:
-        if target.endswith(".py"):
-            raise BenchmarkTargetError(f"benchmark {target!r}: expected path/to/file.py:function (the function "
-                                       "that returns the Benchmark is missing)")
-        return _registered(target)
-    if not func.isidentifier():
-        raise BenchmarkTargetError(f"benchmark target {target!r}: {func!r} is not a function name "
-                                   "(expected path/to/file.py:function)")
-    file = Path(path)
-    if file.suffix != ".py":
-        raise BenchmarkTargetError(f"benchmark target {target!r}: expected a .py file before ':'; got {path!r}")
-    if not file.is_file():
-        raise BenchmarkTargetError(f"benchmark file {path!r} does not exist (expected path/to/file.py:function)")
-    resolved = file.resolve()
-    modname = "kncontrol_benchmark_" + hashlib.sha256(str(resolved).encode()).hexdigest()[:12]
-    module = sys.modules.get(modname)
-    if module is None:
-        spec = importlib.util.spec_from_file_location(modname, resolved)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[modname] = module
-        try:
-            with _file_directory_first(resolved):
-                spec.loader.exec_module(module)
-        except Exception as exc:  # noqa: BLE001 - the user's file: one line naming it
-            del sys.modules[modname]
-            raise BenchmarkTargetError(f"benchmark file {path!r} could not be loaded: "
-                                       f"{type(exc).__name__}: {_one_line(exc)}") from exc
-    fn = getattr(module, func, None)
-    if fn is None:
-        have = sorted(n for n, v in vars(module).items() if callable(v) and not n.startswith("_")
-                      and getattr(v, "__module__", None) == modname)
-        raise BenchmarkTargetError(f"benchmark file {path!r} has no function {func!r} "
-                                   f"(it defines {', '.join(have) or 'no function'})")
-    if not callable(fn):
-        raise BenchmarkTargetError(f"benchmark target {target!r}: {func!r} is a {type(fn).__name__}, "
-                                   "expected a function returning a comparisons.Benchmark")
-    try:
-        with _file_directory_first(resolved):       # a lazy import inside the function finds its siblings too
-            bench = fn()
-    except Exception as exc:  # noqa: BLE001
-        raise BenchmarkTargetError(f"benchmark function {func!r} of {path!r} raised "
-                                   f"{type(exc).__name__}: {_one_line(exc)}") from exc
-    if not isinstance(bench, Benchmark):
-        raise BenchmarkTargetError(f"benchmark function {func!r} of {path!r} returned a {type(bench).__name__}; "
-                                   "expected a comparisons.Benchmark")
-    return with_source(bench, BenchmarkSource("file", (str(resolved), func)))
-
-
-@contextmanager
-def _file_directory_first(file: Path):
-    """The file's own directory first on ``sys.path`` (as ``python file.py`` runs it), for the block only:
-    ``sys.path`` is restored afterwards (a module imported from there stays in ``sys.modules``)."""
-    saved = list(sys.path)
-    sys.path.insert(0, str(file.parent))
-    try:
-        yield
-    finally:
-        sys.path[:] = saved
-
-
-def _registered(name: str) -> Benchmark:
-    from comparisons.engine.registry import BENCHMARKS
-
-    key = name.replace("-", "_")
-    if key not in BENCHMARKS:
-        close = difflib.get_close_matches(key.lower(), list(BENCHMARKS), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise BenchmarkTargetError(f"benchmark: unknown name {name!r}; expected one of {sorted(BENCHMARKS)} "
-                                   f"or path/to/file.py:function{hint}")
-    return BENCHMARKS[key]
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text if len(text) <= 200 else text[:197] + "..."

@@ -56,7 +56,7 @@ def run_from_cli(args) -> int:
     ``--strategies``/``--only``; ``--extended`` with a key list; a malformed ``--sweep``; an
     empty ``--dask`` address; an ``--out``/``--cache`` folder that cannot be written.
     """
-    from comparisons.engine.benchmark import BenchmarkTargetError, load_target
+    from comparisons.engine.targets import BenchmarkTargetError, load_target
     from comparisons.engine.outputs import parse_sweep
     from comparisons.engine.strategies import strategy_set
 
@@ -109,7 +109,7 @@ def run_from_cli(args) -> int:
         kwargs.update(robustness=True, perturb=0.1 if args.perturb is None else args.perturb,
                       robustness_plants=16 if args.robustness_plants is None else args.robustness_plants)
     if args.sweep is not None:
-        from comparisons.engine.outputs import sweep
+        from comparisons.engine.sweep import sweep
 
         sweep(parse_sweep(args.sweep), out, bench, **kwargs)
         return 0
@@ -124,7 +124,7 @@ def run_from_cli(args) -> int:
 
 def run_suite_from_cli(args) -> int:
     """Run ``kncontrol suite`` from parsed arguments (``--benchmarks`` checked before any work)."""
-    from comparisons.engine.benchmark import BenchmarkTargetError, load_target
+    from comparisons.engine.targets import BenchmarkTargetError, load_target
     from comparisons.engine.suite import run_suite
 
     _check_common(args)

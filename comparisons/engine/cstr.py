@@ -151,7 +151,7 @@ def _differences(res) -> str:
             out.append(f"- Sensitive to rounding: {', '.join(sensitive)} (a lifted recursion with spectral radius "
                        "above 1) moves with the machine's BLAS kernel, e.g. 1.005, 1.49 and 1.04 times LQR under "
                        "OpenBLAS's SkylakeX, Prescott and Haswell kernels on seed 0 "
-                       "(python comparisons/blas_spread.py); the other rows agree to 2e-8 or better.")
+                       "(python comparisons/investigations/blas_spread.py); the other rows agree to 2e-8 or better.")
     pairs = [(k, k + "_relift") for k in ("koopman_mpc_radial", "koopman_mpc_linear_radial", "ol_synthesis_2",
                                           "ol_synthesis_3")]
     pairs = [(a, b) for a, b in pairs if a in rows and b in rows]

@@ -1,4 +1,5 @@
-"""The files of a comparison run (table, CSV, JSON, logs, orbit figure) and the seed sweep.
+"""The files of a comparison run (table, CSV, JSON, logs, orbit figure), the seed sweep's aggregate, and
+the plumbing every command shares (output folder, run-log environment, the Agg backend).
 
 Every file is written to a temporary file and renamed (:func:`kncontrol._io.atomic_write`):
 an interrupted or failed write (a full disk, Ctrl-C) leaves the previous file or none,
@@ -14,12 +15,53 @@ from pathlib import Path
 import numpy as np
 
 from kncontrol._io import atomic_write, jsonable
-from kncontrol._progress import progress_bar
 from comparisons.engine.rows import fmt, write_csv
-from comparisons.studies._common import environment, prepare_out, pyplot
 
-__all__ = ["jsonable", "write_outputs", "orbit_figure", "write_text", "write_json", "parse_sweep", "sweep", "aggregate_sweep",
-           "sweep_markdown"]
+__all__ = ["jsonable", "write_outputs", "orbit_figure", "write_text", "write_json", "parse_sweep", "aggregate_sweep",
+           "sweep_markdown", "prepare_out", "environment", "pyplot"]
+
+
+def prepare_out(out) -> Path:
+    """The output folder ``out``, created with its parents if missing."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def environment() -> dict:
+    """Versions and machine, for run logs."""
+    import os
+    import platform
+    import sys
+    import time
+
+    import casadi
+    import scipy
+
+    from kncontrol import __version__
+
+    info = {"kncontrol": __version__, "python": sys.version.split()[0], "numpy": np.__version__,
+            "scipy": scipy.__version__, "casadi": casadi.__version__, "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    from importlib.metadata import PackageNotFoundError, version
+
+    for dist in ("control", "do-mpc", "osqp", "matplotlib", "tqdm"):
+        try:  # metadata only: importing do-mpc would print warnings
+            info[dist] = version(dist)
+        except PackageNotFoundError:
+            info[dist] = None
+    return info
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the Agg backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def write_text(path, text: str) -> Path:
@@ -118,24 +160,6 @@ def parse_sweep(text: str) -> range:
     if name.strip() != "seeds" or hi <= lo or lo < 0:
         raise ValueError(f"--sweep must look like seeds=A:B with 0 <= A < B; got {text!r}")
     return range(lo, hi)
-
-
-def sweep(seeds, out, benchmark="cstr", **kwargs) -> dict:
-    """Run the comparison for each seed and aggregate the cost ratios to LQR (:func:`aggregate_sweep`);
-    writes ``sweep.json`` and ``sweep.md`` and one folder per seed. ``kwargs`` go to :func:`compare`."""
-    from comparisons.engine.api import compare
-
-    out = prepare_out(out)
-    per_seed = {}
-    for s in progress_bar(seeds, desc="seeds"):
-        r = compare(benchmark, out=out / f"seed-{s}", seed=s, **kwargs)
-        per_seed[s] = {row.key: row for row in r.rows}
-    agg = aggregate_sweep(per_seed)
-    write_json(out / "sweep.json", {"seeds": list(seeds), "strategies": agg})
-    text = sweep_markdown(agg)
-    write_text(out / "sweep.md", text)
-    print(text)
-    return {"seeds": list(seeds), "strategies": agg}
 
 
 def aggregate_sweep(per_seed: dict) -> list:

@@ -4,7 +4,7 @@
 ``van_der_pol``, ``landau_stuart``, ``quadruple_tank``, ``ball_beam`` and the three hard plants
 ``maglev``, ``friction_drive`` and ``cart_pole_friction`` (m = 2000 snapshots) use the
 families, costs and boxes of the plants' modules in ``models/`` (the same as
-``comparisons/benchmarks/synthesis_suite.py`` where it has them) and the
+``comparisons/studies/synthesis_suite.py`` where it has them) and the
 default strategy set. Each benchmark is built on first access and kept.
 
 Examples

@@ -23,6 +23,7 @@ import numpy as np
 
 from kncontrol._progress import progress_bar
 from comparisons.engine.strategies import all_tasks, row_warnings, strategy_set
+from comparisons.engine.targets import load_source
 from comparisons.engine.tasks import Artefacts, best_task, geomean, run_learning, run_orbits, table_orbit_costs
 
 __all__ = ["Settings", "Job", "task_graph", "execute", "default_workers", "tasks_for", "status_line"]
@@ -135,7 +136,7 @@ def blas_limit(settings):
 def _learn_task(source, task: str, settings, deps: Artefacts) -> dict:
     """One unit of learning (runs in a worker process when ``workers > 1``)."""
     with blas_limit(settings):
-        bench = source.load()
+        bench = load_source(source)
         return run_learning(tasks_for(bench)[task], bench, settings, deps)
 
 
@@ -143,7 +144,7 @@ def _worker(args):
     """One row: build the controller and simulate it from every initial state."""
     source, key, art, settings, X0 = args
     with blas_limit(settings):
-        bench = source.load()
+        bench = load_source(source)
         strategy = {s.key: s for s in strategy_set(bench)}[key]
         return run_orbits(strategy, bench, art, settings, X0)
 

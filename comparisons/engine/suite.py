@@ -24,9 +24,8 @@ from kncontrol._io import atomic_write
 from kncontrol._validation import check_bool, check_positive, check_writable_folder
 from comparisons.engine import scheduler
 from comparisons.engine.api import finish, make_logger, prepare_job
-from comparisons.engine.outputs import write_json, write_text
+from comparisons.engine.outputs import environment, prepare_out, pyplot, write_json, write_text
 from comparisons.engine.rows import fmt, fmt_pct, fmt_time
-from comparisons.studies._common import environment, prepare_out, pyplot
 
 __all__ = ["run_suite", "SuiteResult", "SUITE_FIELDS"]
 
@@ -228,7 +227,7 @@ def run_suite(benchmarks=None, out=None, workers=None, dask=None, cache=None, pr
     if out is not None:
         check_writable_folder(out, "out")
     if cache is not None:
-        from comparisons.cache import ArtefactCache
+        from comparisons.engine.cache import ArtefactCache
 
         ArtefactCache(cache)
     targets = list(BENCHMARKS) if benchmarks is None else list(benchmarks)

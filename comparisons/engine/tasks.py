@@ -316,7 +316,7 @@ def run_learning(task: LearnTask, bench, settings, deps) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     cache = None
     if settings.cache:
-        from comparisons.cache import ArtefactCache
+        from comparisons.engine.cache import ArtefactCache
 
         cache = ArtefactCache(settings.cache)
     from_cache: list = []          # TrustWarnings of the cached computations (stored with their values)

@@ -5,7 +5,7 @@ in its own process with ``OPENBLAS_CORETYPE`` set (``machine`` = the machine's o
 and prints, per row, the cost under each, whether the orbit costs are identical to the last
 bit, and the relative spread of the cost.
 
-Usage: ``python comparisons/blas_spread.py [--core-types machine,Prescott,Haswell] [--json]``
+Usage: ``python comparisons/investigations/blas_spread.py [--core-types machine,Prescott,Haswell] [--json]``
 or, on runs already made, ``--from DIR1,DIR2,...`` (each holding a ``results.json``).
 """
 from __future__ import annotations

@@ -4,7 +4,7 @@ For each plant and family it fits ``KoopmanNemytskii()`` with its defaults on 10
 snapshots (seed 0) and prints the lifted-relift gap statistics of
 :meth:`kncontrol.KoopmanNemytskii.formulation_for` at the horizon, and the formulation chosen.
 
-Usage: ``python comparisons/formulation_check.py [--json]``
+Usage: ``python comparisons/investigations/formulation_check.py [--json]``
 """
 from __future__ import annotations
 

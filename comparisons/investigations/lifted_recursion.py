@@ -7,7 +7,7 @@ the 25-step synthesis cost (50 states, seed + 10000) of a good and of a
 destabilising 2-parameter law predicted by the lifted and by the relift
 composition, against the true plant.
 
-    python comparisons/lifted_recursion.py [--seeds 0:5] [--detail-seed 2] [--json]
+    python comparisons/investigations/lifted_recursion.py [--seeds 0:5] [--detail-seed 2] [--json]
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ def main(argv=None):
     from kncontrol import InputStateKoopman, sample_open_loop
     from kncontrol.learning.diagnostics import lifted_spectral_radius, true_costs
     from kncontrol.kernels import LinearRadialKernel, RadialKernel
+    from comparisons.engine.registry import BENCHMARKS
     from comparisons.studies.cstr_synthesis import cstr_cost
 
     warnings.simplefilter("ignore", RuntimeWarning)      # the radial models' conditioning warning
@@ -52,7 +53,7 @@ def main(argv=None):
         data = sample_open_loop(plant, args.m, method="uniform", seed=s + 7)
         models[s, "linear_radial"] = InputStateKoopman(state_kernel=LinearRadialKernel(k=2)).fit(data)
     model, fam, cost = models[s, "linear_radial"], cstr.policy_family(2), cstr_cost()
-    X0 = np.random.default_rng(s + 10_000).uniform(-0.25, 0.25, (50, 2))
+    X0 = BENCHMARKS["cstr"].synthesis_states(s)          # 50 states in [-1/4, 1/4]^2, seed s + 10000
     V = np.array([[-0.5, 0.04], [0.988, 0.086]])
     out["detail"] = {"seed": s, "policies": V.tolist(),
                      "lifted": model.evaluate(cost, V, X0, family=fam).mean(1).tolist(),

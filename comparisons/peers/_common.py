@@ -12,7 +12,7 @@ import numpy as np
 from kncontrol import KNControlError, Plant, PolicyFamily, QuadraticCost, Snapshots
 
 __all__ = ["PeerInputError", "PeerController", "check_plant_cost", "check_family", "check_snapshots",
-           "check_int", "check_real", "check_seed", "initial_states", "import_peer"]
+           "check_int", "check_real", "check_seed", "initial_states", "peer_states", "import_peer"]
 
 
 class PeerInputError(KNControlError, ValueError):
@@ -98,11 +98,27 @@ def check_seed(seed, where: str) -> int:
     return check_int(seed, "seed", where, minimum=0)
 
 
-def initial_states(plant, x0, where: str, *, n_x0: int = 12, seed: int = 0) -> np.ndarray:
+def initial_states(box, n: int, seed: int) -> np.ndarray:
+    """``n`` initial states uniform in ``box`` (rows ``[lo, hi]``), ``numpy.random.default_rng(seed)``.
+
+    The one draw of initial states in ``comparisons/``: :meth:`comparisons.Benchmark.initial_states`,
+    the studies, the timing benchmarks and the peers' defaults all call it (this module is the bottom
+    of the experiments layer).
+
+    Examples
+    --------
+    >>> X = initial_states(np.array([[-0.25, 0.25], [-0.25, 0.25]]), 3, 0)
+    >>> bool(np.all(X == np.random.default_rng(0).uniform(-0.25, 0.25, (3, 2))))
+    True
+    """
+    box = np.asarray(box, dtype=float)
+    return np.random.default_rng(seed).uniform(box[:, 0], box[:, 1], (n, box.shape[0]))
+
+
+def peer_states(plant, x0, where: str, *, n_x0: int = 12, seed: int = 0) -> np.ndarray:
     """``x0`` as an ``(n, n_states)`` array inside the plant's box, or ``n_x0`` seeded uniform draws of it."""
     if x0 is None:
-        lo, hi = plant.x_bounds[:, 0], plant.x_bounds[:, 1]
-        return np.random.default_rng(seed).uniform(lo, hi, (check_int(n_x0, "n_x0", where), plant.n_states))
+        return initial_states(plant.x_bounds, check_int(n_x0, "n_x0", where), seed)
     try:
         X0 = np.array(x0, dtype=float, ndmin=2)
     except (TypeError, ValueError) as exc:

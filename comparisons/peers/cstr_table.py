@@ -30,6 +30,7 @@ from kncontrol.baselines import NonlinearMPC, lqr
 from models import cstr
 
 from . import PEERS, fit_edmdc, fit_sindy
+from ._common import initial_states
 
 TUNING = ("sindy-tuned", "direct-tpe", "direct-cma")
 
@@ -57,7 +58,7 @@ def main(argv=None) -> None:
     cost = QuadraticCost.create(2, 1, Q=1, R=1, Qf=3, horizon=25)
     cost50 = replace(cost, horizon=50)
     s = sample_snapshots(p, f, 1000, seed=0)
-    X0 = np.random.default_rng(0).uniform(-0.25, 0.25, (12, 2))
+    X0 = initial_states([(-0.25, 0.25), (-0.25, 0.25)], 12, 0)
     best = best_in_family(p, f, cost50, X0)
     print(f"best_in_family over 50 steps: v* = {np.round(best.params, 4).tolist()}, J* = {best.cost:.6f} "
           f"({best.n_rollouts} rollouts, {best.seconds:.1f} s)")

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._common import (PeerController, PeerInputError, check_family, check_int, check_plant_cost, check_real,
-                      check_seed, check_snapshots, import_peer, initial_states)
+                      check_seed, check_snapshots, import_peer, peer_states)
 
 __all__ = ["GPModel", "fit_gp", "build_gp_tuned", "gp_rollout_cost"]
 
@@ -193,7 +193,7 @@ def build_gp_tuned(plant, cost, family=None, snapshots=None, *, seed: int = 0, b
         model = fit_gp(plant, snapshots, seed=seed)
     elif not isinstance(model, GPModel):
         raise TypeError(f"{where}: model must be a GPModel (from fit_gp) or None; got {type(model).__name__}")
-    X0 = initial_states(plant, x0, where, n_x0=n_x0, seed=seed)
+    X0 = peer_states(plant, x0, where, n_x0=n_x0, seed=seed)
     lo, hi = family.bounds[:, 0].copy(), family.bounds[:, 1].copy()
     a_bounds = plant.a_bounds
 

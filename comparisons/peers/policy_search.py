@@ -30,7 +30,7 @@ import warnings
 import numpy as np
 
 from ._common import (PeerController, PeerInputError, check_family, check_int, check_plant_cost, check_real,
-                      check_seed, import_peer, initial_states)
+                      check_seed, import_peer, peer_states)
 
 __all__ = ["build_direct_search", "closed_loop_cost", "cma_search", "METHODS", "DIVERGED"]
 
@@ -173,7 +173,7 @@ def build_direct_search(plant, cost, family=None, snapshots=None, *, seed: int =
         raise PeerInputError(f"{where}: method must be one of {METHODS}; got {method!r}")
     sigma0 = check_real(sigma0, "sigma0", where)
     xi = check_real(xi, "xi", where, strict=False)
-    X0 = initial_states(plant, x0, where, n_x0=n_x0, seed=seed)
+    X0 = peer_states(plant, x0, where, n_x0=n_x0, seed=seed)
     n_trials = budget // X0.shape[0]
     if n_trials < 1:
         raise PeerInputError(f"{where}: budget ({budget} rollouts) must cover at least one evaluation of "

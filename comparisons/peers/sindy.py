@@ -43,7 +43,7 @@ import numpy as np
 from kncontrol import Plant, best_in_family
 
 from ._common import (PeerController, PeerInputError, check_family, check_int, check_plant_cost, check_real,
-                      check_seed, check_snapshots, import_peer, initial_states)
+                      check_seed, check_snapshots, import_peer, peer_states)
 
 __all__ = ["SindyModel", "fit_sindy", "build_sindy_lqr", "build_sindy_nmpc", "build_sindy_tuned",
            "DEFAULT_THRESHOLDS"]
@@ -343,7 +343,7 @@ def build_sindy_tuned(plant, cost, family=None, snapshots=None, *, seed: int = 0
     family = check_family(plant, family, where)
     seed = check_seed(seed, where)
     budget = check_int(budget, "budget", where)
-    X0 = initial_states(plant, x0, where, n_x0=n_x0, seed=seed)
+    X0 = peer_states(plant, x0, where, n_x0=n_x0, seed=seed)
     m = _model(plant, snapshots if model is None else None, model, seed, fit_options, where)
     opt = best_in_family(m.plant, family, cost, X0, budget=budget, seed=seed)
     ctrl = family.fixed(opt.params, name="sindy-tuned")

@@ -13,7 +13,7 @@ it). The true costs come from simulating the plant. It prints, per plant:
 - the time of ``evaluate(return_std=True)`` against plain ``evaluate`` in the same run (``std_overhead``,
   the ratio), medians over ``--repeat`` runs.
 
-Usage: ``python comparisons/benchmarks/calibration.py [--json] [--plants a,b] [--policies 200] [--repeat 3]``
+Usage: ``python comparisons/studies/calibration.py [--json] [--plants a,b] [--policies 200] [--repeat 3]``
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ PLANTS = ("cstr_2", "pendulum", "quadruple_tank", "maglev", "friction_drive", "c
 
 
 def _problem(name):
-    from synthesis_suite import problems  # noqa: E402  (the same plants, families and costs)
+    from comparisons.studies.synthesis_suite import problems  # the same plants, families and costs
 
     return problems()[name]
 
@@ -111,5 +111,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, __import__("os").path.dirname(__file__))
     sys.exit(main())

@@ -19,7 +19,8 @@ from kncontrol.learning.diagnostics import true_costs
 from kncontrol.learning.koopman_nemytskii import KoopmanNemytskii
 from kncontrol.data.snapshots import sample_snapshots
 from kncontrol.synthesis.synthesizer import synthesize
-from comparisons.studies._common import environment, prepare_out, pyplot, write_json
+from comparisons.engine.outputs import environment, prepare_out, pyplot, write_json
+from comparisons.engine.registry import BENCHMARKS
 
 PAPER_PARAMS = {"two_param": [-0.549, 0.175], "three_param": [-0.502, 0.0654, -0.506]}
 GOALS = {"two_param": 0.002, "three_param": 0.005}
@@ -28,11 +29,6 @@ GOALS = {"two_param": 0.002, "three_param": 0.005}
 def cstr_cost() -> QuadraticCost:
     """The paper's synthesis cost: q = |x|^2, r = a^2, q_f = 3|x|^2, tau = 25, gamma = 1."""
     return QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=3.0, horizon=25, discount=1.0)
-
-
-def initial_states(n: int = 50, seed: int = 0) -> np.ndarray:
-    """``n`` uniformly random initial states in ``X = [-1/4, 1/4]^2``."""
-    return np.random.default_rng(seed + 10_000).uniform(-0.25, 0.25, (n, 2))
 
 
 def true_optimum(plant, family, cost, X0, starts) -> tuple[np.ndarray, float]:
@@ -59,7 +55,7 @@ def synthesize_family(n_params: int, m: int = 1000, seed: int = 0, n_candidates:
     from models import cstr
 
     plant, family = cstr.plant(), cstr.policy_family(n_params)
-    cost, X0 = cstr_cost(), initial_states(seed=seed)
+    cost, X0 = cstr_cost(), BENCHMARKS["cstr"].synthesis_states(seed)
     t0 = time.perf_counter()
     data = sample_snapshots(plant, family, m, method="uniform", seed=seed)
     model = (model or KoopmanNemytskii()).fit(data, family=family)

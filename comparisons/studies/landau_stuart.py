@@ -24,7 +24,7 @@ import numpy as np
 from scipy.integrate import cumulative_trapezoid, solve_ivp
 from scipy.optimize import minimize_scalar
 
-from comparisons.studies._common import environment, prepare_out, pyplot, write_json
+from comparisons.engine.outputs import environment, prepare_out, pyplot, write_json
 
 PAPER_K_STAR = 2.34
 

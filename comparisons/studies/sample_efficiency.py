@@ -149,7 +149,7 @@ def markdown(results, marks=(1, 5, 10, 20, 40, 60, 100, 200)) -> str:
 
 
 def main(argv=None) -> int:
-    from comparisons.studies._common import write_json
+    from comparisons.engine.outputs import write_json
 
     ap = argparse.ArgumentParser(prog="python -m comparisons.studies.sample_efficiency", description=__doc__.split("\n")[0])
     ap.add_argument("--benchmarks", default="cstr,quadruple_tank", help="comma-separated registered benchmarks")

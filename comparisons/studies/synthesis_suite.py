@@ -14,7 +14,7 @@ states. ``regret = true_cost / best_cost - 1`` on those test states. The LQR
 gain of the plant's linearisation and the centre of the family's box are scored
 the same way, where the family holds them.
 
-Usage: ``python comparisons/benchmarks/synthesis_suite.py [--json] [--plants a,b] [--no-refine] [--no-sindy]
+Usage: ``python comparisons/studies/synthesis_suite.py [--json] [--plants a,b] [--no-refine] [--no-sindy]
 [--budgets 4000]``
 """
 from __future__ import annotations
@@ -261,7 +261,7 @@ def main(argv=None) -> int:
                 skip = True
                 continue
             shown.append(a)
-        text = to_markdown(rows, " ".join(["python comparisons/benchmarks/synthesis_suite.py"] + shown))
+        text = to_markdown(rows, " ".join(["python comparisons/studies/synthesis_suite.py"] + shown))
         tmp = Path(args.markdown).with_suffix(".tmp")
         tmp.write_text(text)
         tmp.replace(args.markdown)

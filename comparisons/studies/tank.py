@@ -18,7 +18,7 @@ from kncontrol.learning.diagnostics import cost_prediction_errors, multistep_err
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.learning.koopman_nemytskii import KoopmanNemytskii
 from kncontrol.data.snapshots import sample_box, sample_snapshots
-from comparisons.studies._common import environment, prepare_out, pyplot, write_json
+from comparisons.engine.outputs import environment, prepare_out, pyplot, write_json
 
 PAPER = {"single_step_rmse": 9.16e-3, "sector_bound": 0.189, "m": 1000}
 TIMES = (2, 4, 8, 16, 32, 64)

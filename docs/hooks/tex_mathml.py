@@ -28,7 +28,7 @@ The TeX source is kept as an ``application/x-tex`` annotation (not displayed).
 
 Register in mkdocs.yml with ``hooks: [docs/hooks/tex_mathml.py]`` (and keep the folder out of the
 site with ``exclude_docs``); docs/stylesheets/mathml.css picks an OpenType MATH font, without which a
-browser cannot stretch delimiters or enlarge operators. comparisons/docs_math_check.py checks the
+browser cannot stretch delimiters or enlarge operators. tools/docs_math_check.py checks the
 result in headless Chromium.
 """
 from __future__ import annotations
