@@ -142,6 +142,16 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--candidates", type=_positive_int, default=512, metavar="N",
                     help="candidate policies per KN synthesis row (default 512; the open-loop synthesis rows use "
                          "max(16, N/8), 64 by default)")
+    su.add_argument("--robustness", action="store_true",
+                    help="also run every row of each benchmark with a plant_factory on perturbed plants: the "
+                         "columns cost_p90_perturbed, unstable_share and disk_margin (as compare --robustness)")
+    su.add_argument("--perturb", type=_fraction, default=None, metavar="P",
+                    help="with --robustness: each parameter scaled by a factor uniform in [1-P, 1+P] (default 0.1)")
+    su.add_argument("--robustness-plants", type=_positive_int, default=None, metavar="N",
+                    help="with --robustness: perturbed plants per row (default 16)")
+    su.add_argument("--seeds", default=None, metavar="A:B",
+                    help="run every benchmark over seeds A..B-1 as one task graph (with --dask: on the cluster), "
+                         "aggregate each benchmark's rows over the seeds and print the rows per second")
     su.add_argument("--no-figures", action="store_true", help="skip the figures")
     su.set_defaults(command_parser=su)
     return p

@@ -124,8 +124,9 @@ def run_from_cli(args) -> int:
 
 def run_suite_from_cli(args) -> int:
     """Run ``kncontrol suite`` from parsed arguments (``--benchmarks`` checked before any work)."""
-    from comparisons.engine.targets import BenchmarkTargetError, load_target
+    from comparisons.engine.outputs import parse_sweep
     from comparisons.engine.suite import run_suite
+    from comparisons.engine.targets import BenchmarkTargetError, load_target
 
     _check_common(args)
     names = None
@@ -139,10 +140,35 @@ def run_suite_from_cli(args) -> int:
                 load_target(n)
             except BenchmarkTargetError as exc:
                 raise UsageError(f"--benchmarks: {exc}") from None
+    robust = bool(getattr(args, "robustness", False))
+    for option, val in (("--perturb", getattr(args, "perturb", None)),
+                        ("--robustness-plants", getattr(args, "robustness_plants", None))):
+        if val is not None and not robust:
+            raise UsageError(f"{option} sets the robustness columns: add --robustness")
+    seeds = None
+    if getattr(args, "seeds", None) is not None:
+        try:
+            seeds = parse_sweep(f"seeds={args.seeds}")
+        except ValueError:
+            raise UsageError(f"--seeds must look like A:B with 0 <= A < B (e.g. 0:5); got {args.seeds!r}") from None
+        if robust:
+            raise UsageError("--seeds aggregates the cost columns over seeds; run --robustness without --seeds")
     out = args.out
-    res = run_suite(names, out=out, workers=args.workers, dask=args.dask, cache=args.cache,
-                    figures=not args.no_figures, orbits=args.orbits, steps=args.steps, m=args.m,
-                    n_candidates=args.candidates)
+    common = dict(out=out, workers=args.workers, dask=args.dask, cache=args.cache, orbits=args.orbits,
+                  steps=args.steps, m=args.m, n_candidates=args.candidates)
+    if seeds is not None:
+        from comparisons.engine.suite import sweep_suite
+
+        sw = sweep_suite(seeds, names, figures=not args.no_figures, **common)
+        print(sw.to_markdown())
+        print(f"[suite] {sw.throughput()}")
+        print(f"[suite] wrote {Path(out) / 'suite_sweep.md'}, suite_sweep.json, suite_log.json and one folder per "
+              f"benchmark (sweep.md, sweep.json, seed-*/) ({sw.seconds['total']:.1f} s)")
+        return 0
+    if robust:
+        common.update(robustness=True, perturb=0.1 if args.perturb is None else args.perturb,
+                      robustness_plants=16 if args.robustness_plants is None else args.robustness_plants)
+    res = run_suite(names, figures=not args.no_figures, **common)
     print(res.to_markdown())
     print(f"[suite] wrote {Path(out) / 'suite.md'}, suite.csv, suite.json, "
           f"{'' if args.no_figures else 'suite.png, '}and one folder per benchmark ({res.seconds['total']:.1f} s)")

@@ -153,7 +153,8 @@ def warning_notes(rows) -> str:
             "is measured on the true plant):\n\n" + "\n".join(lines) + "\n")
 
 
-def _md_margin(r) -> str:
+def md_margin(r) -> str:
+    """A row's disk margin in the table: ``[gain_min, gain_max], phase°``; ``n/a`` (with a note) or ``—``."""
     rb = r.robustness or {}
     dm = rb.get("disk_margin")
     if dm is None:
@@ -162,7 +163,8 @@ def _md_margin(r) -> str:
     return f"[{dm['gain_min']:.3g}, {hi}], {dm['phase_margin_deg']:.3g}°"
 
 
-def _csv_margin(dm) -> str:
+def csv_margin(dm) -> str:
+    """A disk margin dict as ``gain_min gain_max phase_deg`` (``inf`` for no upper gain limit)."""
     if not dm:
         return ""
     hi = "inf" if dm.get("gain_max") is None else f"{dm['gain_max']:.6g}"
@@ -258,7 +260,7 @@ ROBUSTNESS_COLUMNS = (
     Column("unstable_share", "unstable", "unstable_share", md_fmt=fmt_pct, get=lambda r: r.unstable_share,
            robust=True),
     Column("disk_margin", "disk margin (gain, phase)", "disk_margin", md_fmt=lambda v: v,
-           csv_fmt=_csv_margin, get=lambda r: r, robust=True),
+           csv_fmt=csv_margin, get=lambda r: r, robust=True),
 )
 # the per-row fields of results.json, in order (the CSTR job's, then the new ones)
 JSON_FIELDS = ("key", "name", "cost", "cost_vs_lqr", "time_per_step_s", "max_time_per_step_s", "failures", "params",
@@ -287,7 +289,7 @@ def to_markdown(rows, paper: bool = False, robustness: bool = False) -> str:
     head = "| " + " | ".join(c.md for c in cols) + " |\n|" + "---|" * len(cols) + "\n"
     body = []
     for r in rows:
-        cells = [_md_cost(r) if c.field == "cost" else _md_margin(r) if c.field == "disk_margin"
+        cells = [_md_cost(r) if c.field == "cost" else md_margin(r) if c.field == "disk_margin"
                  else c.md_fmt(c.value(r)) for c in cols]
         body.append("| " + " | ".join(cells) + " |")
     return head + "\n".join(body) + "\n"

@@ -72,11 +72,17 @@ class Job:
     art: dict = field(default_factory=lambda: {"values": {}, "timings": {}, "cpu": {}, "info": {}, "kinds": {},
                                                "warnings": {}})
     results: dict = field(default_factory=dict)
+    label: str = ""                 # the job's name in log lines (default: the benchmark's name)
 
     def row_warnings(self, key: str) -> list:
         """The TrustWarnings behind row ``key``: its learning tasks' (dependencies included), then its own."""
         strategy = next((s for s in list(self.strategies) + list(self.selection) if s.key == key), None)
         return row_warnings(strategy, self.art.get("warnings", {}), self.results.get(key))
+
+
+def job_tag(job, many: bool) -> str:
+    """The job's prefix in log lines when a run has several jobs (``many``): its label or benchmark name."""
+    return (job.label or job.bench.name) if many else ""
 
 
 class InProcess:
@@ -307,7 +313,7 @@ def execute(jobs, log: Callable[[str], None], *, workers: int = 1, dask: str | N
     many = len(jobs) > 1
 
     def tag(job, name):
-        return f"{job.bench.name}/{name}" if many else name
+        return f"{job_tag(job, True)}/{name}" if many else name
 
     def fail(node, msg: str, tb: str = ""):
         jid, kind, name = node

@@ -9,6 +9,12 @@ learned model cannot vouch for its law) is marked ``warn`` in the cost and regre
 tables and outlined in the heat map; its ``reason`` is the warnings. The
 benchmarks' tasks share one scheduler, so ``--dask`` spreads benchmarks and
 strategies over the cluster.
+
+``--robustness`` adds, for every benchmark with a ``plant_factory``, the robustness columns of
+``kncontrol compare --robustness`` (``cost_p90_perturbed``, ``unstable_share``, ``disk_margin``),
+run inside each row's task. ``--seeds A:B`` (:func:`sweep_suite`) runs every benchmark over the seeds as
+one task graph, aggregates each benchmark's rows over the seeds as ``kncontrol compare --sweep`` does, and
+states the throughput in rows per second.
 """
 from __future__ import annotations
 
@@ -24,13 +30,16 @@ from kncontrol._io import atomic_write
 from kncontrol._validation import check_bool, check_positive, check_writable_folder
 from comparisons.engine import scheduler
 from comparisons.engine.api import finish, make_logger, prepare_job
-from comparisons.engine.outputs import environment, prepare_out, pyplot, write_json, write_text
-from comparisons.engine.rows import fmt, fmt_pct, fmt_time
+from comparisons.engine.outputs import (aggregate_sweep, environment, prepare_out, pyplot, sweep_markdown,
+                                        write_json, write_text)
+from comparisons.engine.rows import csv_margin, fmt, fmt_pct, fmt_time, md_margin
 
-__all__ = ["run_suite", "SuiteResult", "SUITE_FIELDS"]
+__all__ = ["run_suite", "sweep_suite", "SuiteResult", "SuiteSweepResult", "SUITE_FIELDS", "ROBUSTNESS_FIELDS"]
 
 CAP = 3.0          # the heat map's colour scale ends at 3 times the best row
 SUITE_FIELDS = ("strategy", "cost", "cost_vs_best", "regret", "time_per_step_s", "status", "reason")
+#: with ``robustness``: after SUITE_FIELDS (``None`` on the rows of a benchmark without a plant_factory)
+ROBUSTNESS_FIELDS = ("cost_p90_perturbed", "unstable_share", "disk_margin")
 
 
 def suite_label(bench, key: str) -> str:
@@ -50,11 +59,15 @@ def fmt_ratio(x) -> str:
     return fmt(x, ".2f") if x < 1e3 else fmt(x, ".3g")
 
 
-def _suite_row(r) -> dict:
+def _suite_row(r, robust: bool = False) -> dict:
     """``status`` ok, warn, skipped or failed; ``reason``: why it was skipped, failed or warned."""
     reason = r.reason if r.skipped else (r.error if r.error is not None else ("; ".join(r.warnings) or None))
-    return {"strategy": r.key, "cost": r.cost, "cost_vs_best": r.cost_vs_best, "regret": r.regret,
-            "time_per_step_s": r.time_per_step_s, "status": r.status, "reason": reason}
+    row = {"strategy": r.key, "cost": r.cost, "cost_vs_best": r.cost_vs_best, "regret": r.regret,
+           "time_per_step_s": r.time_per_step_s, "status": r.status, "reason": reason}
+    if robust:
+        row.update(cost_p90_perturbed=r.cost_p90_perturbed, unstable_share=r.unstable_share,
+                   disk_margin=r.disk_margin)
+    return row
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,10 +78,16 @@ class SuiteResult:
     seconds: dict
     log: tuple = ()
 
+    @property
+    def robust(self) -> bool:
+        """Whether the robustness columns were run (on the benchmarks with a plant_factory)."""
+        return any(getattr(res.settings, "robustness", False) for res in self.results)
+
     def to_dict(self) -> dict:
         """``{"benchmarks": [{"name": ..., "rows": [{strategy, cost, cost_vs_best, regret,
-        time_per_step_s, status, reason}, ...]}, ...]}`` (``suite.json``)."""
-        return {"benchmarks": [{"name": res.benchmark.name, "rows": [_suite_row(r) for r in res.rows]}
+        time_per_step_s, status, reason}, ...]}, ...]}`` (``suite.json``); with the robustness columns
+        also ``cost_p90_perturbed``, ``unstable_share`` and ``disk_margin``."""
+        return {"benchmarks": [{"name": res.benchmark.name, "rows": [_suite_row(r, self.robust) for r in res.rows]}
                                for res in self.results]}
 
     def strategies(self) -> list:
@@ -113,6 +132,7 @@ class SuiteResult:
                table(lambda r: status(r, fmt_pct(r.regret) if r else "")),
                "\nTime per controller call (mean):\n",
                table(lambda r: status(r, fmt_time(r.time_per_step_s) if r else "", warn=False)),
+               *(self._robustness_tables(table) if self.robust else []),
                "\nEach benchmark's own table: " + ", ".join(f"[{n}]({n}/table.md)" for n in names) + ".\n"]
         warned = [f"- {res.benchmark.name} / `{r.key}`: " + "; ".join(r.warnings)
                   for res in self.results for r in res.rows if r.status == "warn"]
@@ -120,17 +140,40 @@ class SuiteResult:
             out.append("\nRows with status `warn` (TrustWarning):\n\n" + "\n".join(warned) + "\n")
         return "\n".join(out)
 
+    def _robustness_tables(self, table) -> list:
+        robust = [res for res in self.results if getattr(res.settings, "robustness", False)]
+        s = robust[0].settings
+        without = [res.benchmark.name for res in self.results if res not in robust]
+        head = (f"\nRobustness: each row's controller, unchanged, on {s.robustness_plants} plants of the benchmark's "
+                f"plant_factory with every nominal parameter scaled by its own factor uniform in "
+                f"[{1 - s.perturb:g}, {1 + s.perturb:g}], from the table's initial states (kncontrol.robustness, "
+                "as `kncontrol compare --robustness`). Cost p90 (perturbed), the 90% quantile over those plants "
+                "of the geometric-mean orbit cost")
+        if without:
+            head += f" (benchmarks without a plant_factory, so without these columns: {', '.join(without)})"
+        return [head + ":\n", table(lambda r: fmt(r.cost_p90_perturbed, ".4g") if r else ""),
+                "\nUnstable: the share of perturbed plants on which an orbit diverged or ended outside the state "
+                "box:\n", table(lambda r: fmt_pct(r.unstable_share) if r else ""),
+                "\nDisk margin of the nominal loop linearised at the origin, broken at the plant input (gain "
+                "interval, phase margin; n/a: it does not apply, the benchmark's table says why):\n",
+                table(lambda r: md_margin(r) if r else "")]
+
     def save(self, out, figures: bool = True) -> Path:
         """``suite.md``, ``suite.csv``, ``suite.json``, ``suite_log.json`` and (``figures``) ``suite.png``."""
         out = prepare_out(out)
         write_text(out / "suite.md", self.to_markdown())
 
+        fields = SUITE_FIELDS + (ROBUSTNESS_FIELDS if self.robust else ())
+
+        def cell(r, k):
+            return csv_margin(r[k]) if k == "disk_margin" else "" if r[k] is None else r[k]
+
         def table_csv(fh):
             w = csv.writer(fh)
-            w.writerow(("benchmark",) + SUITE_FIELDS)
+            w.writerow(("benchmark",) + fields)
             for b in self.to_dict()["benchmarks"]:
                 for r in b["rows"]:
-                    w.writerow([b["name"]] + ["" if r[k] is None else r[k] for k in SUITE_FIELDS])
+                    w.writerow([b["name"]] + [cell(r, k) for k in fields])
 
         atomic_write(out / "suite.csv", table_csv)
         write_json(out / "suite.json", self.to_dict())
@@ -202,25 +245,10 @@ def heat_map(suite: SuiteResult, path) -> None:
         plt.close(fig)
 
 
-def run_suite(benchmarks=None, out=None, workers=None, dask=None, cache=None, progress=True, *, figures: bool = True,
-              orbits=None, steps=None, m=None, n_candidates: int = 512, regret: bool = True, strategies=None,
-              peer_budget=None) -> SuiteResult:
-    """Run benchmarks (default: every registered one) with their default strategies, in one task graph.
-
-    ``benchmarks``: names, ``file.py:function`` targets or :class:`Benchmark` objects;
-    ``orbits``, ``steps``, ``m`` override every benchmark's sizes (for quick runs);
-    ``strategies``: a list of keys run on every benchmark that offers them (default: each
-    benchmark's default set).
-    """
-    from comparisons.engine.api import resolve
-    from comparisons.engine.strategies import strategy_set
-
-    from comparisons.engine.registry import BENCHMARKS
-
-    t_start = time.perf_counter()
+def _check_run(workers, dask, out, cache, figures, progress, regret, robustness):
     if workers is not None:
         check_positive(workers, "workers", integer=True)
-    for nm, v in (("figures", figures), ("progress", progress), ("regret", regret)):
+    for nm, v in (("figures", figures), ("progress", progress), ("regret", regret), ("robustness", robustness)):
         check_bool(v, nm)
     if dask is not None and (not isinstance(dask, str) or not dask.strip()):
         raise ValueError(f"dask: expected a scheduler address (e.g. 'tcp://host:8786') or None; got {dask!r}")
@@ -230,52 +258,208 @@ def run_suite(benchmarks=None, out=None, workers=None, dask=None, cache=None, pr
         from comparisons.engine.cache import ArtefactCache
 
         ArtefactCache(cache)
+
+
+def plan_jobs(benchmarks, seeds, *, strategies=None, robustness=False, **job_kwargs) -> tuple:
+    """One job per benchmark and seed (``seeds=None``: each benchmark's own seed): ``(jobs, skipped rows
+    by job id)``. ``robustness`` applies to the benchmarks with a ``plant_factory`` only."""
+    from comparisons.engine.api import resolve
+    from comparisons.engine.registry import BENCHMARKS
+    from comparisons.engine.strategies import strategy_set
+
     targets = list(BENCHMARKS) if benchmarks is None else list(benchmarks)
     if not targets:
         raise ValueError("benchmarks: expected at least one benchmark; got an empty list")
-    workers = scheduler.default_workers() if workers is None else workers
-    jobs, skipped = [], {}
-    for i, b in enumerate(targets):
-        b = resolve(b)
-        keys = "default"
-        if strategies is not None:
-            offered = {s.key for s in strategy_set(b)}
-            keys = [k for k in strategies if k in offered]
-            if not keys:
-                raise ValueError(f"strategies: none of {list(strategies)} is offered by benchmark {b.name!r}")
-        job, sk = prepare_job(b, keys, job_id=i, orbits=orbits, steps=steps, m=m, n_candidates=n_candidates,
-                              workers=workers, dask=dask, cache=cache, regret=regret, peer_budget=peer_budget)
-        jobs.append(job)
-        skipped[i] = sk
-    names = [j.bench.name for j in jobs]
+    benches = [resolve(b) for b in targets]
+    names = [b.name for b in benches]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise ValueError(f"benchmarks: names must be unique (they name the output folders); {dup} appear twice")
+    jobs, skipped = [], {}
+    for seed in ([None] if seeds is None else list(seeds)):
+        for b in benches:
+            keys = "default"
+            if strategies is not None:
+                offered = {s.key for s in strategy_set(b)}
+                keys = [k for k in strategies if k in offered]
+                if not keys:
+                    raise ValueError(f"strategies: none of {list(strategies)} is offered by benchmark {b.name!r}")
+            job, sk = prepare_job(b, keys, job_id=len(jobs), seed=seed,
+                                  robustness=robustness and b.plant_factory is not None, **job_kwargs)
+            if seed is not None:
+                job.label = f"{b.name}@seed{seed}"
+            jobs.append(job)
+            skipped[job.id] = sk
+    return jobs, skipped
+
+
+def _own_lines(lines, job, many: bool) -> list:
+    """The suite's first line and the lines about this job (tagged ``name/`` or ``name: ``)."""
+    if not many:
+        return list(lines)
+    tag = scheduler.job_tag(job, True)
+    return lines[:1] + [ln for ln in lines[1:] if f" {tag}/" in ln or f"] {tag}: " in ln]
+
+
+def _finish_all(jobs, skipped, lines, log, t_start, t0, out_of, figures) -> list:
+    results = []
+    for job in jobs:
+        tag = scheduler.job_tag(job, len(jobs) > 1)
+        own = _own_lines(lines, job, len(jobs) > 1)
+
+        def job_log(msg, tag=tag, own=own):
+            log(f"{tag}: {msg}")
+            own.append(lines[-1])
+
+        results.append(finish(job, skipped[job.id], own, t_start, t0, out_of(job), figures, job_log))
+    return results
+
+
+def _seconds(results, t0, t_start) -> dict:
+    return {"wall": time.perf_counter() - t0, "total": time.perf_counter() - t_start,
+            "learning_task_s": sum(r.seconds["learning_task_s"] for r in results),
+            "reference_task_s": sum(r.seconds["reference_task_s"] for r in results),
+            "controller_time_s": sum(r.seconds["controller_time_s"] for r in results)}
+
+
+def run_suite(benchmarks=None, out=None, workers=None, dask=None, cache=None, progress=True, *, figures: bool = True,
+              orbits=None, steps=None, m=None, n_candidates: int = 512, regret: bool = True, strategies=None,
+              peer_budget=None, robustness: bool = False, perturb: float = 0.1,
+              robustness_plants: int = 16) -> SuiteResult:
+    """Run benchmarks (default: every registered one) with their default strategies, in one task graph.
+
+    ``benchmarks``: names, ``file.py:function`` targets or :class:`Benchmark` objects;
+    ``orbits``, ``steps``, ``m`` override every benchmark's sizes (for quick runs);
+    ``strategies``: a list of keys run on every benchmark that offers them (default: each
+    benchmark's default set); ``robustness``, ``perturb``, ``robustness_plants``: the robustness
+    columns of :func:`~comparisons.engine.api.compare`, on every benchmark with a ``plant_factory``.
+    """
+    t_start = time.perf_counter()
+    _check_run(workers, dask, out, cache, figures, progress, regret, robustness)
+    workers = scheduler.default_workers() if workers is None else workers
+    jobs, skipped = plan_jobs(benchmarks, None, strategies=strategies, robustness=robustness, orbits=orbits,
+                              steps=steps, m=m, n_candidates=n_candidates, workers=workers, dask=dask, cache=cache,
+                              regret=regret, peer_budget=peer_budget, perturb=perturb,
+                              robustness_plants=robustness_plants)
+    names = [j.bench.name for j in jobs]
     lines: list = []
     log = make_logger(lines, t_start, progress, prefix="suite")
     log(f"suite: {len(jobs)} benchmarks {names}, workers={'dask' if dask else workers}")
     t0 = time.perf_counter()
     scheduler.execute(jobs, log, workers=workers, dask=dask)
-    results = []
-    for job in jobs:
-        name = job.bench.name
-        sub = None if out is None else Path(out) / name
-        # the benchmark's own run.log: the suite's first line and the lines about this benchmark
-        own = list(lines) if len(jobs) == 1 else \
-            lines[:1] + [ln for ln in lines[1:] if f" {name}/" in ln or f"] {name}: " in ln]
-
-        def job_log(msg, name=name, own=own):
-            log(f"{name}: {msg}")
-            own.append(lines[-1])
-
-        results.append(finish(job, skipped[job.id], own, t_start, t0, sub, figures, job_log))
-    seconds = {"wall": time.perf_counter() - t0, "total": time.perf_counter() - t_start,
-               "learning_task_s": sum(r.seconds["learning_task_s"] for r in results),
-               "reference_task_s": sum(r.seconds["reference_task_s"] for r in results),
-               "controller_time_s": sum(r.seconds["controller_time_s"] for r in results)}
+    results = _finish_all(jobs, skipped, lines, log, t_start, t0,
+                          lambda job: None if out is None else Path(out) / job.bench.name, figures)
+    seconds = _seconds(results, t0, t_start)
     log(f"suite done in {seconds['total']:.1f} s wall: learning tasks {seconds['learning_task_s']:.1f} s, "
         f"controller calls {seconds['controller_time_s']:.1f} s, reference optima {seconds['reference_task_s']:.1f} s")
     suite = SuiteResult(tuple(results), seconds, tuple(lines))
     if out is not None:
         suite.save(out, figures)
     return suite
+
+
+@dataclass(frozen=True, eq=False)
+class SuiteSweepResult:
+    """The suite over seeds (:func:`sweep_suite`): every benchmark's tables, one per seed, their aggregate
+    over the seeds, and the throughput of the one task graph that ran them.
+
+    Attributes
+    ----------
+    seeds : tuple of int
+    results : dict
+        ``benchmark name -> {seed: ComparisonResult}``.
+    aggregates : dict
+        ``benchmark name -> aggregate_sweep(...)`` (cost ratios to LQR over the seeds).
+    rows : int
+        Rows simulated (the graph's row tasks; skipped rows are not run and not counted).
+    tasks : int
+        All tasks of the graph (learning, reference optima and rows).
+    seconds : dict
+        ``graph`` (the task graph's wall time), ``total``, and the summed task seconds.
+    """
+
+    seeds: tuple
+    results: dict
+    aggregates: dict
+    rows: int
+    tasks: int
+    seconds: dict
+    where: str
+    log: tuple = ()
+
+    @property
+    def rows_per_second(self) -> float:
+        """Rows simulated per second of the task graph's wall time."""
+        return self.rows / self.seconds["graph"]
+
+    def throughput(self) -> str:
+        return (f"{len(self.results)} benchmarks x {len(self.seeds)} seeds: {self.rows} rows ({self.tasks} tasks) "
+                f"in {self.seconds['graph']:.1f} s wall on {self.where}: {self.rows_per_second:.3g} rows/s")
+
+    def to_dict(self) -> dict:
+        return {"seeds": list(self.seeds), "rows": self.rows, "tasks": self.tasks, "where": self.where,
+                "rows_per_second": self.rows_per_second, "seconds": self.seconds,
+                "benchmarks": {n: {"strategies": agg} for n, agg in self.aggregates.items()}}
+
+    def to_markdown(self) -> str:
+        parts = [f"# Benchmark suite over seeds {self.seeds[0]}..{self.seeds[-1]}\n",
+                 f"Throughput: {self.throughput()}.\n"]
+        for name, agg in self.aggregates.items():
+            parts.append(f"\n## {name}\n\n" + sweep_markdown(agg))
+        return "\n".join(parts)
+
+    def save(self, out, figures: bool = True) -> Path:
+        """``suite_sweep.md``, ``suite_sweep.json``; each benchmark's ``sweep.md``/``sweep.json`` and its
+        per-seed tables in ``<out>/<name>/seed-<s>/`` (written by the run)."""
+        out = prepare_out(out)
+        write_text(out / "suite_sweep.md", self.to_markdown())
+        write_json(out / "suite_sweep.json", self.to_dict())
+        for name, agg in self.aggregates.items():
+            write_json(prepare_out(out / name) / "sweep.json", {"seeds": list(self.seeds), "strategies": agg})
+            write_text(out / name / "sweep.md", sweep_markdown(agg))
+        write_json(out / "suite_log.json", {"seconds": self.seconds, "environment": environment(),
+                                            "log": list(self.log)})
+        return out
+
+
+def sweep_suite(seeds, benchmarks=None, out=None, workers=None, dask=None, cache=None, progress=True, *,
+                figures: bool = False, orbits=None, steps=None, m=None, n_candidates: int = 512,
+                regret: bool = True, strategies=None, peer_budget=None) -> SuiteSweepResult:
+    """Every benchmark over ``seeds`` as one task graph (on a local pool or a dask cluster), each
+    benchmark's rows aggregated over the seeds (:func:`~comparisons.engine.outputs.aggregate_sweep`),
+    and the rows per second of the graph. The other arguments are :func:`run_suite`'s.
+    """
+    t_start = time.perf_counter()
+    seeds = list(seeds)
+    if not seeds:
+        raise ValueError("seeds: expected at least one seed; got an empty range")
+    for sd in seeds:
+        check_positive(sd, "seeds", strict=False, integer=True)
+    _check_run(workers, dask, out, cache, figures, progress, regret, False)
+    workers = scheduler.default_workers() if workers is None else workers
+    jobs, skipped = plan_jobs(benchmarks, seeds, strategies=strategies, orbits=orbits, steps=steps, m=m,
+                              n_candidates=n_candidates, workers=workers, dask=dask, cache=cache, regret=regret,
+                              peer_budget=peer_budget)
+    lines: list = []
+    log = make_logger(lines, t_start, progress, prefix="suite")
+    where = f"dask {dask}" if dask else f"{workers} local worker{'s' if workers > 1 else ''}"
+    log(f"suite over seeds {seeds}: {len(jobs)} jobs, {where}")
+    graph = scheduler.task_graph(jobs)
+    t0 = time.perf_counter()
+    scheduler.execute(jobs, log, workers=workers, dask=dask)
+    t_graph = time.perf_counter() - t0
+    results = _finish_all(jobs, skipped, lines, log, t_start, t0,
+                          lambda job: None if out is None else Path(out) / job.bench.name / f"seed-{job.settings.seed}",
+                          figures)
+    by_name: dict = {}
+    for job, res in zip(jobs, results):
+        by_name.setdefault(job.bench.name, {})[job.settings.seed] = res
+    aggregates = {n: aggregate_sweep({sd: {r.key: r for r in res.rows} for sd, res in per.items()})
+                  for n, per in by_name.items()}
+    seconds = {**_seconds(results, t0, t_start), "graph": t_graph}
+    rows = sum(1 for n in graph if n[1] == "run")
+    sweep = SuiteSweepResult(tuple(seeds), by_name, aggregates, rows, len(graph), seconds, where, tuple(lines))
+    log(sweep.throughput())
+    if out is not None:
+        sweep.save(out, figures)
+    return sweep
