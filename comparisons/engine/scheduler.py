@@ -23,6 +23,7 @@ import numpy as np
 
 from kncontrol._progress import progress_bar
 from comparisons.engine.strategies import all_tasks, row_warnings, strategy_set
+from comparisons.engine.targets import load_source
 from comparisons.engine.tasks import Artefacts, best_task, geomean, run_learning, run_orbits, table_orbit_costs
 
 __all__ = ["Settings", "Job", "task_graph", "execute", "default_workers", "tasks_for", "status_line"]
@@ -71,11 +72,17 @@ class Job:
     art: dict = field(default_factory=lambda: {"values": {}, "timings": {}, "cpu": {}, "info": {}, "kinds": {},
                                                "warnings": {}})
     results: dict = field(default_factory=dict)
+    label: str = ""                 # the job's name in log lines (default: the benchmark's name)
 
     def row_warnings(self, key: str) -> list:
         """The TrustWarnings behind row ``key``: its learning tasks' (dependencies included), then its own."""
         strategy = next((s for s in list(self.strategies) + list(self.selection) if s.key == key), None)
         return row_warnings(strategy, self.art.get("warnings", {}), self.results.get(key))
+
+
+def job_tag(job, many: bool) -> str:
+    """The job's prefix in log lines when a run has several jobs (``many``): its label or benchmark name."""
+    return (job.label or job.bench.name) if many else ""
 
 
 class InProcess:
@@ -135,7 +142,7 @@ def blas_limit(settings):
 def _learn_task(source, task: str, settings, deps: Artefacts) -> dict:
     """One unit of learning (runs in a worker process when ``workers > 1``)."""
     with blas_limit(settings):
-        bench = source.load()
+        bench = load_source(source)
         return run_learning(tasks_for(bench)[task], bench, settings, deps)
 
 
@@ -143,7 +150,7 @@ def _worker(args):
     """One row: build the controller and simulate it from every initial state."""
     source, key, art, settings, X0 = args
     with blas_limit(settings):
-        bench = source.load()
+        bench = load_source(source)
         strategy = {s.key: s for s in strategy_set(bench)}[key]
         return run_orbits(strategy, bench, art, settings, X0)
 
@@ -306,7 +313,7 @@ def execute(jobs, log: Callable[[str], None], *, workers: int = 1, dask: str | N
     many = len(jobs) > 1
 
     def tag(job, name):
-        return f"{job.bench.name}/{name}" if many else name
+        return f"{job_tag(job, True)}/{name}" if many else name
 
     def fail(node, msg: str, tb: str = ""):
         jid, kind, name = node
