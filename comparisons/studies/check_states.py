@@ -45,7 +45,7 @@ def _extreme(Z, n):
 def study(name, n_states=50, n_laws=24, seed=0) -> dict:
     from scipy.stats import spearmanr
 
-    from comparisons.benchmarks.synthesis_suite import problems
+    from comparisons.studies.synthesis_suite import problems
     from kncontrol import best_in_family
     from kncontrol.data.snapshots import sample_box
     from kncontrol.learning.diagnostics import true_costs

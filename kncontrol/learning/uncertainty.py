@@ -27,7 +27,7 @@ A fitted :class:`~kncontrol.KoopmanNemytskii` predicts the accumulated cost
 
 The stated interval ``J_hat +- z std`` then covers the truth on about ``COVERAGE`` of held-out
 policies when the calibration orbits are like the policies asked about (exchangeable);
-``comparisons/benchmarks/calibration.py`` measures how well that holds on each plant.
+``comparisons/studies/calibration.py`` measures how well that holds on each plant.
 """
 from __future__ import annotations
 
