@@ -25,6 +25,7 @@ _LAZY = {
     "DiskMargin": "control.robust",
     "NotFittedError": "exceptions", "SolverError": "exceptions", "StateOutOfBoundsWarning": "exceptions",
     "KNControlError": "exceptions", "TrustWarning": "exceptions", "SelectionEdgeWarning": "exceptions",
+    "StoreVersionError": "exceptions",
 }
 
 # the layers, imported on first attribute access (``kncontrol.control``, ``kncontrol.baselines``, ...)

@@ -5,8 +5,8 @@ Every exception subclasses a built-in as well as :class:`KNControlError`, so
 """
 from __future__ import annotations
 
-__all__ = ["KNControlError", "NotFittedError", "SolverError", "StateOutOfBoundsWarning", "TrustWarning",
-           "SelectionEdgeWarning"]
+__all__ = ["KNControlError", "NotFittedError", "SolverError", "StoreVersionError", "StateOutOfBoundsWarning",
+           "TrustWarning", "SelectionEdgeWarning"]
 
 
 class KNControlError(Exception):
@@ -19,6 +19,19 @@ class NotFittedError(KNControlError, ValueError, AttributeError):
 
 class SolverError(KNControlError, RuntimeError):
     """A numerical solver failed in a way the caller must handle."""
+
+
+class StoreVersionError(KNControlError, ValueError):
+    """A snapshot store written in another format version than this kncontrol reads.
+
+    Attributes ``path``, ``expected`` (the version this kncontrol writes and reads) and ``found``.
+    """
+
+    def __init__(self, path, expected: int, found):
+        self.path, self.expected, self.found = path, expected, found
+        super().__init__(f"{path}: snapshot store format version {found!r}, but this kncontrol reads version "
+                         f"{expected}; rewrite the store with this version (Snapshots.save) or open it with the "
+                         "kncontrol that wrote it")
 
 
 class TrustWarning(UserWarning):

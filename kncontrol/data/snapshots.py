@@ -18,7 +18,7 @@ import json
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, NamedTuple
+from typing import Any, ClassVar, Iterator, NamedTuple
 
 import numpy as np
 
@@ -110,6 +110,8 @@ class Snapshots:
     meta: dict = field(default_factory=dict)
     orbit: np.ndarray | None = None
     family: Any = field(default=None, compare=False, repr=False)
+    #: the arrays are lazy (dask over a zarr store: :class:`~kncontrol.data.lazy.LazySnapshots`)
+    lazy: ClassVar[bool] = False
 
     def __post_init__(self):
         self.x = as_array(self.x, "Snapshots.x")
@@ -212,8 +214,15 @@ class Snapshots:
         dist, _ = cKDTree(Z).query(probes)
         return float(dist.max())
 
-    def save(self, path) -> Path:
-        """Write an ``.npz`` (atomically); :meth:`load` reads it back.
+    def save(self, path, format: str = "npz", *, chunk: int | None = None) -> Path:  # noqa: A002 - the issue's name
+        """Write an ``.npz`` file or a zarr store (atomically); :meth:`load` and :meth:`open` read them back.
+
+        ``format="npz"`` (default) writes one ``.npz`` file (the suffix is added); ``format="zarr"`` a
+        zarr store (a folder, ``.zarr`` added) in row chunks of ``chunk`` rows (default 100 000), which
+        :meth:`open` opens lazily (:mod:`kncontrol.data.store`: written in a temporary folder beside
+        the target and renamed at the end). Both record the format version
+        (:data:`~kncontrol.data.store.FORMAT_VERSION`), ``kind``, ``meta`` and the family; the zarr
+        store also the :meth:`data_hash`.
 
         Examples
         --------
@@ -230,10 +239,21 @@ class Snapshots:
         >>> back.kind == s.kind, back.meta == s.meta, back.family.to_dict() == s.family.to_dict()
         (True, True, True)
         """
+        from kncontrol.data import store
+
+        if format not in store.FORMATS:
+            raise ValueError(f"format must be one of {store.FORMATS}; got {format!r}")
+        if format == "zarr":
+            return store.save_zarr(self, path, store.DEFAULT_CHUNK if chunk is None else store.check_chunk(chunk))
+        if chunk is not None:
+            raise TypeError(f"chunk is for format='zarr' (row chunks of the store); got chunk={chunk!r} with "
+                            "format='npz'")
+        if self.lazy:
+            return self.compute().save(path, format)
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
-        arrays = {"x": self.x, "a": self.a, "y": self.y}
+        arrays = {"x": self.x, "a": self.a, "y": self.y, store.VERSION_KEY: store.FORMAT_VERSION}
         if self.v is not None:
             arrays["v"] = self.v
         if self.orbit is not None:
@@ -264,8 +284,15 @@ class Snapshots:
             ...
         ValueError: ...bad.npz is not a kncontrol snapshot file: ...
         """
+        from kncontrol.data.store import FORMAT_VERSION, VERSION_KEY
+        from kncontrol.exceptions import StoreVersionError
+
         try:
             with np.load(path, allow_pickle=False) as f:
+                # files from before the version field have version 1's layout
+                found = int(f[VERSION_KEY]) if VERSION_KEY in f else FORMAT_VERSION
+                if found != FORMAT_VERSION:
+                    raise StoreVersionError(path, FORMAT_VERSION, found)
                 family = None
                 if "family" in f:
                     from kncontrol.policies.family import PolicyFamily
@@ -274,8 +301,38 @@ class Snapshots:
                 return cls(x=f["x"], v=f["v"] if "v" in f else None, a=f["a"], y=f["y"],
                            kind=str(f["kind"]), meta=json.loads(str(f["meta"])),
                            orbit=f["orbit"] if "orbit" in f else None, family=family)
+        except StoreVersionError:
+            raise
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"{path} is not a kncontrol snapshot file: {exc}") from exc
+
+    @classmethod
+    def open(cls, path) -> "Snapshots":
+        """Open what :meth:`save` wrote: a zarr store lazily (dask arrays over its chunks), an ``.npz`` in memory.
+
+        A zarr store returns :class:`~kncontrol.data.lazy.LazySnapshots` (its :meth:`data_hash` is the
+        stored one); a store or file of another format version raises :class:`~kncontrol.StoreVersionError`
+        (a ``ValueError``) naming the path, the version expected and the one found.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from models import tank
+        >>> s = sample_snapshots(tank.plant(), tank.policy_family(), 40, seed=3)
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> lazy = Snapshots.open(s.save(folder / "tank", format="zarr", chunk=16))
+        >>> lazy.row_chunks, lazy.data_hash() == s.data_hash(), lazy.meta == s.meta
+        ((16, 16, 8), True, True)
+        >>> Snapshots.open(s.save(folder / "tank")).lazy          # the .npz file, in memory
+        False
+        """
+        path = Path(path)
+        if path.is_dir():
+            from kncontrol.data.store import open_store
+
+            return open_store(path)
+        return cls.load(path)
 
     # ------------------------------------------------------------- orbits
     def _orbit_slices(self) -> list[tuple[int, int]]:
@@ -365,7 +422,8 @@ class Snapshots:
 
 
 def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int | None = 0,
-                     x_bounds=None, v_bounds=None, clip: bool = True, **kwargs) -> Snapshots:
+                     x_bounds=None, v_bounds=None, clip: bool = True, *, out=None, chunk: int = 100_000,
+                     **kwargs) -> Snapshots:
     """Closed-loop snapshots: ``(x, v)`` sampled jointly from ``X x V``, ``y = F(x, clip(u(x | v)))``.
 
     Parameters
@@ -380,6 +438,13 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
         before applying them, as :meth:`~kncontrol.Plant.simulate` does. ``Snapshots.a``
         holds the applied actions; ``meta`` records ``clip``, ``a_bounds`` and
         ``clipped`` (the number of rows whose action was changed).
+    out : path, optional
+        Write the snapshots to a zarr store there (:meth:`Snapshots.save` with ``format="zarr"``),
+        ``chunk`` rows at a time, and return it opened (:class:`~kncontrol.data.lazy.LazySnapshots`):
+        no more than one chunk is held in memory. The rows are those of the in-memory call with the
+        same arguments (the box sampler's stream is drawn chunk by chunk, and the plant is stepped row
+        by row), and so is the :meth:`~Snapshots.data_hash`.
+    chunk : rows per chunk with ``out`` (a positive integer).
 
     Examples
     --------
@@ -409,14 +474,76 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
     xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)
     vb = family.bounds if v_bounds is None else as_box(v_bounds, "v_bounds", family.n_params)
     box = np.vstack([xb, vb])
+    if out is not None:
+        return _sample_to_store(plant, family, n, method, seed, box, clip, out, chunk)
     Z = sample_box(box, n, method, seed)
     X, V = Z[:, : plant.n_states], Z[:, plant.n_states:]
     A, n_clipped = _applied_actions(plant, family, X, V, clip)
     Y = plant.step_unchecked(X, A)
-    meta = {"plant": plant.name, "family": family.name, "method": method, "seed": seed,
+    meta = _closed_loop_meta(plant, family, method, seed, box, clip, n_clipped)
+    return Snapshots(X, V, A, Y, "closed-loop", meta, family=family).check_finite()
+
+
+def _closed_loop_meta(plant, family, method, seed, box, clip, n_clipped) -> dict:
+    return {"plant": plant.name, "family": family.name, "method": method, "seed": seed,
             "integrator": plant.integrator, "substeps": plant.substeps, "box": box.tolist(),
             "clip": clip, "a_bounds": plant.a_bounds.tolist(), "clipped": n_clipped}
-    return Snapshots(X, V, A, Y, "closed-loop", meta, family=family).check_finite()
+
+
+def _box_chunks(box: np.ndarray, n: int, method: str, seed, chunk: int) -> Iterator[np.ndarray]:
+    """:func:`sample_box`'s points ``chunk`` rows at a time: the same stream, drawn in pieces."""
+    box = as_box(box, "box")
+    seed = check_seed(seed)
+    d = box.shape[0]
+    if method == "uniform":
+        rng = np.random.default_rng(seed)
+        draw = lambda k: rng.random((k, d))  # noqa: E731
+    elif method in ("sobol", "halton"):
+        from scipy.stats import qmc
+
+        eng = qmc.Sobol(d, scramble=True, seed=seed) if method == "sobol" else qmc.Halton(d, scramble=True, seed=seed)
+
+        def draw(k):
+            with warnings.catch_warnings():  # Sobol balance warning for n not a power of 2
+                warnings.simplefilter("ignore", UserWarning)
+                return eng.random(k)
+    elif method == "grid":
+        per = int(round(n ** (1.0 / d)))
+        if per ** d != n or per < 2:
+            sample_box(box, n, method, seed)                      # its error message
+        axis = np.linspace(0.0, 1.0, per)
+        done = [0]
+
+        def draw(k):
+            idx = np.unravel_index(np.arange(done[0], done[0] + k), (per,) * d)
+            done[0] += k
+            return np.stack([axis[i] for i in idx], axis=-1)
+    else:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    for s in range(0, n, chunk):
+        yield box[:, 0] + draw(min(chunk, n - s)) * (box[:, 1] - box[:, 0])
+
+
+def _sample_to_store(plant, family, n, method, seed, box, clip, out, chunk) -> Snapshots:
+    """:func:`sample_snapshots` into a zarr store, one chunk at a time; the store, opened."""
+    from kncontrol.data import store
+
+    chunk = store.check_chunk(chunk)
+    nx = plant.n_states
+    fields = {"x": (nx, "f8"), "a": (plant.n_actions, "f8"), "y": (nx, "f8"), "v": (family.n_params, "f8")}
+    n_clipped, start = 0, 0
+    with store.ChunkWriter(out, n, fields, chunk) as w:
+        for Z in _box_chunks(box, n, method, seed, chunk):
+            X, V = Z[:, :nx], Z[:, nx:]
+            A, c = _applied_actions(plant, family, X, V, clip)
+            Y = plant.step_unchecked(X, A)
+            for arr, nm in ((X, "x"), (V, "v"), (A, "a"), (Y, "y")):
+                check_finite(arr, f"snapshots.{nm}")
+            w.write(start, x=X, v=V, a=A, y=Y)
+            n_clipped += c
+            start += X.shape[0]
+        path = w.finish("closed-loop", _closed_loop_meta(plant, family, method, seed, box, clip, n_clipped), family)
+    return Snapshots.open(path)
 
 
 def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int | None = 0,
