@@ -47,11 +47,21 @@ def _pairwise_distances(X: np.ndarray, max_pairs: int, seed: int) -> np.ndarray:
     n = X.shape[0]
     if n * (n - 1) // 2 <= max_pairs:
         return pdist(X)
+    i, j = sampled_pairs(n, max_pairs, seed)
+    return pair_distances(X[i], X[j])
+
+
+def sampled_pairs(n: int, max_pairs: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The seeded random pairs ``(i, j)``, ``i != j``, of :func:`pairwise_distance_quantile` above ``max_pairs``."""
     rng = np.random.default_rng(seed)
     i = rng.integers(0, n, size=max_pairs)
     j = rng.integers(0, n - 1, size=max_pairs)
-    j = j + (j >= i)                      # uniform over j != i
-    diff = X[i] - X[j]
+    return i, j + (j >= i)                # uniform over j != i
+
+
+def pair_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``|a_k - b_k|`` row by row."""
+    diff = A - B
     return np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
 

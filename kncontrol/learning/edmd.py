@@ -28,7 +28,7 @@ from kncontrol._params import Interval, Options, ParamsMixin, check_is_fitted, s
 from kncontrol._validation import as_batch, check_finite
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
 from kncontrol.kernels.scales import pairwise_distance_quantile
-from kncontrol.learning import solvers
+from kncontrol.learning import solvers, streaming
 from kncontrol.learning.solvers import SOLVERS
 from kncontrol.learning.sparse import DEFAULT_N_NEIGHBORS
 
@@ -111,7 +111,7 @@ def _scale_shape(kernel, Z: np.ndarray, what: str, owner: str, box=None):
                       "its support; its overall size is selected from the data (scales='fixed' keeps it as given)",
                       UserWarning, stacklevel=5)
     else:
-        w = np.ptp(Z, axis=0) if box is None else box[:, 1] - box[:, 0]
+        w = np.asarray(np.ptp(Z, axis=0)) if box is None else box[:, 1] - box[:, 0]
         if np.all(w == w[0]) or np.any(w <= 0):
             return None
     return w / np.exp(np.mean(np.log(w)))
@@ -311,7 +311,7 @@ class KernelEDMD(ParamsMixin):
                              "fit(snapshots, validation=sample_trajectories(...))")
         multistep = (None if batch is None or self.selection == "loo"
                      else functools.partial(self._multistep_score, batch=batch))
-        problem = self._problem(snapshots, X, W, Y, skx, skw, params, family, multistep)
+        problem = self._problem(snapshots, X, W, Y, skx, skw, params, family, multistep, kwargs.get("dask"))
         self._record(snapshots, solvers.fit(solver, problem), batch, n_drop, t0)
         return self
 
@@ -322,14 +322,20 @@ class KernelEDMD(ParamsMixin):
         if not isinstance(snapshots, Snapshots):
             raise TypeError(f"snapshots must be a kncontrol.Snapshots; got {type(snapshots).__name__}")
         X, W, Y = snapshots.x, self._inputs(snapshots), snapshots.y
-        for arr, nm in ((X, "snapshots.x"), (W, f"snapshots.{self._input_name}"), (Y, "snapshots.y")):
-            check_finite(arr, nm)
-            _check_spread(arr, nm)
+        names = ("snapshots.x", f"snapshots.{self._input_name}", "snapshots.y")
         skx = self.state_kernel if self.state_kernel is not None else LinearRadialKernel(k=2)
         skw = self._second_kernel if self._second_kernel is not None else self._default_input_kernel()
         skx, skw = skx.with_dim(X.shape[1]), skw.with_dim(W.shape[1])
         n_drop = 0
-        if self.drop_origin and isinstance(skx, LinearRadialKernel):
+        drop = self.drop_origin and isinstance(skx, LinearRadialKernel)
+        if snapshots.lazy:
+            # one scan over the chunks (finite, spread, origin rows); the rows stay on disk
+            X, W, Y, n_drop = streaming.usable_rows(X, W, Y, names, drop)
+            drop = False
+        for arr, nm in zip((X, W, Y), names) if not snapshots.lazy else ():
+            check_finite(arr, nm)
+            _check_spread(arr, nm)
+        if drop:
             # kappa(0, .) = 0: a datum at the origin is a zero row of G and carries no information.
             keep = np.linalg.norm(X, axis=1) > 1e-14
             n_drop = int((~keep).sum())
@@ -344,19 +350,20 @@ class KernelEDMD(ParamsMixin):
                              f"(scales={self.scales!r}); got {m}. Give more data, or scales='fixed'")
         return X, W, Y, skx, skw, n_drop
 
-    def _problem(self, snapshots, X, W, Y, skx, skw, params, family, multistep) -> solvers.Problem:
+    def _problem(self, snapshots, X, W, Y, skx, skw, params, family, multistep, executor=None) -> solvers.Problem:
         """The solver's problem: the sparsity rule's radii and the candidates ``scales`` asks for."""
         owner, m = type(self).__name__, X.shape[0]
         if self.scales == "fixed":
             return solvers.Problem(X, W, Y, skx, skw, None, [(skx, skw)], params, owner, self._input_name,
-                                   family, multistep)
+                                   family, multistep, executor)
         # The searched radius is one number per kernel; its per-coordinate shape comes from
         # a user's per-coordinate scale if given, else from the data's spread.
         box = _sampling_box(snapshots, X.shape[1], W.shape[1])
         shx = _scale_shape(skx, X, "state_kernel", owner, None if box is None else box[: X.shape[1]])
         shw = _scale_shape(skw, W, f"{self._input_name} kernel", owner, None if box is None else box[X.shape[1]:])
-        sx0 = pairwise_distance_quantile(X, 1 - self.sparsity_target, scale_weights=shx)
-        sw0 = pairwise_distance_quantile(W, 1 - self.sparsity_target, scale_weights=shw)
+        quantile = streaming.distance_quantile if snapshots.lazy else pairwise_distance_quantile
+        sx0 = quantile(X, 1 - self.sparsity_target, shx)
+        sw0 = quantile(W, 1 - self.sparsity_target, shw)
         for s0, Z, nm in ((sx0, X, "snapshots.x"), (sw0, W, f"snapshots.{self._input_name}")):
             if not s0 > 0:
                 n_distinct = np.unique(Z, axis=0).shape[0]
@@ -368,7 +375,7 @@ class KernelEDMD(ParamsMixin):
         skx, skw = _ShapedScale(skx, shx), _ShapedScale(skw, shw)
         candidates = [(skx.with_scale(sx0), skw.with_scale(sw0))] if self.scales == "sparsity" else None
         return solvers.Problem(X, W, Y, skx, skw, (sx0, sw0), candidates, params, owner, self._input_name,
-                               family, multistep)
+                               family, multistep, executor)
 
     def _record(self, snapshots, estimate, batch, n_drop: int, t0: float) -> None:
         """Hold the fit object, and what the fit chose and measured."""
@@ -391,8 +398,8 @@ class KernelEDMD(ParamsMixin):
         self.data_hash_ = snapshots.data_hash()
         box = _sampling_box(snapshots, X.shape[1], W.shape[1])
         # the boxes the data were sampled in (else the data's own ranges): where the model is supported
-        self.state_box_ = box[: X.shape[1]] if box is not None else np.stack([X.min(0), X.max(0)], axis=1)
-        self.input_box_ = box[X.shape[1]:] if box is not None else np.stack([W.min(0), W.max(0)], axis=1)
+        self.state_box_ = box[: X.shape[1]] if box is not None else np.asarray(np.stack([X.min(0), X.max(0)], axis=1))
+        self.input_box_ = box[X.shape[1]:] if box is not None else np.asarray(np.stack([W.min(0), W.max(0)], axis=1))
 
     def fit(self, snapshots):
         """Learn the operator from snapshots; returns ``self``."""

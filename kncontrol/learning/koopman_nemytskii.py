@@ -78,7 +78,7 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
                  seed=0, selection="auto", solver="dense", n_centers=None, n_neighbors=DEFAULT_N_NEIGHBORS):
         store_params(self, locals())
 
-    def fit(self, snapshots, *, family=None, validation=None):
+    def fit(self, snapshots, *, family=None, validation=None, dask=None):
         """Learn the operator from closed-loop snapshots; returns ``self``.
 
         Parameters
@@ -91,10 +91,15 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         validation : Snapshots, optional
             Held-out closed-loop orbits (:func:`~kncontrol.sample_trajectories`) for
             multi-step model selection (see ``selection``).
+        dask : str or distributed.Client, optional
+            For lazy snapshots (:meth:`~kncontrol.Snapshots.open` of a zarr store, ``solver="nystrom"``):
+            run the pass over their chunks on this dask cluster (a scheduler address, or a client).
+            Default: the active ``distributed.Client`` if there is one, else in this process, one
+            chunk at a time (:mod:`kncontrol.learning.streaming`).
         """
         if family is None and snapshots is not None:
             family = getattr(snapshots, "family", None)
-        return self._fit(snapshots, family=family, validation=validation)
+        return self._fit(snapshots, family=family, validation=validation, dask=dask)
 
     def _inputs(self, snapshots):
         if snapshots.kind != "closed-loop":

@@ -51,7 +51,9 @@ from kncontrol._validation import as_array, check_finite, check_positive
 from kncontrol.learning.reduced_rank import ReducedRankFit, check_rank, reduced_rank_nystrom
 
 __all__ = ["NystromFit", "CENTER_METHODS", "SOLVERS", "pivoted_cholesky", "select_centers",
-           "nystrom_fit", "nystrom_readout", "nystrom_coefficients"]
+           "nystrom_fit", "nystrom_readout", "nystrom_coefficients", "choose_centers", "centre_factor",
+           "held_out_rows", "new_accumulators", "accumulate_blocks", "solve_system", "hold_out_coefficients",
+           "held_out_squares", "ridge_scores", "take_rows", "rows_per_block"]
 
 CENTER_METHODS = ("greedy", "rpcholesky", "uniform")
 #: entries of one ``(rows x M)`` block of the streaming pass (2 MB of float64)
@@ -190,11 +192,25 @@ def _condition(L: np.ndarray, A: np.ndarray) -> float:
     return float(1.0 / rcond) if info == 0 and rcond > 0 else float("inf")
 
 
-def _rows_per_block(n_centers: int, block_elements: int) -> int:
+def rows_per_block(n_centers: int, block_elements: int) -> int:
     return max(1, int(block_elements) // max(1, n_centers))
 
 
+def take_rows(arrays, idx) -> list:
+    """The rows ``idx`` of each array, in memory (lazy dask arrays are read, chunk by chunk)."""
+    if all(isinstance(a, np.ndarray) for a in arrays):
+        return [a[idx] for a in arrays]
+    import dask
+
+    return list(dask.compute(*[a[idx] for a in arrays], scheduler="sync"))
+
+
 def _check_data(X, W, Y=None):
+    if not isinstance(X, np.ndarray) and hasattr(X, "chunks"):
+        # lazy rows (dask): checked for finiteness when opened for the fit; only the shapes here
+        if X.ndim != 2 or W.ndim != 2 or X.shape[0] != W.shape[0] or (Y is not None and Y.shape[0] != X.shape[0]):
+            raise ValueError(f"X, W (and Y) must be 2-D with one row per sample; got shapes {X.shape} and {W.shape}")
+        return X, W, Y
     X = check_finite(as_array(X, "X"), "X")
     W = check_finite(as_array(W, "W"), "W")
     if X.ndim != 2 or W.ndim != 2 or X.shape[0] != W.shape[0]:
@@ -262,7 +278,7 @@ def select_centers(X, W, kx, kw, n_centers: int, method: str = "greedy", n_candi
     if nc < M:
         raise ValueError(f"n_candidates must be at least n_centers ({M}); got {nc}")
     cand = np.arange(m) if nc >= m else np.sort(rng.choice(m, nc, replace=False))
-    Xc, Wc = X[cand], W[cand]
+    Xc, Wc = take_rows((X, W), cand)
     diag = np.asarray(kx.diag(Xc), float) * np.asarray(kw.diag(Wc), float)
     _, piv, residual = pivoted_cholesky(diag, lambda p: _product_column(kx, kw, Xc, Wc, p), M, method, rng)
     return cand[piv], residual
@@ -394,6 +410,33 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
         Gv = Gv[:, None] if Gv.ndim == 1 else Gv
         if Gv.ndim != 2 or Gv.shape[0] != m:
             raise ValueError(f"observables must have {m} rows (one per sample); got shape {Gv.shape}")
+    idx, method, p_res = choose_centers(X, W, kx, kw, n_centers, method, centers, n_candidates, seed)
+    t1 = time.perf_counter()
+    XC, WC = X[idx], W[idx]
+    L, kcc_jitter, cond_kcc = centre_factor(kx, kw, XC, WC)
+
+    # streaming pass: F = Phi^T Phi, B = Phi^T [Y, g(Y)], Q = G_{X_C Y} Phi (F, B of held-out rows apart)
+    grid, held = held_out_rows(m, betas, validation_fraction, seed)
+    V = Y if Gv is None else np.hstack([Y, Gv])
+    acc = new_accumulators(idx.size, V.shape[1], rr is not None)
+    rows = rows_per_block(idx.size, block_elements)
+    accumulate_blocks(acc, kx, kw, L, XC, WC, Y[idx], X, W, V, Y, held, rows)
+    validation = {}
+    if held.any():
+        F0 = np.tril(acc["F"][0]) + np.tril(acc["F"][0], -1).T
+        beta, validation = _hold_out_beta(F0, acc["B"][0][:, : Y.shape[1]], m - int(held.sum()), grid, L, kx, kw,
+                                          XC, WC, X[held], W[held], Y[held], block_elements)
+    elif grid is not None:
+        beta = grid[0]
+    t2 = time.perf_counter()
+    return solve_system(acc, beta, L, kx, Y[idx], rr, n_y=Y.shape[1], has_observables=Gv is not None,
+                        centers=(XC, WC, idx), m=m, method=method, p_res=p_res, kcc=(kcc_jitter, cond_kcc),
+                        validation=validation, times=(t0, t1, t2))
+
+
+def choose_centers(X, W, kx, kw, n_centers, method, centers, n_candidates, seed):
+    """The centre rows ``(indices, method, pivot residual)``: ``centers`` checked, or :func:`select_centers`."""
+    m = X.shape[0]
     if centers is not None:
         idx = np.asarray(centers)
         if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
@@ -401,22 +444,24 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
         if idx.min() < 0 or idx.max() >= m or np.unique(idx).size != idx.size:
             raise ValueError(f"centers must be distinct rows in [0, {m}); got min {idx.min()}, max {idx.max()}, "
                              f"{idx.size - np.unique(idx).size} repeated")
-        method, p_res = "given", float("nan")
-    else:
-        if n_centers is None:
-            raise TypeError("nystrom_fit needs n_centers (or explicit centers)")
-        idx, p_res = select_centers(X, W, kx, kw, n_centers, method, n_candidates, seed)
-    t1 = time.perf_counter()
-    XC, WC = X[idx], W[idx]
-    M = idx.size
+        return idx, "given", float("nan")
+    if n_centers is None:
+        raise TypeError("nystrom_fit needs n_centers (or explicit centers)")
+    idx, p_res = select_centers(X, W, kx, kw, n_centers, method, n_candidates, seed)
+    return idx, method, p_res
+
+
+def centre_factor(kx, kw, XC, WC):
+    """``(L, jitter, condition)``: the lower Cholesky factor of the centres' Gram ``K_CC`` (jitter fallback)."""
     KCC = _product_gram(kx, kw, XC, WC, XC, WC)
     KCC = 0.5 * (KCC + KCC.T)
     (L, _), kcc_jitter = cholesky_with_jitter(KCC, what="the centres' Gram matrix K_CC")
     L = np.tril(L)
-    cond_kcc = _condition(L, KCC + kcc_jitter * np.eye(M))
-    del KCC
+    return L, kcc_jitter, _condition(L, KCC + kcc_jitter * np.eye(XC.shape[0]))
 
-    # streaming pass: F = Phi^T Phi, B = Phi^T [Y, g(Y)], Q = G_{X_C Y} Phi (F, B of held-out rows apart)
+
+def held_out_rows(m: int, betas, validation_fraction: float, seed: int):
+    """``(grid, held)``: the candidate ridges (or ``None``) and the seeded hold-out mask over the ``m`` rows."""
     grid = None if betas is None else [float(check_positive(b, "betas", strict=False)) for b in betas]
     held = np.zeros(m, dtype=bool)
     if grid is not None and len(grid) > 1:
@@ -425,19 +470,28 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
             raise ValueError(f"validation_fraction must leave 1 to {m - 1} of the {m} samples held out; "
                              f"got {validation_fraction!r}")
         held[np.random.default_rng([seed, 1]).choice(m, n_v, replace=False)] = True
-    V = Y if Gv is None else np.hstack([Y, Gv])
-    F = [np.zeros((M, M), order="F"), np.zeros((M, M), order="F")]          # [fit rows, held-out rows]
-    B = [np.zeros((M, V.shape[1])), np.zeros((M, V.shape[1]))]
-    Q = np.zeros((M, M))
-    QY = None if rr is None else np.zeros((M, M))                          # G_{Y_C Y} Phi (reduced rank)
-    YC = Y[idx]
-    tr_g = tr_phi = 0.0
-    n_zero = 0
-    rows = _rows_per_block(M, block_elements)
-    for s in range(0, m, rows):
+    return grid, held
+
+
+def new_accumulators(M: int, q: int, reduced: bool) -> dict:
+    """Zero accumulators of the pass: ``F`` and ``B`` (fit rows, held-out rows), ``Q``, ``QY``, traces, zeros."""
+    return {"F": [np.zeros((M, M), order="F"), np.zeros((M, M), order="F")],
+            "B": [np.zeros((M, q)), np.zeros((M, q))], "Q": np.zeros((M, M)),
+            "QY": np.zeros((M, M)) if reduced else None, "tr_g": 0.0, "tr_phi": 0.0, "n_zero": 0}
+
+
+def accumulate_blocks(acc: dict, kx, kw, L, XC, WC, YC, X, W, V, Y, held, rows: int) -> dict:
+    """Add the rows ``X, W, V, Y`` (with their hold-out mask) to the pass's accumulators, ``rows`` at a time.
+
+    ``F += Phi_b^T Phi_b`` (lower triangle, ``dsyrk``), ``B += Phi_b^T V_b`` (fit and held-out rows
+    apart), ``Q += G_{X_C Y_b} Phi_b``, ``QY += G_{Y_C Y_b} Phi_b`` (reduced rank), and the traces of
+    ``G`` and ``Phi Phi^T``; ``Phi_b^T = L^{-1} K_{C b}``.
+    """
+    F, B = acc["F"], acc["B"]
+    for s in range(0, X.shape[0], rows):
         sl = slice(s, s + rows)
         K = _product_gram(kx, kw, XC, WC, X[sl], W[sl])                       # (M, b) = K_Cb
-        n_zero += K.size - int(np.count_nonzero(K))
+        acc["n_zero"] += K.size - int(np.count_nonzero(K))
         PhiT = sla.solve_triangular(L, K, lower=True, check_finite=False)     # L^{-1} K_Cb
         h = held[sl]
         for part, cols in ((0, ~h), (1, h)) if h.any() else ((0, slice(None)),):
@@ -445,22 +499,22 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
             if Pc.shape[1]:
                 F[part] = sla.blas.dsyrk(1.0, Pc, beta=1.0, c=F[part], lower=1, overwrite_c=1)
                 B[part] += Pc @ V[sl][cols]
-        Q += kx.gram(XC, Y[sl]) @ PhiT.T
-        if QY is not None:
-            QY += kx.gram(YC, Y[sl]) @ PhiT.T
-        tr_g += float(np.sum(np.asarray(kx.diag(X[sl])) * np.asarray(kw.diag(W[sl]))))
-        tr_phi += float(np.einsum("ij,ij->", PhiT, PhiT))
-    F = [np.tril(f) + np.tril(f, -1).T for f in F]
-    validation = {}
-    if held.any():
-        beta, validation = _hold_out_beta(F[0], B[0][:, : Y.shape[1]], m - int(held.sum()), grid, L, kx, kw,
-                                          XC, WC, X[held], W[held], Y[held], block_elements)
-    elif grid is not None:
-        beta = grid[0]
-    F, B = F[0] + F[1], B[0] + B[1]
-    t2 = time.perf_counter()
+        acc["Q"] += kx.gram(XC, Y[sl]) @ PhiT.T
+        if acc["QY"] is not None:
+            acc["QY"] += kx.gram(YC, Y[sl]) @ PhiT.T
+        acc["tr_g"] += float(np.sum(np.asarray(kx.diag(X[sl])) * np.asarray(kw.diag(W[sl]))))
+        acc["tr_phi"] += float(np.einsum("ij,ij->", PhiT, PhiT))
+    return acc
 
-    S = F
+
+def solve_system(acc, beta, L, kx, YC, rr, *, n_y, has_observables, centers, m, method, p_res, kcc,
+                 validation, times) -> NystromFit:
+    """The :class:`NystromFit` from the pass's accumulators: factor ``S = F + m beta I``, then ``C``, ``P``, ``A``."""
+    t0, t1, t2 = times
+    XC, WC, idx = centers
+    M = idx.size
+    S = np.tril(acc["F"][0]) + np.tril(acc["F"][0], -1).T + (np.tril(acc["F"][1]) + np.tril(acc["F"][1], -1).T)
+    B, Q = acc["B"][0] + acc["B"][1], acc["Q"]
     S[np.diag_indices(M)] += m * beta
     (Ls, _), jitter = cholesky_with_jitter(S, what="the Nyström system Phi^T Phi + m beta I")
     Ls = np.tril(Ls)
@@ -470,7 +524,7 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
     if rr is None:
         Sinv = lambda Z: sla.cho_solve((Ls, True), Z, check_finite=False)    # noqa: E731
     else:
-        rr_fit = reduced_rank_nystrom(Ls, QY, kx.gram(YC), rr)
+        rr_fit = reduced_rank_nystrom(Ls, acc["QY"], kx.gram(YC), rr)
         Vr = rr_fit.right
         Sinv = lambda Z: Vr @ (Vr.T @ Z)                                       # noqa: E731
         factors = (np.ascontiguousarray(Q @ Vr), np.ascontiguousarray(Lt(Vr)))  # P = (Q V_r)(L^{-T} V_r)^T
@@ -480,15 +534,40 @@ def nystrom_fit(X, W, Y, kx, kw, beta: float, n_centers: int | None = None, seed
     A = Lt(Sinv(Linv))
     A = 0.5 * (A + A.T)
     t3 = time.perf_counter()
-    n_y = Y.shape[1]
+    tr_g, tr_phi = acc["tr_g"], acc["tr_phi"]
     return NystromFit(
         centers_x=XC, centers_w=WC, center_indices=np.asarray(idx, dtype=np.intp), C=np.ascontiguousarray(R[:, :n_y].T),
-        P=np.ascontiguousarray(PT.T), A=A, readouts=None if Gv is None else np.ascontiguousarray(R[:, n_y:]),
-        kcc_factor=L, system_factor=Ls, regularization=beta, jitter=float(jitter), kcc_jitter=float(kcc_jitter),
+        P=np.ascontiguousarray(PT.T), A=A, readouts=np.ascontiguousarray(R[:, n_y:]) if has_observables else None,
+        kcc_factor=L, system_factor=Ls, regularization=beta, jitter=float(jitter), kcc_jitter=float(kcc[0]),
         pivot_residual=p_res, trace_residual=float(1.0 - tr_phi / tr_g) if tr_g > 0 else float("nan"),
-        condition_kcc=cond_kcc, condition_system=cond_s, kmc_sparsity=n_zero / float(m * M), n_samples=m,
+        condition_kcc=kcc[1], condition_system=cond_s, kmc_sparsity=acc["n_zero"] / float(m * M), n_samples=m,
         method=method, validation=validation, reduced_rank=rr_fit, propagator_factors=factors,
         timings={"centers_s": t1 - t0, "pass_s": t2 - t1, "solve_s": t3 - t2, "total_s": t3 - t0})
+
+
+def hold_out_coefficients(F, B, m_fit: int, grid) -> np.ndarray:
+    """``[c_1 .. c_k]``, ``c = (F + m_fit beta I)^{-1} B`` for each ridge of ``grid``: ``(M, n_y k)``."""
+    M = F.shape[0]
+    coefs = []
+    for b in grid:
+        S = F.copy()
+        S[np.diag_indices(M)] += m_fit * b
+        (Ls, _), _ = cholesky_with_jitter(S, what="the Nyström system of the hold-out fit")
+        coefs.append(sla.cho_solve((Ls, True), B, check_finite=False))
+    return np.hstack(coefs)
+
+
+def held_out_squares(Cs, n_grid: int, L, kx, kw, XC, WC, Xh, Wh, Yh, rows: int) -> np.ndarray:
+    """Sum of squared one-step errors of each ridge's fit on the held-out rows ``(Xh, Wh, Yh)``: ``(n_grid,)``."""
+    n_y = Yh.shape[1]
+    sq = np.zeros(n_grid)
+    for s in range(0, Xh.shape[0], rows):
+        sl = slice(s, s + rows)
+        PhiT = sla.solve_triangular(L, _product_gram(kx, kw, XC, WC, Xh[sl], Wh[sl]), lower=True,
+                                    check_finite=False)
+        pred = (PhiT.T @ Cs).reshape(-1, n_grid, n_y)
+        sq += np.sum((pred - Yh[sl][:, None, :]) ** 2, axis=(0, 2))
+    return sq
 
 
 def _hold_out_beta(F, B, m_fit, grid, L, kx, kw, XC, WC, Xh, Wh, Yh, block_elements):
@@ -497,23 +576,14 @@ def _hold_out_beta(F, B, m_fit, grid, L, kx, kw, XC, WC, Xh, Wh, Yh, block_eleme
     Fitted on the other ``m_fit`` rows (``F``, ``B``): ``c = (F + m_fit beta I)^{-1} B`` predicts
     ``Phi_h c``; the held-out features are recomputed in one pass over those rows only.
     """
-    M, n_y = F.shape[0], B.shape[1]
-    coefs = []
-    for b in grid:
-        S = F.copy()
-        S[np.diag_indices(M)] += m_fit * b
-        (Ls, _), _ = cholesky_with_jitter(S, what="the Nyström system of the hold-out fit")
-        coefs.append(sla.cho_solve((Ls, True), B, check_finite=False))
-    Cs = np.hstack(coefs)                                                     # (M, n_y * len(grid))
-    sq = np.zeros(len(grid))
-    rows = _rows_per_block(M, block_elements)
-    for s in range(0, Xh.shape[0], rows):
-        sl = slice(s, s + rows)
-        PhiT = sla.solve_triangular(L, _product_gram(kx, kw, XC, WC, Xh[sl], Wh[sl]), lower=True,
-                                    check_finite=False)
-        pred = (PhiT.T @ Cs).reshape(-1, len(grid), n_y)
-        sq += np.sum((pred - Yh[sl][:, None, :]) ** 2, axis=(0, 2))
-    rmse = np.sqrt(sq / max(Xh.shape[0], 1))
+    Cs = hold_out_coefficients(F, B, m_fit, grid)
+    sq = held_out_squares(Cs, len(grid), L, kx, kw, XC, WC, Xh, Wh, Yh, rows_per_block(F.shape[0], block_elements))
+    return ridge_scores(grid, sq, Xh.shape[0])
+
+
+def ridge_scores(grid, sq, n_held: int):
+    """``(best ridge, {ridge: RMSE})`` from the held-out sums of squares."""
+    rmse = np.sqrt(sq / max(n_held, 1))
     return float(grid[int(np.argmin(rmse))]), {float(b): float(e) for b, e in zip(grid, rmse)}
 
 
@@ -532,10 +602,8 @@ def nystrom_readout(fit: NystromFit, X, W, values, kx, kw, block_elements: int =
                          f"for {X.shape[0]} samples")
     L, M = fit.kcc_factor, fit.n_centers
     B = np.zeros((M, G.shape[1]))
-    rows = _rows_per_block(M, block_elements)
-    for s in range(0, X.shape[0], rows):
-        sl = slice(s, s + rows)
-        K = _product_gram(kx, kw, fit.centers_x, fit.centers_w, X[sl], W[sl])
+    for sl, Xb, Wb in _data_blocks(X, W, rows_per_block(M, block_elements)):
+        K = _product_gram(kx, kw, fit.centers_x, fit.centers_w, Xb, Wb)
         B += sla.solve_triangular(L, K, lower=True, check_finite=False) @ G[sl]
     Z = sla.cho_solve((fit.system_factor, True), B, check_finite=False)
     return sla.solve_triangular(L, Z, lower=True, trans="T", check_finite=False)
@@ -553,10 +621,25 @@ def nystrom_coefficients(fit: NystromFit, X, W, Xq, Wq, kx, kw,
     U = sla.solve_triangular(fit.kcc_factor, kq, lower=True, check_finite=False)
     U = sla.cho_solve((fit.system_factor, True), U, check_finite=False)        # S^{-1} L^{-1} k_C
     out = np.empty((Xq.shape[0], X.shape[0]))
-    rows = _rows_per_block(fit.n_centers, block_elements)
-    for s in range(0, X.shape[0], rows):
-        sl = slice(s, s + rows)
+    for sl, Xb, Wb in _data_blocks(X, W, rows_per_block(fit.n_centers, block_elements)):
         PhiT = sla.solve_triangular(fit.kcc_factor, _product_gram(kx, kw, fit.centers_x, fit.centers_w,
-                                                                 X[sl], W[sl]), lower=True, check_finite=False)
+                                                                 Xb, Wb), lower=True, check_finite=False)
         out[:, sl] = U.T @ PhiT
     return out
+
+
+def _data_blocks(X, W, rows: int):
+    """``(slice, X block, W block)`` of ``rows`` rows; lazy (dask) data are read one chunk at a time."""
+    if isinstance(X, np.ndarray):
+        for s in range(0, X.shape[0], rows):
+            sl = slice(s, s + rows)
+            yield sl, X[sl], W[sl]
+        return
+    import dask
+
+    start = 0
+    for k in X.chunks[0]:
+        Xc, Wc = dask.compute(X[start:start + k], W[start:start + k], scheduler="sync")
+        for s in range(0, k, rows):
+            yield slice(start + s, start + min(s + rows, k)), Xc[s:s + rows], Wc[s:s + rows]
+        start += k

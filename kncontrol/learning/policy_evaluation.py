@@ -252,8 +252,8 @@ class PolicyEvaluation:
         # probes from the training data (solver="nystrom": all of it, not only the centres)
         Xd, Wd, _ = self.estimate_.data
         m = Xd.shape[0]
-        Vp = Wd[rng.choice(m, min(n_policies, m), replace=False)]
-        Xp = Xd[rng.choice(m, min(n_states, m), replace=False)]
+        Vp = np.asarray(Wd[rng.choice(m, min(n_policies, m), replace=False)])     # lazy data: read these rows
+        Xp = np.asarray(Xd[rng.choice(m, min(n_states, m), replace=False)])
         gaps = []
         with np.errstate(over="ignore", invalid="ignore"):
             for v in Vp:
@@ -291,7 +291,7 @@ class PolicyEvaluation:
             # u = Psi(x) v: Theta u(Y | v) = (Theta Psi(Y)) v, with Theta Psi(Y) computed once per family
             # (solver="nystrom": A K_mC^T Psi(Y), one pass over the data, or kept from the fit's pass)
             cache = est.cache.get("action_readout")
-            if cache is None or cache[0] is not family:
+            if cache is None or (cache[0] is not family and cache[0].to_dict() != family.to_dict()):
                 psi = family.basis_values(est.successors)                # (m, n_a, n_params)
                 th = est.readout(psi.reshape(psi.shape[0], -1)).reshape((-1,) + psi.shape[1:])
                 cache = est.cache["action_readout"] = (family, None, th)

@@ -25,10 +25,11 @@ SOLVERS = _nystrom.SOLVERS
 class _Solver(NamedTuple):
     fit: object
     reduced_rank: bool
+    streams: bool          # fits lazy data (a reduction over their chunks)
 
 
-_TABLE = {"dense": _Solver(fit_dense, True), "nystrom": _Solver(fit_nystrom, True),
-          "sparse": _Solver(fit_sparse, False)}
+_TABLE = {"dense": _Solver(fit_dense, True, False), "nystrom": _Solver(fit_nystrom, True, True),
+          "sparse": _Solver(fit_sparse, False, False)}
 
 
 def resolve(solver: str, m: int) -> str:
@@ -52,5 +53,16 @@ def check_options(name: str, options: dict, owner: str) -> None:
 
 
 def fit(name: str, problem: Problem) -> Estimate:
-    """The estimate of solver ``name`` (``"dense"``, ``"nystrom"`` or ``"sparse"``) for ``problem``."""
+    """The estimate of solver ``name`` (``"dense"``, ``"nystrom"`` or ``"sparse"``) for ``problem``.
+
+    Lazy data (:meth:`~kncontrol.Snapshots.open`) and ``dask=`` need a solver that streams (``"nystrom"``).
+    """
+    if (problem.lazy or problem.executor is not None) and not _TABLE[name].streams:
+        streaming = [k for k, v in _TABLE.items() if v.streams]
+        raise ValueError(f"{problem.owner}: lazy snapshots (a zarr store) and dask= need solver in {streaming}, "
+                         f"which streams over the data's chunks; got solver={name!r}"
+                         + ("" if problem.lazy else " with in-memory snapshots"))
+    if problem.executor is not None and not problem.lazy:
+        raise ValueError(f"{problem.owner}: dask= runs the pass over lazy snapshots (Snapshots.open of a zarr "
+                         f"store); got in-memory snapshots and dask={problem.executor!r}")
     return _TABLE[name].fit(problem)

@@ -54,6 +54,23 @@ class Problem:
     input_name: str
     family: object = None
     multistep: object = None
+    #: where the pass over lazy data runs: ``None`` (an active ``distributed.Client``, else in process),
+    #: a scheduler address or a ``distributed.Client`` (``fit(..., dask=...)``)
+    executor: object = None
+
+    @property
+    def lazy(self) -> bool:
+        """The data are lazy (dask arrays over a store, from :meth:`Snapshots.open`)."""
+        return not isinstance(self.X, np.ndarray)
+
+    def rows(self, idx=None) -> tuple:
+        """``(X, W, Y)`` at the rows ``idx`` (all rows: ``None``) in memory; lazy data are read."""
+        arrays = (self.X, self.W, self.Y) if idx is None else (self.X[idx], self.W[idx], self.Y[idx])
+        if not self.lazy:
+            return arrays
+        import dask
+
+        return dask.compute(*arrays, scheduler="sync")
 
     @property
     def auto_regularization(self) -> bool:

@@ -87,14 +87,13 @@ def search(problem: Problem, factors) -> Selection:
         kx, kw = candidates[0]
         return Selection(kx, kw, float(opt["regularization"]), None,
                          "multistep" if multistep is not None else "none")
-    X, W, Y = problem.X, problem.W, problem.Y
-    m = X.shape[0]
+    m, idx = problem.X.shape[0], None
     if opt["selection_subsample"] and m > opt["selection_subsample"]:
         # The leave-one-out search costs O(m^3) per candidate; run it on a
         # seeded subsample and refit on all data with the chosen scales.
         idx = np.sort(np.random.default_rng(opt["seed"]).choice(m, opt["selection_subsample"], replace=False))
-        X, W, Y = X[idx], W[idx], Y[idx]
-        m = X.shape[0]
+    X, W, Y = problem.rows(idx)
+    m = X.shape[0]
     regs = list(opt["regularization_grid"]) if auto_reg else [float(opt["regularization"])]
     selection = []
 

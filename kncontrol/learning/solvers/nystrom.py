@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kncontrol.learning import nystrom as ny
+from kncontrol.learning import streaming
 from kncontrol.learning.solvers.base import Problem, PropagatorEstimate, Selection
 from kncontrol.learning.solvers.dense import search
 
@@ -88,11 +89,24 @@ def fit_nystrom(problem: Problem) -> NystromEstimate:
     opt, family, owner = problem.options, problem.family, problem.owner
     m = X.shape[0]
     M = min(m, ny.DEFAULT_N_CENTERS if opt["n_centers"] is None else int(opt["n_centers"]))
-    # the readout of the family's basis (the observable action cost) in the same pass over the data
-    basis = family.basis_values(Y) if family is not None and family.linear_in_params else None
-    fit = ny.nystrom_fit(X, W, Y, kx, kw, sel.regularization, n_centers=M, seed=problem.seed,
-                         observables=None if basis is None else basis.reshape(m, -1),
-                         betas=_betas(problem, sel), reduced_rank=opt["rank"] if opt["reduced_rank"] else None)
+    linear = family is not None and family.linear_in_params
+    rr = opt["rank"] if opt["reduced_rank"] else None
+    if problem.lazy:
+        if opt["rank"] is not None and not opt["reduced_rank"]:
+            raise ValueError(f"{owner}: rank={opt['rank']} without reduced_rank factorises the state kernel on all "
+                             "successors at once; with lazy snapshots use reduced_rank=True (or rank=None)")
+        # the family's basis is evaluated chunk by chunk, in the pass
+        fit = streaming.nystrom_fit_chunks(X, W, Y, kx, kw, sel.regularization, n_centers=M, seed=problem.seed,
+                                           observables=streaming.FamilyBasis(family) if linear else None,
+                                           betas=_betas(problem, sel), reduced_rank=rr, executor=problem.executor)
+        basis_shape = family.basis_values(np.zeros((1, X.shape[1]))).shape[1:] if linear else None
+    else:
+        # the readout of the family's basis (the observable action cost) in the same pass over the data
+        basis = family.basis_values(Y) if linear else None
+        basis_shape = None if basis is None else basis.shape[1:]
+        fit = ny.nystrom_fit(X, W, Y, kx, kw, sel.regularization, n_centers=M, seed=problem.seed,
+                             observables=None if basis is None else basis.reshape(m, -1),
+                             betas=_betas(problem, sel), reduced_rank=rr)
     idx = fit.center_indices
     if fit.jitter > 0 or fit.kcc_jitter > 0:
         warnings.warn(f"{owner} (solver='nystrom'): jitter {fit.kcc_jitter:.3g} on K_CC and "
@@ -115,10 +129,10 @@ def fit_nystrom(problem: Problem) -> NystromEstimate:
                       f"(condition number {fit.condition_system:.2e}); consider a larger regularization",
                       RuntimeWarning, stacklevel=5)
     est = NystromEstimate(
-        state_kernel=kx, input_kernel=kw, X=X[idx], W=W[idx], Y=Y[idx], C=fit.C, P=fit.P, A=fit.A, nystrom=fit,
+        state_kernel=kx, input_kernel=kw, X=fit.centers_x, W=fit.centers_w, Y=ny.take_rows((Y,), idx)[0], C=fit.C, P=fit.P, A=fit.A, nystrom=fit,
         all_data=(X, W, Y), regularization=fit.regularization + fit.jitter / m, jitter=fit.jitter + fit.kcc_jitter,
         condition=fit.condition_system, sparsity=fit.kmc_sparsity, selection=sel.with_regularization(fit.regularization),
         reduced_rank=fit.reduced_rank, propagator_factors=factors, rank_residual=residual)
-    if basis is not None:
-        est.cache["action_readout"] = (family, None, fit.readouts.reshape((idx.size,) + basis.shape[1:]))
+    if basis_shape is not None:
+        est.cache["action_readout"] = (family, None, fit.readouts.reshape((idx.size,) + basis_shape))
     return est
