@@ -22,13 +22,20 @@ so ``cost_rel_error_lifted`` is measured only up to ``--sparse-lifted-max`` snap
 fails (a CG solve that does not converge, a time-out after ``--row-timeout`` seconds) is recorded
 with its ``error``.
 
+``nystrom-dask`` rows: the snapshots are sampled onto disk in chunks of 10^5 rows
+(``sample_snapshots(..., out=...)``, a zarr store), opened lazily, and fitted by the streamed Nyström
+fit over a ``LocalCluster`` of 2 one-thread worker processes (``fit(..., dask=client)``); besides the
+row's own ``peak_rss_mb`` they record each worker's (``peak_rss_mb_workers``), the store's size and the
+fit's ``nystrom.timings`` (``chunk_s_median``: one chunk's share of the pass; ``partial_mb``: the size of
+one worker's partial sum, which is all the reduction sends).
+
 The evaluation's arithmetic: the lifted recursion runs, per chunk of 48 policies sharing the union
 ``U`` of their policy-kernel supports, ``L <- L P_UU`` with ``48 (n_x + n_a)`` rows, and ``L B^0``
 for the ``n_0`` states: ``2 (n_x + n_a)(|U|^2 / n_0 + |U|)`` flops per (policy, state, step)
 (``lifted_flops_per_pss``), compared with a measured single-thread GEMM rate (``gemm_gflops``).
 
 Usage: ``python comparisons/benchmarks/scale.py [--json] [--plants cstr,quadruple_tank]
-[--sizes 1000,10000,30000,100000] [--solvers dense,nystrom,sparse] [--n-centers 1000] [--figure PATH]
+[--sizes 1000,10000,30000,100000] [--solvers dense,nystrom,sparse,nystrom-dask] [--n-centers 1000] [--figure PATH]
 [--save-json PATH] [--from-json PATH] [--no-regret] [--row-timeout 1800] [--sparse-lifted-max 3000]
 [--reduced-rank R]``
 """
@@ -47,7 +54,8 @@ from pathlib import Path
 import numpy as np
 
 PLANTS = ("cstr", "quadruple_tank")
-SOLVERS = ("dense", "nystrom", "sparse")
+SOLVERS = ("dense", "nystrom", "sparse", "nystrom-dask")
+DASK_WORKERS, DASK_CHUNK = 2, 100_000       # nystrom-dask rows: a LocalCluster of 2 one-thread workers
 SIZES = (1000, 10_000, 30_000, 100_000)
 DENSE_MAX = 10_000                      # dense rows only up to here (m^2 memory, m^3 time)
 N_POLICIES, N_STATES, EVAL_STEPS = 1000, 50, 25
@@ -125,20 +133,23 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     p, f, cost = pb.plant, pb.family, pb.cost
     row = {"plant": plant, "solver": solver, "m": int(m), "n_states": p.n_states, "n_params": f.n_params,
            "load_before": os.getloadavg()[0]}
-    t = time.perf_counter()
-    data = sample_snapshots(p, f, m, seed=seed)
-    row["sample_s"] = time.perf_counter() - t
-    t = time.perf_counter()
     rr = {} if reduced_rank is None else {"rank": int(reduced_rank), "reduced_rank": True}
-    model = KoopmanNemytskii(solver=solver, n_centers=n_centers, **rr).fit(data, family=f)
+    if solver == "nystrom-dask":
+        model = _dask_fit(row, p, f, m, seed, n_centers, rr)
+    else:
+        t = time.perf_counter()
+        data = sample_snapshots(p, f, m, seed=seed)
+        row["sample_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        model = KoopmanNemytskii(solver=solver, n_centers=n_centers, **rr).fit(data, family=f)
+        row["fit_s"] = time.perf_counter() - t
     row["reduced_rank"] = reduced_rank
-    row["fit_s"] = time.perf_counter() - t
     row["fit_peak_rss_mb"] = _rss_mb()
     fi = model.fit_info_
     row.update(state_scale=fi.state_scale, input_scale=fi.input_scale, regularization=fi.regularization,
                condition_number=fi.condition_number, n_centers=int(getattr(model, "n_centers_", model.n_samples_)),
                smoothness=float(model.state_kernel_.smoothness))
-    if solver == "nystrom":
+    if solver in ("nystrom", "nystrom-dask"):
         row["nystrom"] = model.nystrom_.to_dict()
     if solver == "sparse":
         row["sparse"] = model.sparse_.to_dict()
@@ -190,6 +201,42 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     return row
 
 
+def _worker_peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _dask_fit(row: dict, p, f, m: int, seed: int, n_centers, rr: dict):
+    """``nystrom-dask``: the snapshots sampled onto disk (a zarr store, chunks of ``DASK_CHUNK`` rows), then
+    the streamed Nyström fit over a ``LocalCluster`` of ``DASK_WORKERS`` one-thread worker processes.
+
+    ``fit_s`` is the fit alone (the cluster is up before it); ``peak_rss_mb_workers`` each worker's peak
+    RSS after the fit; ``store_mb`` the store's size on disk.
+    """
+    import tempfile
+
+    from distributed import Client, LocalCluster
+
+    from kncontrol import KoopmanNemytskii, sample_snapshots
+
+    folder = Path(tempfile.mkdtemp(prefix="kncontrol-scale-"))
+    t = time.perf_counter()
+    data = sample_snapshots(p, f, m, seed=seed, out=folder / "snapshots", chunk=DASK_CHUNK)
+    row["sample_s"] = time.perf_counter() - t
+    row["store_mb"] = sum(q.stat().st_size for q in data.path.rglob("*") if q.is_file()) / 2.0 ** 20
+    row["chunk"], row["dask_workers"] = DASK_CHUNK, DASK_WORKERS
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with LocalCluster(n_workers=DASK_WORKERS, threads_per_worker=1, processes=True, dashboard_address=None,
+                      env=env) as cluster, Client(cluster) as client:
+        t = time.perf_counter()
+        model = KoopmanNemytskii(solver="nystrom", n_centers=n_centers, **rr).fit(data, family=f, dask=client)
+        row["fit_s"] = time.perf_counter() - t
+        row["peak_rss_mb_workers"] = sorted(client.run(_worker_peak_rss_mb).values())
+    import shutil
+
+    shutil.rmtree(folder, ignore_errors=True)
+    return model
+
+
 def _child(args: list[str], timeout: float | None = None) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     try:
@@ -213,7 +260,7 @@ def figure(rows: list[dict], path: str) -> None:
 
     ok = [r for r in rows if "error" not in r]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    styles = {"dense": ("o", "-"), "nystrom": ("s", "--"), "sparse": ("^", "-.")}
+    styles = {"dense": ("o", "-"), "nystrom": ("s", "--"), "sparse": ("^", "-."), "nystrom-dask": ("D", ":")}
     for ip, plant in enumerate(sorted({r["plant"] for r in ok})):
         col = f"C{ip}"
         for solver in SOLVERS:

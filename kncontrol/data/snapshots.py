@@ -328,6 +328,8 @@ class Snapshots:
         False
         """
         path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such snapshot store or file")
         if path.is_dir():
             from kncontrol.data.store import open_store
 

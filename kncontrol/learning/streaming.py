@@ -138,18 +138,19 @@ def add_partials(a: dict, b: dict) -> dict:
         a["QY"] += b["QY"]
     for k in ("tr_g", "tr_phi", "n_zero"):
         a[k] += b[k]
-    a["chunk_s"] = a.get("chunk_s", []) + b.get("chunk_s", [])
+    for k in ("chunk_s", "chunk_cpu_s"):
+        a[k] = a.get(k, []) + b.get(k, [])
     return a
 
 
 def _chunk_share(X, W, Y, held, consts) -> dict:
     """One chunk's share of the pass, from zero (runs on a worker)."""
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     kx, kw, L, XC, WC, YC, basis, q, reduced, rows = consts
     V = Y if basis is None else np.hstack([Y, basis(Y)])
     acc = ny.accumulate_blocks(ny.new_accumulators(XC.shape[0], q, reduced), kx, kw, L, XC, WC, YC, X, W, V, Y,
                                held, rows)
-    acc["chunk_s"] = [time.perf_counter() - t]
+    acc["chunk_s"], acc["chunk_cpu_s"] = [time.perf_counter() - t], [time.process_time() - c]
     return acc
 
 
@@ -168,14 +169,15 @@ def _reduce_local(X, W, Y, held, consts) -> dict:
 
     kx, kw, L, XC, WC, YC, basis, q, reduced, rows = consts
     acc = ny.new_accumulators(XC.shape[0], q, reduced)
-    acc["chunk_s"] = []
+    acc["chunk_s"], acc["chunk_cpu_s"] = [], []
     b = _bounds(X)
     for s, e in zip(b[:-1], b[1:]):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         Xc, Wc, Yc = dask.compute(X[s:e], W[s:e], Y[s:e], scheduler="sync")
         V = Yc if basis is None else np.hstack([Yc, basis(Yc)])
         ny.accumulate_blocks(acc, kx, kw, L, XC, WC, YC, Xc, Wc, V, Yc, held[s:e], rows)
         acc["chunk_s"].append(time.perf_counter() - t)
+        acc["chunk_cpu_s"].append(time.process_time() - c)
     return acc
 
 
@@ -226,8 +228,8 @@ def nystrom_fit_chunks(X, W, Y, kx, kw, beta: float, *, n_centers: int, seed: in
 
     ``observables`` is a function ``Y_chunk -> g(Y_chunk)`` (e.g. :class:`FamilyBasis`), evaluated chunk
     by chunk; ``executor`` is ``fit``'s ``dask=`` (:func:`client_for`). ``timings`` gains ``chunks``,
-    ``chunk_s_median`` (one chunk's share of the pass, on one core), ``partial_mb`` (one share's size)
-    and ``workers``.
+    ``chunk_s_median`` and ``chunk_cpu_s_median`` (one chunk's share of the pass: wall and CPU seconds, on
+    one core), ``partial_mb`` (one share's size) and ``workers``.
     """
     t0 = time.perf_counter()
     m = X.shape[0]
@@ -258,5 +260,6 @@ def nystrom_fit_chunks(X, W, Y, kx, kw, beta: float, *, n_centers: int, seed: in
                           validation=validation, times=(t0, t1, t2))
     share_mb = sum(a.nbytes for a in acc["F"] + acc["B"] + [acc["Q"]] + ([] if acc["QY"] is None else [acc["QY"]]))
     extra = {"chunks": float(len(acc["chunk_s"])), "chunk_s_median": float(np.median(acc["chunk_s"])),
+             "chunk_cpu_s_median": float(np.median(acc["chunk_cpu_s"])),
              "partial_mb": share_mb / 2.0 ** 20, "workers": float(n_workers)}
     return dataclasses.replace(fit, timings={**fit.timings, **extra})
