@@ -198,6 +198,10 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     else:
         row["regret"] = None
     row["peak_rss_mb"] = _rss_mb()
+    if "store_path" in row:
+        import shutil
+
+        shutil.rmtree(row.pop("store_path"), ignore_errors=True)
     return row
 
 
@@ -207,7 +211,8 @@ def _worker_peak_rss_mb() -> float:
 
 def _dask_fit(row: dict, p, f, m: int, seed: int, n_centers, rr: dict):
     """``nystrom-dask``: the snapshots sampled onto disk (a zarr store, chunks of ``DASK_CHUNK`` rows), then
-    the streamed Nyström fit over a ``LocalCluster`` of ``DASK_WORKERS`` one-thread worker processes.
+    the streamed Nyström fit over a ``LocalCluster`` of ``DASK_WORKERS`` one-thread worker processes. The
+    store stays until the row ends (the fitted model reads its rows: probes, the cost ensemble's refits).
 
     ``fit_s`` is the fit alone (the cluster is up before it); ``peak_rss_mb_workers`` each worker's peak
     RSS after the fit; ``store_mb`` the store's size on disk.
@@ -231,9 +236,7 @@ def _dask_fit(row: dict, p, f, m: int, seed: int, n_centers, rr: dict):
         model = KoopmanNemytskii(solver="nystrom", n_centers=n_centers, **rr).fit(data, family=f, dask=client)
         row["fit_s"] = time.perf_counter() - t
         row["peak_rss_mb_workers"] = sorted(client.run(_worker_peak_rss_mb).values())
-    import shutil
-
-    shutil.rmtree(folder, ignore_errors=True)
+    row["store_path"] = str(folder)           # removed at the end of the row: the model reads its data
     return model
 
 

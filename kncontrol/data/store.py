@@ -83,10 +83,13 @@ class ChunkWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.group = zarr.open_group(str(self.tmp), mode="w")
         self.fields = dict(fields)
+        rows = min(self.chunk, max(self.n, 1))
+        # every chunk is written (even one equal to the fill value), so that a missing one means a damaged store;
+        # floats fill with NaN, so that a chunk lost later reads as NaN (which the fit refuses), never as data
         self.arrays = {nm: self.group.create_array(nm, shape=(self.n,) if cols is None else (self.n, cols),
-                                                   chunks=(min(self.chunk, max(self.n, 1)),)
-                                                   if cols is None else (min(self.chunk, max(self.n, 1)), cols),
-                                                   dtype=dtype)
+                                                   chunks=(rows,) if cols is None else (rows, cols), dtype=dtype,
+                                                   fill_value=0 if dtype == "i8" else np.nan,
+                                                   config={"write_empty_chunks": True})
                        for nm, (cols, dtype) in self.fields.items()}
         self.written = 0
 
@@ -193,6 +196,13 @@ def open_store(path):
     found = attrs[VERSION_KEY]
     if found != FORMAT_VERSION:
         raise StoreVersionError(path, FORMAT_VERSION, found)
+    zarr, _ = require("opening a zarr snapshot store")
+    group = zarr.open_group(str(path), mode="r")
+    for nm in group.array_keys():
+        arr = group[nm]
+        if arr.nchunks_initialized != arr.nchunks:
+            raise ValueError(f"{path} is damaged: its array {nm!r} has {arr.nchunks_initialized} of its "
+                             f"{arr.nchunks} chunks")
     arrays = {nm: da.from_zarr(str(path), component=nm) for nm in FIELDS if (path / nm).exists()}
     family = None
     if attrs.get("family") is not None:
