@@ -101,6 +101,13 @@ def test_a_half_written_folder_is_not_a_store(tmp_path, pair):
         Snapshots.open(w.tmp)
     w.abort()
     assert not w.tmp.exists()
+    # a store that lost a chunk later (zarr would read it as the fill value) is refused, naming the array
+    path = sample_snapshots(p, f, 30, seed=0, out=tmp_path / "damaged", chunk=10)
+    import shutil
+
+    shutil.rmtree(path.path / "y" / "c" / "1")
+    with pytest.raises(ValueError, match=r"damaged: its array 'y' has 2 of its 3 chunks"):
+        Snapshots.open(path.path)
 
 
 def test_a_store_of_another_version_is_refused(tmp_path, pair):

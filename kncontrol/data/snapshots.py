@@ -15,55 +15,17 @@ from __future__ import annotations
 
 import hashlib
 import json
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Iterator, NamedTuple
 
 import numpy as np
 
-from kncontrol._validation import as_array, as_box, check_finite, check_no_kwargs, check_positive, check_seed
+from kncontrol._validation import as_array, as_box, check_finite, check_no_kwargs, check_positive
 from kncontrol._io import atomic_write
+from kncontrol.data.boxes import METHODS, box_chunks, sample_box  # noqa: F401 - sample_box is public here too
 
-__all__ = ["Snapshots", "Orbit", "sample_snapshots", "sample_open_loop", "sample_trajectories", "sample_box"]
-
-METHODS = ("uniform", "sobol", "halton", "grid")
-
-
-def sample_box(box: np.ndarray, n: int, method: str = "uniform", seed: int | None = 0) -> np.ndarray:
-    """``n`` points in a box (``(d, 2)`` array), by ``method``: uniform, sobol, halton or grid.
-
-    Examples
-    --------
-    >>> pts = sample_box(np.array([[0.0, 1.0], [-2.0, 2.0]]), 4, method="grid")
-    >>> pts.tolist()
-    [[0.0, -2.0], [0.0, 2.0], [1.0, -2.0], [1.0, 2.0]]
-    """
-    box = as_box(box, "box")
-    check_positive(n, "n", integer=True)
-    seed = check_seed(seed)
-    d = box.shape[0]
-    if method == "uniform":
-        u = np.random.default_rng(seed).random((n, d))
-    elif method in ("sobol", "halton"):
-        from scipy.stats import qmc
-
-        eng = qmc.Sobol(d, scramble=True, seed=seed) if method == "sobol" else qmc.Halton(d, scramble=True, seed=seed)
-        with warnings.catch_warnings():  # Sobol balance warning for n not a power of 2
-            warnings.simplefilter("ignore", UserWarning)
-            u = eng.random(n)
-    elif method == "grid":
-        per = int(round(n ** (1.0 / d)))
-        if per ** d != n or per < 2:
-            raise ValueError(
-                f"method='grid' needs n to be a perfect {d}-th power of an integer >= 2 "
-                f"(the grid has the same count per dimension); got n={n}, nearest {max(per, 2) ** d}")
-        axes = [np.linspace(0.0, 1.0, per)] * d
-        u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
-    else:
-        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
-    return box[:, 0] + u * (box[:, 1] - box[:, 0])
-
+__all__ = ["Snapshots", "LazySnapshots", "Orbit", "sample_snapshots", "sample_open_loop", "sample_trajectories", "sample_box"]
 
 class Orbit(NamedTuple):
     """One closed-loop orbit (or a batch of equal-length orbits) of trajectory snapshots.
@@ -110,7 +72,7 @@ class Snapshots:
     meta: dict = field(default_factory=dict)
     orbit: np.ndarray | None = None
     family: Any = field(default=None, compare=False, repr=False)
-    #: the arrays are lazy (dask over a zarr store: :class:`~kncontrol.data.lazy.LazySnapshots`)
+    #: the arrays are lazy (dask over a zarr store: :class:`~kncontrol.data.snapshots.LazySnapshots`)
     lazy: ClassVar[bool] = False
 
     def __post_init__(self):
@@ -310,7 +272,7 @@ class Snapshots:
     def open(cls, path) -> "Snapshots":
         """Open what :meth:`save` wrote: a zarr store lazily (dask arrays over its chunks), an ``.npz`` in memory.
 
-        A zarr store returns :class:`~kncontrol.data.lazy.LazySnapshots` (its :meth:`data_hash` is the
+        A zarr store returns :class:`~kncontrol.data.snapshots.LazySnapshots` (its :meth:`data_hash` is the
         stored one); a store or file of another format version raises :class:`~kncontrol.StoreVersionError`
         (a ``ValueError``) naming the path, the version expected and the one found.
 
@@ -330,11 +292,19 @@ class Snapshots:
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such snapshot store or file")
-        if path.is_dir():
-            from kncontrol.data.store import open_store
+        if not path.is_dir():
+            return cls.load(path)
+        from kncontrol.data.store import read_store
 
-            return open_store(path)
-        return cls.load(path)
+        arrays, attrs = read_store(path)
+        family = None
+        if attrs.get("family") is not None:
+            from kncontrol.policies.family import PolicyFamily
+
+            family = PolicyFamily.from_dict(attrs["family"])
+        return LazySnapshots(x=arrays["x"], v=arrays.get("v"), a=arrays["a"], y=arrays["y"], kind=attrs["kind"],
+                             meta=attrs["meta"], orbit=arrays.get("orbit"), family=family,
+                             stored_hash=attrs["data_hash"], path=path)
 
     # ------------------------------------------------------------- orbits
     def _orbit_slices(self) -> list[tuple[int, int]]:
@@ -423,6 +393,124 @@ class Snapshots:
         return f"Snapshots(n={self.n}, kind={self.kind!r}, n_states={self.x.shape[1]}, n_inputs={w}{extra})"
 
 
+@dataclass(eq=False)
+class LazySnapshots(Snapshots):
+    """Snapshots whose arrays are lazy dask arrays over a zarr store (:meth:`Snapshots.open`).
+
+    ``KoopmanNemytskii(solver="nystrom").fit`` takes them and streams over their chunks
+    (:mod:`kncontrol.learning.streaming`). Their arrays are never read whole here: :meth:`iter_chunks`
+    yields one row chunk at a time, :meth:`check_finite` is a reduction over chunks, and :meth:`data_hash`
+    is the hash stored with the data when they were written (:meth:`verify_hash` recomputes it, chunk by
+    chunk). :meth:`compute` reads everything into in-memory :class:`Snapshots`, for what needs all rows at
+    once (orbits, fill distance). ``stored_hash`` and ``path`` come from the store.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from kncontrol import Snapshots, sample_snapshots
+    >>> from models import cstr
+    >>> s = sample_snapshots(cstr.plant(), cstr.policy_family(2), 250, seed=0)
+    >>> lazy = Snapshots.open(s.save(Path(tempfile.mkdtemp()) / "cstr", format="zarr", chunk=100))
+    >>> lazy.lazy, type(lazy.x).__name__, lazy.row_chunks
+    (True, 'Array', (100, 100, 50))
+    >>> lazy.data_hash() == s.data_hash() == lazy.verify_hash()
+    True
+    >>> bool(np.array_equal(lazy.compute().y, s.y)), lazy.meta == s.meta
+    (True, True)
+    """
+
+    lazy: ClassVar[bool] = True
+    stored_hash: str = ""
+    path: Path | None = None
+
+    def __post_init__(self):
+        n = self.x.shape[0]
+        for nm in ("x", "a", "y") + (("v",) if self.v is not None else ()):
+            arr = getattr(self, nm)
+            if arr.ndim != 2 or arr.shape[0] != n:
+                raise ValueError(f"LazySnapshots.{nm} must be 2-D with {n} rows like x; got shape {arr.shape}")
+            if arr.chunks[0] != self.x.chunks[0]:
+                raise ValueError(f"LazySnapshots.{nm} must be chunked by rows like x; got {arr.chunks[0]}")
+        if self.kind not in ("closed-loop", "open-loop"):
+            raise ValueError(f"kind must be 'closed-loop' or 'open-loop'; got {self.kind!r}")
+        if self.kind == "closed-loop" and self.v is None:
+            raise ValueError("closed-loop snapshots need policy parameters v")
+
+    @property
+    def row_chunks(self) -> tuple:
+        """Rows per chunk (the store's chunks)."""
+        return tuple(int(c) for c in self.x.chunks[0])
+
+    def _fields(self):
+        return [nm for nm in ("x", "v", "a", "y", "orbit") if getattr(self, nm) is not None]
+
+    def iter_chunks(self) -> Iterator[tuple[int, dict]]:
+        """``(start, {field: ndarray})`` for each row chunk in order; one chunk in memory at a time."""
+        import dask
+
+        start = 0
+        fields = self._fields()
+        for k in self.row_chunks:
+            sl = slice(start, start + k)
+            values = dask.compute(*[getattr(self, nm)[sl] for nm in fields], scheduler="sync")
+            yield start, dict(zip(fields, values))
+            start += k
+
+    def check_finite(self) -> "LazySnapshots":
+        import dask
+
+        fields = [nm for nm in ("x", "v", "a", "y") if getattr(self, nm) is not None]
+        bad = dask.compute(*[(~np.isfinite(getattr(self, nm))).sum() for nm in fields], scheduler="sync")
+        for nm, b in zip(fields, bad):
+            if b:
+                raise ValueError(f"snapshots.{nm} must be finite; it contains {int(b)} NaN or inf entries")
+        return self
+
+    def data_hash(self) -> str:
+        """The hash stored with the data (:meth:`Snapshots.data_hash` of the arrays written)."""
+        return self.stored_hash
+
+    def verify_hash(self) -> str:
+        """:meth:`Snapshots.data_hash` recomputed from the store, one chunk at a time."""
+        h = hashlib.sha256()
+        for nm in ("x", "v", "a", "y", "orbit"):
+            arr = getattr(self, nm)
+            if arr is None:
+                continue
+            dtype = np.int64 if nm == "orbit" else np.float64
+            for blk in arr.to_delayed().ravel():
+                h.update(np.ascontiguousarray(blk.compute(scheduler="sync"), dtype=dtype).tobytes())
+        return h.hexdigest()[:16]
+
+    def compute(self) -> Snapshots:
+        """All rows in memory, as plain :class:`Snapshots`."""
+        import dask
+
+        fields = self._fields()
+        values = dict(zip(fields, dask.compute(*[getattr(self, nm) for nm in fields], scheduler="sync")))
+        return Snapshots(values["x"], values.get("v"), values["a"], values["y"], self.kind, dict(self.meta),
+                         orbit=values.get("orbit"), family=self.family)
+
+    def _in_memory_only(self, what: str):
+        raise TypeError(f"{what} needs the snapshots in memory; these are lazy (a zarr store at {self.path}): "
+                        "call .compute() first")
+
+    def fill_distance(self, *args, **kwargs) -> float:
+        self._in_memory_only("fill_distance")
+
+    def orbits(self):
+        self._in_memory_only("orbits")
+
+    def orbit_batch(self, steps=None):
+        self._in_memory_only("orbit_batch")
+
+    def __repr__(self) -> str:
+        w = self.inputs.shape[1]
+        return (f"LazySnapshots(n={self.n}, kind={self.kind!r}, n_states={self.x.shape[1]}, n_inputs={w}, "
+                f"chunks={len(self.row_chunks)}, path={str(self.path)!r})")
+
+
 def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int | None = 0,
                      x_bounds=None, v_bounds=None, clip: bool = True, *, out=None, chunk: int = 100_000,
                      **kwargs) -> Snapshots:
@@ -442,7 +530,7 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
         ``clipped`` (the number of rows whose action was changed).
     out : path, optional
         Write the snapshots to a zarr store there (:meth:`Snapshots.save` with ``format="zarr"``),
-        ``chunk`` rows at a time, and return it opened (:class:`~kncontrol.data.lazy.LazySnapshots`):
+        ``chunk`` rows at a time, and return it opened (:class:`~kncontrol.data.snapshots.LazySnapshots`):
         no more than one chunk is held in memory. The rows are those of the in-memory call with the
         same arguments (the box sampler's stream is drawn chunk by chunk, and the plant is stepped row
         by row), and so is the :meth:`~Snapshots.data_hash`.
@@ -492,40 +580,6 @@ def _closed_loop_meta(plant, family, method, seed, box, clip, n_clipped) -> dict
             "clip": clip, "a_bounds": plant.a_bounds.tolist(), "clipped": n_clipped}
 
 
-def _box_chunks(box: np.ndarray, n: int, method: str, seed, chunk: int) -> Iterator[np.ndarray]:
-    """:func:`sample_box`'s points ``chunk`` rows at a time: the same stream, drawn in pieces."""
-    box = as_box(box, "box")
-    seed = check_seed(seed)
-    d = box.shape[0]
-    if method == "uniform":
-        rng = np.random.default_rng(seed)
-        draw = lambda k: rng.random((k, d))  # noqa: E731
-    elif method in ("sobol", "halton"):
-        from scipy.stats import qmc
-
-        eng = qmc.Sobol(d, scramble=True, seed=seed) if method == "sobol" else qmc.Halton(d, scramble=True, seed=seed)
-
-        def draw(k):
-            with warnings.catch_warnings():  # Sobol balance warning for n not a power of 2
-                warnings.simplefilter("ignore", UserWarning)
-                return eng.random(k)
-    elif method == "grid":
-        per = int(round(n ** (1.0 / d)))
-        if per ** d != n or per < 2:
-            sample_box(box, n, method, seed)                      # its error message
-        axis = np.linspace(0.0, 1.0, per)
-        done = [0]
-
-        def draw(k):
-            idx = np.unravel_index(np.arange(done[0], done[0] + k), (per,) * d)
-            done[0] += k
-            return np.stack([axis[i] for i in idx], axis=-1)
-    else:
-        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
-    for s in range(0, n, chunk):
-        yield box[:, 0] + draw(min(chunk, n - s)) * (box[:, 1] - box[:, 0])
-
-
 def _sample_to_store(plant, family, n, method, seed, box, clip, out, chunk) -> Snapshots:
     """:func:`sample_snapshots` into a zarr store, one chunk at a time; the store, opened."""
     from kncontrol.data import store
@@ -535,7 +589,7 @@ def _sample_to_store(plant, family, n, method, seed, box, clip, out, chunk) -> S
     fields = {"x": (nx, "f8"), "a": (plant.n_actions, "f8"), "y": (nx, "f8"), "v": (family.n_params, "f8")}
     n_clipped, start = 0, 0
     with store.ChunkWriter(out, n, fields, chunk) as w:
-        for Z in _box_chunks(box, n, method, seed, chunk):
+        for Z in box_chunks(box, n, method, seed, chunk):
             X, V = Z[:, :nx], Z[:, nx:]
             A, c = _applied_actions(plant, family, X, V, clip)
             Y = plant.step_unchecked(X, A)

@@ -4,14 +4,15 @@ A store is a zarr (v3) group: one array per field (``x``, ``v``, ``a``, ``y``, a
 trajectory data), chunked by rows, and attributes holding the format version
 (:data:`FORMAT_VERSION`), ``kind``, the provenance ``meta``, the policy family (as
 :meth:`~kncontrol.PolicyFamily.to_dict`) and the :meth:`~kncontrol.data.snapshots.Snapshots.data_hash`
-of the arrays. :func:`open_store` returns :class:`~kncontrol.data.lazy.LazySnapshots` whose arrays
-are dask arrays over the store's chunks; nothing is read until a chunk is used.
+of the arrays. :func:`read_store` gives dask arrays over the store's chunks, which
+:meth:`Snapshots.open <kncontrol.data.snapshots.Snapshots.open>` makes
+:class:`~kncontrol.data.snapshots.LazySnapshots`; nothing is read until a chunk is used.
 
 Writes are atomic. Everything is written into a temporary folder beside the target
 (``.<name>.<pid>.tmp``); the attributes, the last thing written, are what make a store valid, and
 the folder is renamed onto the target only then. A write that fails or is interrupted
 (``KeyboardInterrupt`` included) removes the temporary folder, and the target is left as it was:
-nothing that :func:`open_store` accepts is ever half-written.
+nothing that :func:`read_store` accepts is ever half-written.
 
 zarr and dask are optional: ``pip install 'kncontrol[store]'``.
 """
@@ -28,7 +29,7 @@ import numpy as np
 from kncontrol._validation import check_positive
 from kncontrol.exceptions import StoreVersionError
 
-__all__ = ["FORMAT_VERSION", "FORMATS", "DEFAULT_CHUNK", "ChunkWriter", "open_store", "save_zarr", "require"]
+__all__ = ["FORMAT_VERSION", "FORMATS", "DEFAULT_CHUNK", "ChunkWriter", "read_store", "save_zarr", "require", "check_chunk"]
 
 #: the version of the store layout this kncontrol writes, and the only one it opens
 FORMAT_VERSION = 1
@@ -177,18 +178,15 @@ def _read_attrs(path: Path):
     return attrs if VERSION_KEY in attrs else None
 
 
-def open_store(path):
-    """The :class:`~kncontrol.data.lazy.LazySnapshots` of the store at ``path``.
+def read_store(path) -> tuple[dict, dict]:
+    """``(arrays, attributes)`` of the store at ``path``: dask arrays over its chunks, and its attributes.
 
     A store of another format version raises :class:`~kncontrol.StoreVersionError`; a folder that is
-    no finished kncontrol store (an interrupted write leaves none) raises ``ValueError``.
+    no finished kncontrol store (an interrupted write leaves none), or one missing chunks, ``ValueError``.
+    :meth:`Snapshots.open <kncontrol.data.snapshots.Snapshots.open>` makes them lazy snapshots.
     """
-    from kncontrol.data.lazy import LazySnapshots
-
-    _, da = require("opening a zarr snapshot store")
+    zarr, da = require("opening a zarr snapshot store")
     path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"{path} is not a zarr snapshot store (no such folder)")
     attrs = _read_attrs(path)
     if attrs is None:
         raise ValueError(f"{path} is not a finished kncontrol snapshot store: it has no "
@@ -196,19 +194,10 @@ def open_store(path):
     found = attrs[VERSION_KEY]
     if found != FORMAT_VERSION:
         raise StoreVersionError(path, FORMAT_VERSION, found)
-    zarr, _ = require("opening a zarr snapshot store")
     group = zarr.open_group(str(path), mode="r")
     for nm in group.array_keys():
         arr = group[nm]
         if arr.nchunks_initialized != arr.nchunks:
             raise ValueError(f"{path} is damaged: its array {nm!r} has {arr.nchunks_initialized} of its "
                              f"{arr.nchunks} chunks")
-    arrays = {nm: da.from_zarr(str(path), component=nm) for nm in FIELDS if (path / nm).exists()}
-    family = None
-    if attrs.get("family") is not None:
-        from kncontrol.policies.family import PolicyFamily
-
-        family = PolicyFamily.from_dict(attrs["family"])
-    return LazySnapshots(x=arrays["x"], v=arrays.get("v"), a=arrays["a"], y=arrays["y"], kind=attrs["kind"],
-                         meta=attrs["meta"], orbit=arrays.get("orbit"), family=family,
-                         stored_hash=attrs["data_hash"], path=path)
+    return {nm: da.from_zarr(str(path), component=nm) for nm in FIELDS if (path / nm).exists()}, attrs
