@@ -37,7 +37,7 @@ for the ``n_0`` states: ``2 (n_x + n_a)(|U|^2 / n_0 + |U|)`` flops per (policy, 
 Usage: ``python comparisons/benchmarks/scale.py [--json] [--plants cstr,quadruple_tank]
 [--sizes 1000,10000,30000,100000] [--solvers dense,nystrom,sparse,nystrom-dask] [--n-centers 1000] [--figure PATH]
 [--save-json PATH] [--from-json PATH] [--no-regret] [--row-timeout 1800] [--sparse-lifted-max 3000]
-[--reduced-rank R]``
+[--reduced-rank R] [--from-json PATH --project 1e8]``
 """
 from __future__ import annotations
 
@@ -297,6 +297,48 @@ def figure(rows: list[dict], path: str) -> None:
     plt.close(fig)
 
 
+def projection(row: dict, m_target: float = 1e8, seconds: float = 3600.0, link_mb_s: float = 125.0,
+               scan_s: float | None = None) -> dict:
+    """Workers to fit ``m_target`` snapshots in ``seconds``, projected from a measured ``nystrom-dask`` row.
+
+    Measured (the row): the pass's wall time ``pass_s`` on its ``P`` workers, so ``pass_s P`` worker-seconds
+    per ``m`` rows (idle and communication included: an upper bound on the work); the rest of the fit
+    ``fit_s - pass_s`` (selection on a 600-row subsample, centres from a 10 M pool, the ``M^3`` solve, and
+    the scan of the data for finiteness and origin rows); the size of one partial sum ``partial_mb``; the
+    store's size. Projected: the pass's work scales with the rows (``m_target / m`` times); the scan too
+    (it reads every row, in the fitting process); the rest does not depend on ``m``. The reduction sends
+    one partial sum per worker up a pairwise tree (``ceil(log2 P)`` rounds of ``partial_mb``) and the
+    centres' constants to each (``M^2`` floats), at ``link_mb_s`` (1 Gbit/s). ``workers_cpu`` is the same
+    from one chunk's measured CPU seconds (``chunk_cpu_s_median``: a worker with a core of its own).
+    """
+    m, P = row["m"], row["dask_workers"]
+    t = row["nystrom"]["timings"]
+    scale = m_target / m
+    work = t["pass_s"] * P * scale                                     # worker-seconds of the pass at m_target
+    scan_s = row.get("scan_s") if scan_s is None else scan_s           # the scan at m (measured apart)
+    scan = None if scan_s is None else scan_s * scale
+    fixed = row["fit_s"] - t["pass_s"] - (scan_s or 0.0)
+    const_mb = 8.0 * row["n_centers"] ** 2 / 2.0 ** 20
+    budget = seconds - fixed - (scan or 0.0)
+
+    def workers_for(total: float):
+        for n in range(1, 100_000):
+            comm = (np.ceil(np.log2(n)) if n > 1 else 0) * t["partial_mb"] / link_mb_s + n * const_mb / link_mb_s
+            if total / n + comm <= budget:
+                return n
+        return None
+
+    # the same from the CPU seconds of one chunk's share (what a worker with a core of its own would take;
+    # without the hold-out's second pass over a tenth of the rows)
+    cpu = t.get("chunk_cpu_s_median")
+    work_cpu = None if cpu is None else cpu * scale * t["chunks"]
+    return {"m_target": m_target, "seconds": seconds, "pass_worker_s": work, "scan_s": scan, "fixed_s": fixed,
+            "partial_mb": t["partial_mb"], "const_mb": const_mb, "chunks": scale * t["chunks"],
+            "store_gb": row.get("store_mb", float("nan")) * scale / 1024.0, "workers": workers_for(work),
+            "pass_cpu_worker_s": work_cpu, "workers_cpu": None if work_cpu is None else workers_for(work_cpu),
+            "chunk_s_median": t["chunk_s_median"], "chunk_cpu_s_median": cpu}
+
+
 def _save(rows, path, meta):
     if path:
         from kncontrol._io import atomic_write
@@ -321,6 +363,9 @@ def main(argv=None) -> int:
                     help="largest m of a sparse row whose lifted cost error is measured")
     ap.add_argument("--reduced-rank", type=int, metavar="R",
                     help="rank=R, reduced_rank=True: the reduced-rank regression (dense and nystrom rows)")
+    ap.add_argument("--project", type=float, metavar="M",
+                    help="with --from-json: workers to fit M snapshots in an hour, from the nystrom-dask rows")
+    ap.add_argument("--scan-s", type=float, metavar="S", help="with --project: the data scan's seconds at the row's m")
     ap.add_argument("--row", help=argparse.SUPPRESS)
     ap.add_argument("--best", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -335,6 +380,10 @@ def main(argv=None) -> int:
         rows = json.loads(Path(args.from_json).read_text())["results"]
         if args.figure:
             figure(rows, args.figure)
+        if args.project:
+            for r in rows:
+                if r.get("solver") == "nystrom-dask" and "error" not in r:
+                    print(json.dumps({"m": r["m"], **projection(r, args.project, scan_s=args.scan_s)}, indent=1))
         return 0
     plants = [s.strip() for s in args.plants.split(",") if s.strip()]
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
