@@ -26,6 +26,7 @@ _LAZY = {
     "NotFittedError": "exceptions", "SolverError": "exceptions", "StateOutOfBoundsWarning": "exceptions",
     "KNControlError": "exceptions", "TrustWarning": "exceptions", "SelectionEdgeWarning": "exceptions",
     "NonFiniteCostWarning": "exceptions",
+    "StoreVersionError": "exceptions",
 }
 
 # the layers, imported on first attribute access (``kncontrol.control``, ``kncontrol.baselines``, ...)

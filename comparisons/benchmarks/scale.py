@@ -1,7 +1,7 @@
 """Benchmark: dense against Nyström and sparse Koopman–Nemytskii estimates from 10^3 to 10^5 snapshots.
 
 For each plant (the CSTR with its 2-parameter family and the quadruple tank with its 8-parameter
-family, set up as in :mod:`comparisons.benchmarks.synthesis_suite`), each solver and each ``m``:
+family, set up as in :mod:`comparisons.studies.synthesis_suite`), each solver and each ``m``:
 ``sample_snapshots(plant, family, m, seed=0)``, ``KoopmanNemytskii(solver=...).fit`` (defaults
 otherwise), then
 
@@ -22,15 +22,22 @@ so ``cost_rel_error_lifted`` is measured only up to ``--sparse-lifted-max`` snap
 fails (a CG solve that does not converge, a time-out after ``--row-timeout`` seconds) is recorded
 with its ``error``.
 
+``nystrom-dask`` rows: the snapshots are sampled onto disk in chunks of 10^5 rows
+(``sample_snapshots(..., out=...)``, a zarr store), opened lazily, and fitted by the streamed Nyström
+fit over a ``LocalCluster`` of 2 one-thread worker processes (``fit(..., dask=client)``); besides the
+row's own ``peak_rss_mb`` they record each worker's (``peak_rss_mb_workers``), the store's size and the
+fit's ``nystrom.timings`` (``chunk_s_median``: one chunk's share of the pass; ``partial_mb``: the size of
+one worker's partial sum, which is all the reduction sends).
+
 The evaluation's arithmetic: the lifted recursion runs, per chunk of 48 policies sharing the union
 ``U`` of their policy-kernel supports, ``L <- L P_UU`` with ``48 (n_x + n_a)`` rows, and ``L B^0``
 for the ``n_0`` states: ``2 (n_x + n_a)(|U|^2 / n_0 + |U|)`` flops per (policy, state, step)
 (``lifted_flops_per_pss``), compared with a measured single-thread GEMM rate (``gemm_gflops``).
 
 Usage: ``python comparisons/benchmarks/scale.py [--json] [--plants cstr,quadruple_tank]
-[--sizes 1000,10000,30000,100000] [--solvers dense,nystrom,sparse] [--n-centers 1000] [--figure PATH]
+[--sizes 1000,10000,30000,100000] [--solvers dense,nystrom,sparse,nystrom-dask] [--n-centers 1000] [--figure PATH]
 [--save-json PATH] [--from-json PATH] [--no-regret] [--row-timeout 1800] [--sparse-lifted-max 3000]
-[--reduced-rank R]``
+[--reduced-rank R] [--from-json PATH --project 1e8]``
 """
 from __future__ import annotations
 
@@ -47,7 +54,8 @@ from pathlib import Path
 import numpy as np
 
 PLANTS = ("cstr", "quadruple_tank")
-SOLVERS = ("dense", "nystrom", "sparse")
+SOLVERS = ("dense", "nystrom", "sparse", "nystrom-dask")
+DASK_WORKERS, DASK_CHUNK = 2, 100_000       # nystrom-dask rows: a LocalCluster of 2 one-thread workers
 SIZES = (1000, 10_000, 30_000, 100_000)
 DENSE_MAX = 10_000                      # dense rows only up to here (m^2 memory, m^3 time)
 N_POLICIES, N_STATES, EVAL_STEPS = 1000, 50, 25
@@ -55,7 +63,7 @@ _SUITE_NAME = {"cstr": "cstr_2", "quadruple_tank": "quadruple_tank"}
 
 
 def _problem(plant: str):
-    from comparisons.benchmarks.synthesis_suite import problems
+    from comparisons.studies.synthesis_suite import problems
 
     return problems()[_SUITE_NAME[plant]]
 
@@ -125,20 +133,23 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     p, f, cost = pb.plant, pb.family, pb.cost
     row = {"plant": plant, "solver": solver, "m": int(m), "n_states": p.n_states, "n_params": f.n_params,
            "load_before": os.getloadavg()[0]}
-    t = time.perf_counter()
-    data = sample_snapshots(p, f, m, seed=seed)
-    row["sample_s"] = time.perf_counter() - t
-    t = time.perf_counter()
     rr = {} if reduced_rank is None else {"rank": int(reduced_rank), "reduced_rank": True}
-    model = KoopmanNemytskii(solver=solver, n_centers=n_centers, **rr).fit(data, family=f)
+    if solver == "nystrom-dask":
+        model = _dask_fit(row, p, f, m, seed, n_centers, rr)
+    else:
+        t = time.perf_counter()
+        data = sample_snapshots(p, f, m, seed=seed)
+        row["sample_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        model = KoopmanNemytskii(solver=solver, n_centers=n_centers, **rr).fit(data, family=f)
+        row["fit_s"] = time.perf_counter() - t
     row["reduced_rank"] = reduced_rank
-    row["fit_s"] = time.perf_counter() - t
     row["fit_peak_rss_mb"] = _rss_mb()
     fi = model.fit_info_
     row.update(state_scale=fi.state_scale, input_scale=fi.input_scale, regularization=fi.regularization,
                condition_number=fi.condition_number, n_centers=int(getattr(model, "n_centers_", model.n_samples_)),
                smoothness=float(model.state_kernel_.smoothness))
-    if solver == "nystrom":
+    if solver in ("nystrom", "nystrom-dask"):
         row["nystrom"] = model.nystrom_.to_dict()
     if solver == "sparse":
         row["sparse"] = model.sparse_.to_dict()
@@ -187,7 +198,46 @@ def run_row(plant: str, solver: str, m: int, n_centers: int | None, regret: bool
     else:
         row["regret"] = None
     row["peak_rss_mb"] = _rss_mb()
+    if "store_path" in row:
+        import shutil
+
+        shutil.rmtree(row.pop("store_path"), ignore_errors=True)
     return row
+
+
+def _worker_peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _dask_fit(row: dict, p, f, m: int, seed: int, n_centers, rr: dict):
+    """``nystrom-dask``: the snapshots sampled onto disk (a zarr store, chunks of ``DASK_CHUNK`` rows), then
+    the streamed Nyström fit over a ``LocalCluster`` of ``DASK_WORKERS`` one-thread worker processes. The
+    store stays until the row ends (the fitted model reads its rows: probes, the cost ensemble's refits).
+
+    ``fit_s`` is the fit alone (the cluster is up before it); ``peak_rss_mb_workers`` each worker's peak
+    RSS after the fit; ``store_mb`` the store's size on disk.
+    """
+    import tempfile
+
+    from distributed import Client, LocalCluster
+
+    from kncontrol import KoopmanNemytskii, sample_snapshots
+
+    folder = Path(tempfile.mkdtemp(prefix="kncontrol-scale-"))
+    t = time.perf_counter()
+    data = sample_snapshots(p, f, m, seed=seed, out=folder / "snapshots", chunk=DASK_CHUNK)
+    row["sample_s"] = time.perf_counter() - t
+    row["store_mb"] = sum(q.stat().st_size for q in data.path.rglob("*") if q.is_file()) / 2.0 ** 20
+    row["chunk"], row["dask_workers"] = DASK_CHUNK, DASK_WORKERS
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with LocalCluster(n_workers=DASK_WORKERS, threads_per_worker=1, processes=True, dashboard_address=None,
+                      env=env) as cluster, Client(cluster) as client:
+        t = time.perf_counter()
+        model = KoopmanNemytskii(solver="nystrom", n_centers=n_centers, **rr).fit(data, family=f, dask=client)
+        row["fit_s"] = time.perf_counter() - t
+        row["peak_rss_mb_workers"] = sorted(client.run(_worker_peak_rss_mb).values())
+    row["store_path"] = str(folder)           # removed at the end of the row: the model reads its data
+    return model
 
 
 def _child(args: list[str], timeout: float | None = None) -> dict:
@@ -213,7 +263,7 @@ def figure(rows: list[dict], path: str) -> None:
 
     ok = [r for r in rows if "error" not in r]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    styles = {"dense": ("o", "-"), "nystrom": ("s", "--"), "sparse": ("^", "-.")}
+    styles = {"dense": ("o", "-"), "nystrom": ("s", "--"), "sparse": ("^", "-."), "nystrom-dask": ("D", ":")}
     for ip, plant in enumerate(sorted({r["plant"] for r in ok})):
         col = f"C{ip}"
         for solver in SOLVERS:
@@ -247,6 +297,48 @@ def figure(rows: list[dict], path: str) -> None:
     plt.close(fig)
 
 
+def projection(row: dict, m_target: float = 1e8, seconds: float = 3600.0, link_mb_s: float = 125.0,
+               scan_s: float | None = None) -> dict:
+    """Workers to fit ``m_target`` snapshots in ``seconds``, projected from a measured ``nystrom-dask`` row.
+
+    Measured (the row): the pass's wall time ``pass_s`` on its ``P`` workers, so ``pass_s P`` worker-seconds
+    per ``m`` rows (idle and communication included: an upper bound on the work); the rest of the fit
+    ``fit_s - pass_s`` (selection on a 600-row subsample, centres from a 10 M pool, the ``M^3`` solve, and
+    the scan of the data for finiteness and origin rows); the size of one partial sum ``partial_mb``; the
+    store's size. Projected: the pass's work scales with the rows (``m_target / m`` times); the scan too
+    (it reads every row, in the fitting process); the rest does not depend on ``m``. The reduction sends
+    one partial sum per worker up a pairwise tree (``ceil(log2 P)`` rounds of ``partial_mb``) and the
+    centres' constants to each (``M^2`` floats), at ``link_mb_s`` (1 Gbit/s). ``workers_cpu`` is the same
+    from one chunk's measured CPU seconds (``chunk_cpu_s_median``: a worker with a core of its own).
+    """
+    m, P = row["m"], row["dask_workers"]
+    t = row["nystrom"]["timings"]
+    scale = m_target / m
+    work = t["pass_s"] * P * scale                                     # worker-seconds of the pass at m_target
+    scan_s = row.get("scan_s") if scan_s is None else scan_s           # the scan at m (measured apart)
+    scan = None if scan_s is None else scan_s * scale
+    fixed = row["fit_s"] - t["pass_s"] - (scan_s or 0.0)
+    const_mb = 8.0 * row["n_centers"] ** 2 / 2.0 ** 20
+    budget = seconds - fixed - (scan or 0.0)
+
+    def workers_for(total: float):
+        for n in range(1, 100_000):
+            comm = (np.ceil(np.log2(n)) if n > 1 else 0) * t["partial_mb"] / link_mb_s + n * const_mb / link_mb_s
+            if total / n + comm <= budget:
+                return n
+        return None
+
+    # the same from the CPU seconds of one chunk's share (what a worker with a core of its own would take;
+    # without the hold-out's second pass over a tenth of the rows)
+    cpu = t.get("chunk_cpu_s_median")
+    work_cpu = None if cpu is None else cpu * scale * t["chunks"]
+    return {"m_target": m_target, "seconds": seconds, "pass_worker_s": work, "scan_s": scan, "fixed_s": fixed,
+            "partial_mb": t["partial_mb"], "const_mb": const_mb, "chunks": scale * t["chunks"],
+            "store_gb": row.get("store_mb", float("nan")) * scale / 1024.0, "workers": workers_for(work),
+            "pass_cpu_worker_s": work_cpu, "workers_cpu": None if work_cpu is None else workers_for(work_cpu),
+            "chunk_s_median": t["chunk_s_median"], "chunk_cpu_s_median": cpu}
+
+
 def _save(rows, path, meta):
     if path:
         from kncontrol._io import atomic_write
@@ -271,6 +363,9 @@ def main(argv=None) -> int:
                     help="largest m of a sparse row whose lifted cost error is measured")
     ap.add_argument("--reduced-rank", type=int, metavar="R",
                     help="rank=R, reduced_rank=True: the reduced-rank regression (dense and nystrom rows)")
+    ap.add_argument("--project", type=float, metavar="M",
+                    help="with --from-json: workers to fit M snapshots in an hour, from the nystrom-dask rows")
+    ap.add_argument("--scan-s", type=float, metavar="S", help="with --project: the data scan's seconds at the row's m")
     ap.add_argument("--row", help=argparse.SUPPRESS)
     ap.add_argument("--best", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -285,6 +380,10 @@ def main(argv=None) -> int:
         rows = json.loads(Path(args.from_json).read_text())["results"]
         if args.figure:
             figure(rows, args.figure)
+        if args.project:
+            for r in rows:
+                if r.get("solver") == "nystrom-dask" and "error" not in r:
+                    print(json.dumps({"m": r["m"], **projection(r, args.project, scan_s=args.scan_s)}, indent=1))
         return 0
     plants = [s.strip() for s in args.plants.split(",") if s.strip()]
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]

@@ -15,55 +15,17 @@ from __future__ import annotations
 
 import hashlib
 import json
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, NamedTuple
+from typing import Any, ClassVar, Iterator, NamedTuple
 
 import numpy as np
 
-from kncontrol._validation import as_array, as_box, check_finite, check_no_kwargs, check_positive, check_seed
+from kncontrol._validation import as_array, as_box, check_finite, check_no_kwargs, check_positive
 from kncontrol._io import atomic_write
+from kncontrol.data.boxes import METHODS, box_chunks, sample_box  # noqa: F401 - sample_box is public here too
 
-__all__ = ["Snapshots", "Orbit", "sample_snapshots", "sample_open_loop", "sample_trajectories", "sample_box"]
-
-METHODS = ("uniform", "sobol", "halton", "grid")
-
-
-def sample_box(box: np.ndarray, n: int, method: str = "uniform", seed: int | None = 0) -> np.ndarray:
-    """``n`` points in a box (``(d, 2)`` array), by ``method``: uniform, sobol, halton or grid.
-
-    Examples
-    --------
-    >>> pts = sample_box(np.array([[0.0, 1.0], [-2.0, 2.0]]), 4, method="grid")
-    >>> pts.tolist()
-    [[0.0, -2.0], [0.0, 2.0], [1.0, -2.0], [1.0, 2.0]]
-    """
-    box = as_box(box, "box")
-    check_positive(n, "n", integer=True)
-    seed = check_seed(seed)
-    d = box.shape[0]
-    if method == "uniform":
-        u = np.random.default_rng(seed).random((n, d))
-    elif method in ("sobol", "halton"):
-        from scipy.stats import qmc
-
-        eng = qmc.Sobol(d, scramble=True, seed=seed) if method == "sobol" else qmc.Halton(d, scramble=True, seed=seed)
-        with warnings.catch_warnings():  # Sobol balance warning for n not a power of 2
-            warnings.simplefilter("ignore", UserWarning)
-            u = eng.random(n)
-    elif method == "grid":
-        per = int(round(n ** (1.0 / d)))
-        if per ** d != n or per < 2:
-            raise ValueError(
-                f"method='grid' needs n to be a perfect {d}-th power of an integer >= 2 "
-                f"(the grid has the same count per dimension); got n={n}, nearest {max(per, 2) ** d}")
-        axes = [np.linspace(0.0, 1.0, per)] * d
-        u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
-    else:
-        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
-    return box[:, 0] + u * (box[:, 1] - box[:, 0])
-
+__all__ = ["Snapshots", "LazySnapshots", "Orbit", "sample_snapshots", "sample_open_loop", "sample_trajectories", "sample_box"]
 
 class Orbit(NamedTuple):
     """One closed-loop orbit (or a batch of equal-length orbits) of trajectory snapshots.
@@ -110,6 +72,8 @@ class Snapshots:
     meta: dict = field(default_factory=dict)
     orbit: np.ndarray | None = None
     family: Any = field(default=None, compare=False, repr=False)
+    #: the arrays are lazy (dask over a zarr store: :class:`~kncontrol.data.snapshots.LazySnapshots`)
+    lazy: ClassVar[bool] = False
 
     def __post_init__(self):
         self.x = as_array(self.x, "Snapshots.x")
@@ -212,8 +176,15 @@ class Snapshots:
         dist, _ = cKDTree(Z).query(probes)
         return float(dist.max())
 
-    def save(self, path) -> Path:
-        """Write an ``.npz`` (atomically); :meth:`load` reads it back.
+    def save(self, path, format: str = "npz", *, chunk: int | None = None) -> Path:  # noqa: A002 - the issue's name
+        """Write an ``.npz`` file or a zarr store (atomically); :meth:`load` and :meth:`open` read them back.
+
+        ``format="npz"`` (default) writes one ``.npz`` file (the suffix is added); ``format="zarr"`` a
+        zarr store (a folder, ``.zarr`` added) in row chunks of ``chunk`` rows (default 100 000), which
+        :meth:`open` opens lazily (:mod:`kncontrol.data.store`: written in a temporary folder beside
+        the target and renamed at the end). Both record the format version
+        (:data:`~kncontrol.data.store.FORMAT_VERSION`), ``kind``, ``meta`` and the family; the zarr
+        store also the :meth:`data_hash`.
 
         Examples
         --------
@@ -230,10 +201,21 @@ class Snapshots:
         >>> back.kind == s.kind, back.meta == s.meta, back.family.to_dict() == s.family.to_dict()
         (True, True, True)
         """
+        from kncontrol.data import store
+
+        if format not in store.FORMATS:
+            raise ValueError(f"format must be one of {store.FORMATS}; got {format!r}")
+        if format == "zarr":
+            return store.save_zarr(self, path, store.DEFAULT_CHUNK if chunk is None else store.check_chunk(chunk))
+        if chunk is not None:
+            raise TypeError(f"chunk is for format='zarr' (row chunks of the store); got chunk={chunk!r} with "
+                            "format='npz'")
+        if self.lazy:
+            return self.compute().save(path, format)
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
-        arrays = {"x": self.x, "a": self.a, "y": self.y}
+        arrays = {"x": self.x, "a": self.a, "y": self.y, store.VERSION_KEY: store.FORMAT_VERSION}
         if self.v is not None:
             arrays["v"] = self.v
         if self.orbit is not None:
@@ -264,8 +246,15 @@ class Snapshots:
             ...
         ValueError: ...bad.npz is not a kncontrol snapshot file: ...
         """
+        from kncontrol.data.store import FORMAT_VERSION, VERSION_KEY
+        from kncontrol.exceptions import StoreVersionError
+
         try:
             with np.load(path, allow_pickle=False) as f:
+                # files from before the version field have version 1's layout
+                found = int(f[VERSION_KEY]) if VERSION_KEY in f else FORMAT_VERSION
+                if found != FORMAT_VERSION:
+                    raise StoreVersionError(path, FORMAT_VERSION, found)
                 family = None
                 if "family" in f:
                     from kncontrol.policies.family import PolicyFamily
@@ -274,8 +263,48 @@ class Snapshots:
                 return cls(x=f["x"], v=f["v"] if "v" in f else None, a=f["a"], y=f["y"],
                            kind=str(f["kind"]), meta=json.loads(str(f["meta"])),
                            orbit=f["orbit"] if "orbit" in f else None, family=family)
+        except StoreVersionError:
+            raise
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"{path} is not a kncontrol snapshot file: {exc}") from exc
+
+    @classmethod
+    def open(cls, path) -> "Snapshots":
+        """Open what :meth:`save` wrote: a zarr store lazily (dask arrays over its chunks), an ``.npz`` in memory.
+
+        A zarr store returns :class:`~kncontrol.data.snapshots.LazySnapshots` (its :meth:`data_hash` is the
+        stored one); a store or file of another format version raises :class:`~kncontrol.StoreVersionError`
+        (a ``ValueError``) naming the path, the version expected and the one found.
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from models import tank
+        >>> s = sample_snapshots(tank.plant(), tank.policy_family(), 40, seed=3)
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> lazy = Snapshots.open(s.save(folder / "tank", format="zarr", chunk=16))
+        >>> lazy.row_chunks, lazy.data_hash() == s.data_hash(), lazy.meta == s.meta
+        ((16, 16, 8), True, True)
+        >>> Snapshots.open(s.save(folder / "tank")).lazy          # the .npz file, in memory
+        False
+        """
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such snapshot store or file")
+        if not path.is_dir():
+            return cls.load(path)
+        from kncontrol.data.store import read_store
+
+        arrays, attrs = read_store(path)
+        family = None
+        if attrs.get("family") is not None:
+            from kncontrol.policies.family import PolicyFamily
+
+            family = PolicyFamily.from_dict(attrs["family"])
+        return LazySnapshots(x=arrays["x"], v=arrays.get("v"), a=arrays["a"], y=arrays["y"], kind=attrs["kind"],
+                             meta=attrs["meta"], orbit=arrays.get("orbit"), family=family,
+                             stored_hash=attrs["data_hash"], path=path)
 
     # ------------------------------------------------------------- orbits
     def _orbit_slices(self) -> list[tuple[int, int]]:
@@ -364,8 +393,127 @@ class Snapshots:
         return f"Snapshots(n={self.n}, kind={self.kind!r}, n_states={self.x.shape[1]}, n_inputs={w}{extra})"
 
 
+@dataclass(eq=False)
+class LazySnapshots(Snapshots):
+    """Snapshots whose arrays are lazy dask arrays over a zarr store (:meth:`Snapshots.open`).
+
+    ``KoopmanNemytskii(solver="nystrom").fit`` takes them and streams over their chunks
+    (:mod:`kncontrol.learning.streaming`). Their arrays are never read whole here: :meth:`iter_chunks`
+    yields one row chunk at a time, :meth:`check_finite` is a reduction over chunks, and :meth:`data_hash`
+    is the hash stored with the data when they were written (:meth:`verify_hash` recomputes it, chunk by
+    chunk). :meth:`compute` reads everything into in-memory :class:`Snapshots`, for what needs all rows at
+    once (orbits, fill distance). ``stored_hash`` and ``path`` come from the store.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from kncontrol import Snapshots, sample_snapshots
+    >>> from models import cstr
+    >>> s = sample_snapshots(cstr.plant(), cstr.policy_family(2), 250, seed=0)
+    >>> lazy = Snapshots.open(s.save(Path(tempfile.mkdtemp()) / "cstr", format="zarr", chunk=100))
+    >>> lazy.lazy, type(lazy.x).__name__, lazy.row_chunks
+    (True, 'Array', (100, 100, 50))
+    >>> lazy.data_hash() == s.data_hash() == lazy.verify_hash()
+    True
+    >>> bool(np.array_equal(lazy.compute().y, s.y)), lazy.meta == s.meta
+    (True, True)
+    """
+
+    lazy: ClassVar[bool] = True
+    stored_hash: str = ""
+    path: Path | None = None
+
+    def __post_init__(self):
+        n = self.x.shape[0]
+        for nm in ("x", "a", "y") + (("v",) if self.v is not None else ()):
+            arr = getattr(self, nm)
+            if arr.ndim != 2 or arr.shape[0] != n:
+                raise ValueError(f"LazySnapshots.{nm} must be 2-D with {n} rows like x; got shape {arr.shape}")
+            if arr.chunks[0] != self.x.chunks[0]:
+                raise ValueError(f"LazySnapshots.{nm} must be chunked by rows like x; got {arr.chunks[0]}")
+        if self.kind not in ("closed-loop", "open-loop"):
+            raise ValueError(f"kind must be 'closed-loop' or 'open-loop'; got {self.kind!r}")
+        if self.kind == "closed-loop" and self.v is None:
+            raise ValueError("closed-loop snapshots need policy parameters v")
+
+    @property
+    def row_chunks(self) -> tuple:
+        """Rows per chunk (the store's chunks)."""
+        return tuple(int(c) for c in self.x.chunks[0])
+
+    def _fields(self):
+        return [nm for nm in ("x", "v", "a", "y", "orbit") if getattr(self, nm) is not None]
+
+    def iter_chunks(self) -> Iterator[tuple[int, dict]]:
+        """``(start, {field: ndarray})`` for each row chunk in order; one chunk in memory at a time."""
+        import dask
+
+        start = 0
+        fields = self._fields()
+        for k in self.row_chunks:
+            sl = slice(start, start + k)
+            values = dask.compute(*[getattr(self, nm)[sl] for nm in fields], scheduler="sync")
+            yield start, dict(zip(fields, values))
+            start += k
+
+    def check_finite(self) -> "LazySnapshots":
+        import dask
+
+        fields = [nm for nm in ("x", "v", "a", "y") if getattr(self, nm) is not None]
+        bad = dask.compute(*[(~np.isfinite(getattr(self, nm))).sum() for nm in fields], scheduler="sync")
+        for nm, b in zip(fields, bad):
+            if b:
+                raise ValueError(f"snapshots.{nm} must be finite; it contains {int(b)} NaN or inf entries")
+        return self
+
+    def data_hash(self) -> str:
+        """The hash stored with the data (:meth:`Snapshots.data_hash` of the arrays written)."""
+        return self.stored_hash
+
+    def verify_hash(self) -> str:
+        """:meth:`Snapshots.data_hash` recomputed from the store, one chunk at a time."""
+        h = hashlib.sha256()
+        for nm in ("x", "v", "a", "y", "orbit"):
+            arr = getattr(self, nm)
+            if arr is None:
+                continue
+            dtype = np.int64 if nm == "orbit" else np.float64
+            for blk in arr.to_delayed().ravel():
+                h.update(np.ascontiguousarray(blk.compute(scheduler="sync"), dtype=dtype).tobytes())
+        return h.hexdigest()[:16]
+
+    def compute(self) -> Snapshots:
+        """All rows in memory, as plain :class:`Snapshots`."""
+        import dask
+
+        fields = self._fields()
+        values = dict(zip(fields, dask.compute(*[getattr(self, nm) for nm in fields], scheduler="sync")))
+        return Snapshots(values["x"], values.get("v"), values["a"], values["y"], self.kind, dict(self.meta),
+                         orbit=values.get("orbit"), family=self.family)
+
+    def _in_memory_only(self, what: str):
+        raise TypeError(f"{what} needs the snapshots in memory; these are lazy (a zarr store at {self.path}): "
+                        "call .compute() first")
+
+    def fill_distance(self, *args, **kwargs) -> float:
+        self._in_memory_only("fill_distance")
+
+    def orbits(self):
+        self._in_memory_only("orbits")
+
+    def orbit_batch(self, steps=None):
+        self._in_memory_only("orbit_batch")
+
+    def __repr__(self) -> str:
+        w = self.inputs.shape[1]
+        return (f"LazySnapshots(n={self.n}, kind={self.kind!r}, n_states={self.x.shape[1]}, n_inputs={w}, "
+                f"chunks={len(self.row_chunks)}, path={str(self.path)!r})")
+
+
 def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int | None = 0,
-                     x_bounds=None, v_bounds=None, clip: bool = True, **kwargs) -> Snapshots:
+                     x_bounds=None, v_bounds=None, clip: bool = True, *, out=None, chunk: int = 100_000,
+                     **kwargs) -> Snapshots:
     """Closed-loop snapshots: ``(x, v)`` sampled jointly from ``X x V``, ``y = F(x, clip(u(x | v)))``.
 
     Parameters
@@ -380,6 +528,13 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
         before applying them, as :meth:`~kncontrol.Plant.simulate` does. ``Snapshots.a``
         holds the applied actions; ``meta`` records ``clip``, ``a_bounds`` and
         ``clipped`` (the number of rows whose action was changed).
+    out : path, optional
+        Write the snapshots to a zarr store there (:meth:`Snapshots.save` with ``format="zarr"``),
+        ``chunk`` rows at a time, and return it opened (:class:`~kncontrol.data.snapshots.LazySnapshots`):
+        no more than one chunk is held in memory. The rows are those of the in-memory call with the
+        same arguments (the box sampler's stream is drawn chunk by chunk, and the plant is stepped row
+        by row), and so is the :meth:`~Snapshots.data_hash`.
+    chunk : rows per chunk with ``out`` (a positive integer).
 
     Examples
     --------
@@ -409,14 +564,42 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
     xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)
     vb = family.bounds if v_bounds is None else as_box(v_bounds, "v_bounds", family.n_params)
     box = np.vstack([xb, vb])
+    if out is not None:
+        return _sample_to_store(plant, family, n, method, seed, box, clip, out, chunk)
     Z = sample_box(box, n, method, seed)
     X, V = Z[:, : plant.n_states], Z[:, plant.n_states:]
     A, n_clipped = _applied_actions(plant, family, X, V, clip)
     Y = plant.step_unchecked(X, A)
-    meta = {"plant": plant.name, "family": family.name, "method": method, "seed": seed,
+    meta = _closed_loop_meta(plant, family, method, seed, box, clip, n_clipped)
+    return Snapshots(X, V, A, Y, "closed-loop", meta, family=family).check_finite()
+
+
+def _closed_loop_meta(plant, family, method, seed, box, clip, n_clipped) -> dict:
+    return {"plant": plant.name, "family": family.name, "method": method, "seed": seed,
             "integrator": plant.integrator, "substeps": plant.substeps, "box": box.tolist(),
             "clip": clip, "a_bounds": plant.a_bounds.tolist(), "clipped": n_clipped}
-    return Snapshots(X, V, A, Y, "closed-loop", meta, family=family).check_finite()
+
+
+def _sample_to_store(plant, family, n, method, seed, box, clip, out, chunk) -> Snapshots:
+    """:func:`sample_snapshots` into a zarr store, one chunk at a time; the store, opened."""
+    from kncontrol.data import store
+
+    chunk = store.check_chunk(chunk)
+    nx = plant.n_states
+    fields = {"x": (nx, "f8"), "a": (plant.n_actions, "f8"), "y": (nx, "f8"), "v": (family.n_params, "f8")}
+    n_clipped, start = 0, 0
+    with store.ChunkWriter(out, n, fields, chunk) as w:
+        for Z in box_chunks(box, n, method, seed, chunk):
+            X, V = Z[:, :nx], Z[:, nx:]
+            A, c = _applied_actions(plant, family, X, V, clip)
+            Y = plant.step_unchecked(X, A)
+            for arr, nm in ((X, "x"), (V, "v"), (A, "a"), (Y, "y")):
+                check_finite(arr, f"snapshots.{nm}")
+            w.write(start, x=X, v=V, a=A, y=Y)
+            n_clipped += c
+            start += X.shape[0]
+        path = w.finish("closed-loop", _closed_loop_meta(plant, family, method, seed, box, clip, n_clipped), family)
+    return Snapshots.open(path)
 
 
 def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int | None = 0,
