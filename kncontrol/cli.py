@@ -68,7 +68,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     sub.add_parser("models", help="list the registered plant models")
+    _add_study(sub)
+    _add_compare(sub)
+    _add_suite(sub)
+    return p
 
+
+def _add_study(sub) -> None:
+    """``kncontrol study NAME``."""
     st = sub.add_parser("study", help="run a study of the paper (tank, cstr-synthesis, landau-stuart)")
     st.add_argument("name", choices=sorted(STUDIES), help="which study")
     st.add_argument("--out", default=None, help="output folder (default: results/<name>)")
@@ -76,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--m", type=_positive_int, default=1000, help="number of snapshots (default 1000)")
     st.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
+
+def _add_compare(sub) -> None:
+    """``kncontrol compare BENCHMARK``."""
     cp = sub.add_parser("compare", help="side-by-side comparison table of control strategies on a benchmark",
                         description="The comparison table of a registered benchmark (see --list) or of a "
                                     "benchmark of yours: path/to/file.py:function, a function returning a "
@@ -126,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--no-figures", action="store_true", help="skip the orbit figure")
     cp.set_defaults(command_parser=cp)
 
+
+def _add_suite(sub) -> None:
+    """``kncontrol suite``."""
     su = sub.add_parser("suite", help="every registered benchmark with its default strategies: one summary table",
                         description="Runs the benchmarks with their default strategies in one task graph and "
                                     "writes suite.md, suite.csv, suite.json, suite.png and each benchmark's table.")
@@ -154,7 +167,6 @@ def build_parser() -> argparse.ArgumentParser:
                          "aggregate each benchmark's rows over the seeds and print the rows per second")
     su.add_argument("--no-figures", action="store_true", help="skip the figures")
     su.set_defaults(command_parser=su)
-    return p
 
 
 # ------------------------------------------------------------ the CLI reference

@@ -461,7 +461,6 @@ def test_synthesis_names_no_learning_class():
 #: an empty table; each entry is a split still to do.
 LONG_FUNCTIONS = {
     "kncontrol/optimize/kernel_sos.py:_minimize": "the kernel-SoS solve; to be split into its named steps",
-    "kncontrol/cli.py:build_parser": "one argparse table; to be generated from declared options",
 }
 MAX_FUNCTION_LINES = 80
 
