@@ -457,11 +457,8 @@ def test_synthesis_names_no_learning_class():
         probe.unlink(missing_ok=True)
 
 
-#: Functions allowed a body over MAX_FUNCTION_LINES (docstring excluded), with the reason. The issue's goal is
-#: an empty table; each entry is a split still to do.
-LONG_FUNCTIONS = {
-    "kncontrol/optimize/kernel_sos.py:_minimize": "the kernel-SoS solve; to be split into its named steps",
-}
+#: Functions allowed a body over MAX_FUNCTION_LINES (docstring excluded), with the reason (none: keep it so).
+LONG_FUNCTIONS: dict[str, str] = {}
 MAX_FUNCTION_LINES = 80
 
 

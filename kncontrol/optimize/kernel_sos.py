@@ -319,9 +319,10 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
                          bounds, normalize, polish, linalg, rank_tol, outlier_fence)
 
 
-def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol, bounds,
-              normalize, polish, linalg, rank_tol, fence) -> KernelSOSResult:
-    t_start = time.perf_counter()
+def _checked_arguments(points, values, lam, eps, max_iter, tol, rank_tol, linalg, normalize, polish, fence, nu,
+                       bounds):
+    """:func:`kernel_sos_minimize`'s arguments checked: ``(X_in, f_in, lam, eps, max_iter, tol, rank_tol, fence,
+    nu, nu_rule, box)``, the box the points' bounding box (padded where flat) when ``bounds`` is ``None``."""
     X_in = as_points(points, "points")
     n_in, d = X_in.shape
     if n_in < d + 1:
@@ -358,7 +359,13 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
     else:
         box = as_box(bounds, "bounds", d)
         check_in_box(X_in, box, "points", tol=1e-12 * float(np.max(np.abs(box))) + 1e-12)
+    return X_in, f_in, lam, eps, max_iter, tol, rank_tol, fence, nu, nu_rule, box
 
+
+def _kept_values(X_in, f_in, fence, normalize):
+    """The points and values kept (finite, at or below the outlier fence), with what was left out and the
+    normalisation: ``(X, f, nonfinite, outliers, level, spread, spread_rule, offset, scale, f_s)``."""
+    n_in, d = X_in.shape
     # Values: leave out non-finite ones and those above the outlier fence,
     # then map [min, max] of the rest to [0, 1] (all reported).
     finite = np.isfinite(f_in)
@@ -377,7 +384,6 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
             f"outlier fence for dim = {d}; got {kept.size} of {n_in} ({n_nan} NaN, "
             f"{nonfinite.size - n_nan} inf, {outliers.size} above the fence {level:.6g})")
     X, f = X_in[kept], f_in[kept]
-    n = X.shape[0]
     check_duplicates(X)
     if normalize:
         offset = float(np.min(f))
@@ -386,8 +392,13 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
     else:
         offset, scale = 0.0, 1.0
     f_s = (f - offset) / scale
+    return X, f, nonfinite, outliers, level, spread, spread_rule, offset, scale, f_s
 
-    # Kernel and linear algebra.
+
+def _default_kernel(kernel, kernel_scale, X, f_s):
+    """The kernel given, or the default radial Wendland kernel with its scale (``"median"``, ``"loo"`` or a
+    number): ``(kernel, kernel_scale)``."""
+    d = X.shape[1]
     if kernel is None:
         from kncontrol.kernels.radial import RadialKernel
         if kernel_scale is None or (isinstance(kernel_scale, str) and kernel_scale == "median"):
@@ -403,21 +414,12 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
     elif kernel_scale is not None:
         raise TypeError("kernel_scale applies to the default kernel only; got a kernel and "
                         f"kernel_scale={kernel_scale!r} (set the scale on the kernel itself)")
-    kfn = kernel_function(kernel)
-    K = kernel_matrix(kfn, X)
-    form, cond = prepare_form(K, lam, linalg, rank_tol)
+    return kernel, kernel_scale
 
-    t = eps / n
-    # Default: far inside the quadratic-convergence region (the residual is
-    # then at rounding level), with a stop when rounding stalls the decrement.
-    tol_, stall = (1e-14 * t, 1e-6 * t) if tol is None else (tol, None)
-    centre = X.mean(axis=0)
-    U = X - centre
 
-    # Eq. (rudi) first: its bound c0 is the reference of the nu checks, and its
-    # alpha a warm start for eq. (rudi.2) (a few Newton steps instead of many).
-    tree = cKDTree(X)
-    sol0 = solve_dual(form, f_s, U, 0.0, t, np.full(n, 1.0 / n), max_iter, tol_, stall_tol=stall)
+def _solve_parabola(form, f_s, U, t, X, centre, box, tree, sol0, max_iter, tol_, stall, nu_rule, nu, scale):
+    """Eq. (rudi.2) with ``nu > 0`` from the warm start of eq. (rudi), ``nu`` reduced after failed basin checks
+    (``nu_rule="auto"``): ``(sol, nu_s, passed, reason, history, total_iterations)``."""
     history = [{"nu": 0.0, "iterations": sol0.iterations, "converged": sol0.converged,
                 "passed": True, "reason": sol0.status}]
     total = sol0.iterations
@@ -451,35 +453,12 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
             nu_s *= NU_SHRINK
     elif not sol0.converged:
         nu_s = 0.0      # the nu > 0 problem is not attempted
+    return sol, nu_s, passed, reason, history, total
 
-    z_c = U.T @ sol.alpha
-    z = z_c + centre
-    m_s = sol.c - 0.5 * nu_s * float(z_c @ z_c)
-    has_z = nu_s > 0
-    converged = bool(sol0.converged and sol.converged)
-    residual_s = float(np.max(np.abs(sol.residual)))
-    # Certificate check: the certificate is exact for the values f_j - r_j
-    # (r = primal residual), so it is within the method's own O(lam) accuracy
-    # when max |r| <= lam (normalised units).
-    certificate_ok = bool(np.isfinite(residual_s) and residual_s <= lam)
 
-    # Kernel interpolant of the (normalised) values: its value at z (the
-    # z_not_worse check) and the polish.
-    interp = Interpolant(X, f_s, K, kfn) if (has_z or polish) else None
-    b = int(np.argmin(f))
-    z_in = basin = z_val = z_gap = z_tol = z_ok = None
-    if has_z:
-        z_in = in_box(z, box)
-        basin = bool(passed and sol.converged)
-        if interp.ok:
-            z_val_s = interp(np.clip(z, box[:, 0], box[:, 1]))
-            z_val = offset + scale * z_val_s
-            z_gap = z_val - float(f[b])
-            z_tol = Z_TOL * (spread if spread > 0 else scale)
-            z_ok = bool(z_gap <= z_tol)
-    success = bool(converged and certificate_ok
-                   and (not has_z or (z_in and basin and z_ok is True)))
-
+def _status(sol0, sol, nu_rule, nu, nu_s, scale, X, f_s, passed, reason, history, converged, certificate_ok,
+            residual_s, lam, has_z, z_ok, z_gap, z_tol, f_best, outliers, nonfinite, level) -> str:
+    """The result's ``status``: what was solved, what failed and what was left out."""
     if not sol0.converged:
         status = f"eq. (rudi) solve (nu = 0): {sol0.status}" + (
             "; the nu > 0 problem was not attempted" if nu_rule == "auto" or nu > 0 else "")
@@ -503,7 +482,7 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
                        "the best sample")
         elif not z_ok:
             status += (f"; but z is no better than the best sample: the kernel interpolant at z is "
-                       f"{z_gap:.4g} above the best sample value {float(f[b]):.6g} (tolerance "
+                       f"{z_gap:.4g} above the best sample value {float(f_best):.6g} (tolerance "
                        f"{z_tol:.3g})")
     if outliers.size or nonfinite.size:
         status += (f"; left out {nonfinite.size} non-finite value(s) and {outliers.size} above the "
@@ -511,25 +490,97 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
     jit = max(sol0.max_jitter, sol.max_jitter)
     if jit > 0:
         status += f"; Hessian jitter up to {jit:.2g} was needed"
+    return status
+
+
+def _centre_checks(z, box, passed, sol, interp, offset, scale, f_best, spread):
+    """The checks of the parabola centre ``z``: in the box, in the basin, and no worse than the best sample on
+    the kernel interpolant: ``(z_in, basin, z_val, z_gap, z_tol, z_ok)`` (the last four ``None`` without an
+    interpolant)."""
+    z_val = z_gap = z_tol = z_ok = None
+    z_in = in_box(z, box)
+    basin = bool(passed and sol.converged)
+    if interp.ok:
+        z_val_s = interp(np.clip(z, box[:, 0], box[:, 1]))
+        z_val = offset + scale * z_val_s
+        z_gap = z_val - float(f_best)
+        z_tol = Z_TOL * (spread if spread > 0 else scale)
+        z_ok = bool(z_gap <= z_tol)
+    return z_in, basin, z_val, z_gap, z_tol, z_ok
+
+
+def _polished(polish, interp, z, has_z, x_best, box, offset, scale, z_val):
+    """The local polish on the interpolant (from ``z`` and the best sample) and the best estimate: the polished
+    point unless ``z`` is better on the interpolant. ``(pol_x, pol_v, pol_start, sos_centre, best_x, source)``."""
+    pol_x = pol_v = pol_start = None
+    if polish and interp.ok:
+        width = box[:, 1] - box[:, 0]
+        first = ("sos_centre" if has_z else "dual_mean", z)
+        starts = [first] if np.linalg.norm(z - x_best) == 0 else [first, ("best_sample", x_best)]
+        out = polish_interpolant(interp, starts, box, 0.1 * width)
+        pol_x, pol_v, pol_start = out[0], offset + scale * out[1], out[2]
+    sos_centre = z.copy() if has_z else None
+    if pol_x is not None and (sos_centre is None or z_val is None or pol_v <= z_val):
+        return pol_x, pol_v, pol_start, sos_centre, pol_x, "polish"
+    return pol_x, pol_v, pol_start, sos_centre, sos_centre, None if sos_centre is None else "sos_centre"
+
+
+def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol, bounds,
+              normalize, polish, linalg, rank_tol, fence) -> KernelSOSResult:
+    """The solve of :func:`kernel_sos_minimize` (arguments documented there): checks, the kept values, the
+    kernel form, eq. (rudi) then eq. (rudi.2), the centre's checks, the polish and the result."""
+    t_start = time.perf_counter()
+    X_in, f_in, lam, eps, max_iter, tol, rank_tol, fence, nu, nu_rule, box = _checked_arguments(
+        points, values, lam, eps, max_iter, tol, rank_tol, linalg, normalize, polish, fence, nu, bounds)
+    n_in, d = X_in.shape
+    X, f, nonfinite, outliers, level, spread, spread_rule, offset, scale, f_s = _kept_values(X_in, f_in, fence,
+                                                                                             normalize)
+    n = X.shape[0]
+    kernel, kernel_scale = _default_kernel(kernel, kernel_scale, X, f_s)
+    kfn = kernel_function(kernel)
+    K = kernel_matrix(kfn, X)
+    form, cond = prepare_form(K, lam, linalg, rank_tol)
+
+    t = eps / n
+    # default: far inside the quadratic-convergence region, stopped when rounding stalls the decrement
+    tol_, stall = (1e-14 * t, 1e-6 * t) if tol is None else (tol, None)
+    centre = X.mean(axis=0)
+    U = X - centre
+
+    # eq. (rudi) first: its bound c0 is the nu checks' reference, its alpha eq. (rudi.2)'s warm start
+    tree = cKDTree(X)
+    sol0 = solve_dual(form, f_s, U, 0.0, t, np.full(n, 1.0 / n), max_iter, tol_, stall_tol=stall)
+    sol, nu_s, passed, reason, history, total = _solve_parabola(form, f_s, U, t, X, centre, box, tree, sol0, max_iter,
+                                                                tol_, stall, nu_rule, nu, scale)
+    z_c = U.T @ sol.alpha
+    z = z_c + centre
+    m_s = sol.c - 0.5 * nu_s * float(z_c @ z_c)
+    has_z = nu_s > 0
+    converged = bool(sol0.converged and sol.converged)
+    residual_s = float(np.max(np.abs(sol.residual)))
+    # the certificate is exact for f_j - r_j (r: primal residual): within O(lam) when max |r| <= lam
+    certificate_ok = bool(np.isfinite(residual_s) and residual_s <= lam)
+
+    # the kernel interpolant of the normalised values: its value at z (z_not_worse) and the polish
+    interp = Interpolant(X, f_s, K, kfn) if (has_z or polish) else None
+    b = int(np.argmin(f))
+    z_in = basin = z_val = z_gap = z_tol = z_ok = None
+    if has_z:
+        z_in, basin, z_val, z_gap, z_tol, z_ok = _centre_checks(z, box, passed, sol, interp, offset, scale, f[b],
+                                                                spread)
+    success = bool(converged and certificate_ok
+                   and (not has_z or (z_in and basin and z_ok is True)))
+
+    status = _status(sol0, sol, nu_rule, nu, nu_s, scale, X, f_s, passed, reason, history, converged, certificate_ok,
+                     residual_s, lam, has_z, z_ok, z_gap, z_tol, f[b], outliers, nonfinite, level)
 
     minimum = offset + scale * m_s
     nu_out = nu_s * scale
     # The paper's c in the caller's coordinates: m + nu/2 |z|^2.
     lower_bound = minimum + 0.5 * nu_out * float(z @ z)
 
-    pol_x = pol_v = pol_start = None
-    if polish and interp.ok:
-        width = box[:, 1] - box[:, 0]
-        first = ("sos_centre" if has_z else "dual_mean", z)
-        starts = [first] if np.linalg.norm(z - X[b]) == 0 else [first, ("best_sample", X[b])]
-        out = polish_interpolant(interp, starts, box, 0.1 * width)
-        pol_x, pol_v, pol_start = out[0], offset + scale * out[1], out[2]
-    # The best estimate: the polished point unless z is better on the interpolant.
-    sos_centre = z.copy() if has_z else None
-    if pol_x is not None and (sos_centre is None or z_val is None or pol_v <= z_val):
-        best_x, best_source = pol_x, "polish"
-    else:
-        best_x, best_source = sos_centre, None if sos_centre is None else "sos_centre"
+    pol_x, pol_v, pol_start, sos_centre, best_x, best_source = _polished(polish, interp, z, has_z, X[b], box, offset,
+                                                                         scale, z_val)
 
     result = KernelSOSResult(
         minimum=float(minimum), lower_bound=float(lower_bound),
