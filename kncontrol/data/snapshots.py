@@ -21,7 +21,7 @@ from typing import Any, ClassVar, Iterator, NamedTuple
 
 import numpy as np
 
-from kncontrol._validation import as_array, as_box, check_finite, check_no_kwargs, check_positive
+from kncontrol._validation import as_array, as_box, check_finite, check_positive
 from kncontrol._io import atomic_write
 from kncontrol.data.boxes import METHODS, box_chunks, sample_box  # noqa: F401 - sample_box is public here too
 
@@ -512,8 +512,8 @@ class LazySnapshots(Snapshots):
 
 
 def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int | None = 0,
-                     x_bounds=None, v_bounds=None, clip: bool = True, *, out=None, chunk: int = 100_000,
-                     **kwargs) -> Snapshots:
+                     x_bounds=None, v_bounds=None, clip: bool = True, *, out=None,
+                     chunk: int = 100_000) -> Snapshots:
     """Closed-loop snapshots: ``(x, v)`` sampled jointly from ``X x V``, ``y = F(x, clip(u(x | v)))``.
 
     Parameters
@@ -557,7 +557,6 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
     >>> s.meta["clip"], s.meta["a_bounds"], s.meta["clipped"] == int(np.sum(np.abs(raw) > 1))
     (True, [[-1.0, 1.0]], True)
     """
-    check_no_kwargs(kwargs, "sample_snapshots")
     _check_pair(plant, family)
     n = check_positive(n, "n", integer=True)
     clip = _check_bool(clip, "clip")
@@ -603,8 +602,8 @@ def _sample_to_store(plant, family, n, method, seed, box, clip, out, chunk) -> S
 
 
 def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int | None = 0,
-                        method: str = "uniform", x_bounds=None, v_bounds=None, clip: bool = True,
-                        **kwargs) -> Snapshots:
+                        method: str = "uniform", x_bounds=None, v_bounds=None,
+                        clip: bool = True) -> Snapshots:
     """Closed-loop orbits under fixed policies, as snapshots: one row per step.
 
     ``n_orbits`` pairs ``(x0, v)`` are drawn jointly from ``X0 x V`` (as in
@@ -655,7 +654,6 @@ def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int |
     >>> bool(np.array_equal(o.states, sim.states[0])), bool(np.array_equal(o.actions, sim.actions[0]))
     (True, True)
     """
-    check_no_kwargs(kwargs, "sample_trajectories")
     _check_pair(plant, family)
     n_orbits = check_positive(n_orbits, "n_orbits", integer=True)
     steps = check_positive(steps, "steps", integer=True)
@@ -707,7 +705,7 @@ def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int |
 
 
 def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 0,
-                     x_bounds=None, a_bounds=None, **kwargs) -> Snapshots:
+                     x_bounds=None, a_bounds=None) -> Snapshots:
     """Open-loop snapshots: ``(x, a)`` sampled from ``X x A``, ``y = F(x, a)``.
 
     Examples
@@ -722,7 +720,6 @@ def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 
     >>> bool(np.all(np.abs(s.x) <= 0.25) and np.all(np.abs(s.a) <= 1.0))
     True
     """
-    check_no_kwargs(kwargs, "sample_open_loop")
     from kncontrol.systems.plant import Plant
 
     if not isinstance(plant, Plant):
