@@ -36,7 +36,8 @@ class TrustDiagnostics:
     relift_gap : float or None — ``|J_lifted(v*) - J_relift(v*)| / J_relift(v*)``: how much the
         two predictors of the same model disagree at the answer.
     spectral_radius : float or None — of the lifted closed-loop propagator at ``v*``
-        (:meth:`~kncontrol.KoopmanNemytskii.spectral_radius`).
+        (:meth:`~kncontrol.KoopmanNemytskii.spectral_radius`), where the lifted formulation was used
+        (``None`` with relift, which does not run the lifted recursion, and for models without one).
     in_support : bool — ``v*`` lies in the box the snapshots' policies were sampled in and
         the policy kernel at ``v*`` sees at least ``n_params + 1`` samples.
     holdout_cost_error : float or None — median ``|J_hat - J| / J`` of the horizon cost over
@@ -153,7 +154,9 @@ def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval
             J_other = float(model.evaluate(cost, v1, X0, family=family, formulation=other, **kw).mean())
         J_rel = J_star if formulation == "relift" else J_other
         gap = float(abs(J_star - J_other) / max(abs(J_rel), 1e-300)) if np.isfinite(J_other) else float("inf")
-    rho = model.spectral_radius(v_star)
+    # the lifted propagator's growth matters where the lifted recursion ran (it is an eigenvalue problem on the
+    # policy kernel's support, up to m x m: tens of seconds at m = 2000, for a number relift never uses)
+    rho = model.spectral_radius(v_star) if formulation == "lifted" else None
     in_support = True
     if closed_loop:
         data_box = getattr(model, "input_box_", None)
