@@ -295,6 +295,16 @@ class _Rig:
         return x @ self.A.T + np.atleast_2d(a) @ self.B.T - 0.05 * x ** 3
 
 
+def _rig_cost(plant, X0, horizon, v):
+    """The mean cost |x|^2 + 0.1 a^2 (terminal |x|^2) of ``a = clip(v x, -2, 2)`` from ``X0``, by hand on a rig."""
+    x, tot = X0.copy(), 0.0
+    for t in range(horizon):
+        a = np.clip(x @ v[:, None], -2, 2)
+        tot = tot + np.sum(x ** 2, 1) + 0.1 * a[:, 0] ** 2
+        x = plant.step(x, a)
+    return float(np.mean(tot + np.sum(x ** 2, 1)))
+
+
 def test_refinement_on_a_rig_improves_towards_the_family_optimum():
     rig = _Rig()
     f = PolicyFamily.linear(2, [(-8.0, 0.0), (-8.0, 0.0)])
@@ -307,12 +317,7 @@ def test_refinement_on_a_rig_improves_towards_the_family_optimum():
     assert [r.round for r in res.rounds] == [0, 1, 2]
     # true costs recomputed here by hand on the rig
     def J(v):
-        x, tot = X0.copy(), 0.0
-        for t in range(cost.horizon):
-            a = np.clip(x @ v[:, None], -2, 2)
-            tot = tot + np.sum(x ** 2, 1) + 0.1 * a[:, 0] ** 2
-            x = rig.step(x, a)
-        return float(np.mean(tot + np.sum(x ** 2, 1)))
+        return _rig_cost(rig, X0, cost.horizon, v)
     for r in res.rounds:
         assert r.true_cost == pytest.approx(J(r.params), rel=1e-12)
     # later rounds search a box around the incumbent, inside the family's box
@@ -388,13 +393,8 @@ def test_synthesize_checks_its_answer_on_a_given_plant():
     X0 = sample_box(np.array([[-0.6, 0.6], [-0.6, 0.6]]), 12, "uniform", 0)
     model = KoopmanNemytskii().fit(box_snapshots(rig, f, 600, f.bounds, 0, method="sobol"), family=f)
 
-    def J(plant, v):                      # by hand on the rig, actions clipped as the plant clips them
-        x, tot = X0.copy(), 0.0
-        for t in range(cost.horizon):
-            a = np.clip(x @ v[:, None], -2, 2)
-            tot = tot + np.sum(x ** 2, 1) + 0.1 * a[:, 0] ** 2
-            x = plant.step(x, a)
-        return float(np.mean(tot + np.sum(x ** 2, 1)))
+    def J(plant, v):
+        return _rig_cost(plant, X0, cost.horizon, v)
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
