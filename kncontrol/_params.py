@@ -15,15 +15,19 @@ tuple/list of finite numbers > 0 / >= 0).
 """
 from __future__ import annotations
 
+import functools
 import inspect
 import numbers
+import reprlib
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 
 from kncontrol.exceptions import NotFittedError
 
-__all__ = ["Interval", "Options", "ParamsMixin", "check_is_fitted", "clone", "store_params", "validate_params"]
+__all__ = ["Interval", "Keywords", "Options", "ParamsMixin", "check_arguments", "check_is_fitted", "clone",
+           "declare_params", "store_params", "validate_params"]
 
 
 @dataclass(frozen=True)
@@ -31,8 +35,11 @@ class Options:
     """One of a finite set of values."""
 
     values: tuple
+    ignore_case: bool = False        # a string is compared lower-cased (the values are given lower-case)
 
     def accepts(self, value) -> bool:
+        if self.ignore_case and isinstance(value, str):
+            value = value.lower()
         return isinstance(value, (str, int, float, bool, type(None))) and value in self.values
 
     def __str__(self) -> str:
@@ -80,10 +87,23 @@ class Interval:
         return what
 
 
+@dataclass(frozen=True)
+class Keywords:
+    """Keyword arguments passed on to ``target``: a dict, or ``None`` for none."""
+
+    target: str
+
+    def accepts(self, value) -> bool:
+        return value is None or isinstance(value, dict)
+
+    def __str__(self) -> str:
+        return f"a dict of {self.target} keywords"
+
+
 def _accepts(constraint, value) -> bool:
     if constraint is None:
         return value is None
-    if isinstance(constraint, (Options, Interval)):
+    if isinstance(constraint, (Options, Interval, Keywords)):
         return constraint.accepts(value)
     if constraint == "boolean":
         return isinstance(value, (bool, np.bool_))
@@ -148,6 +168,174 @@ def validate_params(constraints: dict, params: dict, caller: str) -> None:
         if type_fits:
             raise ValueError(f"{caller}: {name} must be {expected}; got {value!r}")
         raise TypeError(f"{caller}: {name} must be {expected}; got {type(value).__name__} {value!r}")
+
+
+# ------------------------------------------------------------------ declared checks of free functions
+def _is_number(value, integer: bool) -> bool:
+    """Whether ``value`` is of an interval's kind: an integer (not a bool), or any real number."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if integer:
+        return isinstance(value, (numbers.Integral, np.integer))
+    return isinstance(value, (numbers.Real, np.floating, np.integer))
+
+
+def _bound(interval: Interval) -> str:
+    """The interval's bounds as a message states them: ``"> 0"``, ``">= 0"``, ``"in (0.5, 1)"``."""
+    lo_in, hi_in = interval.closed in ("both", "left"), interval.closed in ("both", "right")
+    if interval.left is not None and interval.right is not None:
+        return f"in {'[' if lo_in else '('}{interval.left:g}, {interval.right:g}{']' if hi_in else ')'}"
+    if interval.left is not None:
+        return f"{'>=' if lo_in else '>'} {interval.left:g}"
+    if interval.right is not None:
+        return f"{'<=' if hi_in else '<'} {interval.right:g}"
+    return "finite"
+
+
+def _words(constraint, bounds: bool) -> list:
+    """How one alternative is named in a message (an interval with its bounds when ``bounds``)."""
+    if isinstance(constraint, Interval):
+        kind = "an integer" if constraint.kind is int else "a number"
+        bound = _bound(constraint)
+        return [f"{kind} {bound}" if bounds and bound != "finite" else kind]
+    if isinstance(constraint, Options):
+        values = constraint.values
+        return [repr(values[0])] if len(values) == 1 else [f"one of {values!r}"]
+    if isinstance(constraint, str) and constraint == "boolean":
+        return ["True", "False"]
+    return [_describe(constraint)]
+
+
+def _kind_fits(constraint, value) -> bool:
+    """Whether ``value`` is of the kind ``constraint`` takes, so that its failure is one of value, not of type."""
+    if isinstance(constraint, Interval):
+        return _is_number(value, constraint.kind is int)
+    if isinstance(constraint, Options):
+        return isinstance(value, str) and any(isinstance(v, str) for v in constraint.values)
+    if isinstance(constraint, str) and constraint in ("positive sequence", "non-negative sequence"):
+        return isinstance(value, (tuple, list, np.ndarray))
+    return False
+
+
+def _joined(words: list) -> str:
+    return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " or " + words[-1]
+
+
+def check_arguments(constraints: dict, arguments: dict, caller: str | None = None) -> None:
+    """Check each argument against its declared alternatives (as :func:`validate_params`), in the words of
+    the free functions' checks; the first that fails raises, naming ``caller``, the argument, what was
+    expected and what came in.
+
+    The constraint language is :func:`validate_params`'s (``None``, a type, :class:`Options`,
+    :class:`Interval`, ``"boolean"``, the two sequences) and :class:`Keywords`. The exception says
+    what failed:
+
+    - the value is of no accepted kind: ``TypeError`` naming the kinds (an interval is ``"an integer"``
+      or ``"a number"``); a value that should be an object is shown by its type's name, a scalar by
+      its ``repr``;
+    - a number of the kind of an interval, outside it: ``ValueError`` stating its bounds (``"> 0"``,
+      ``">= 0"``, ``"in (0.5, 1)"``), or ``"finite"`` for NaN and infinities;
+    - a string that is no option (or another value of the right kind): ``ValueError`` naming every
+      alternative, an :class:`Options` of one value by its value, of several as ``"one of (...)"``.
+
+    Arguments without a constraint are not checked. :func:`declare_params` calls it before the body of
+    the function it decorates.
+
+    Examples
+    --------
+    >>> table = {"n": [Interval(int, 0, None, closed="neither")], "nu": [None, Options(("auto",)),
+    ...          Interval(float, 0, None, closed="left")]}
+    >>> check_arguments(table, {"n": 2.5}, "f")
+    Traceback (most recent call last):
+        ...
+    TypeError: f: n must be an integer; got 2.5
+    >>> check_arguments(table, {"nu": -1.0}, "f")
+    Traceback (most recent call last):
+        ...
+    ValueError: f: nu must be >= 0; got -1.0
+    >>> check_arguments(table, {"nu": "big"}, "f")
+    Traceback (most recent call last):
+        ...
+    ValueError: f: nu must be None, 'auto' or a number >= 0; got 'big'
+    """
+    where = f"{caller}: " if caller else ""
+    for name, value in arguments.items():
+        alternatives = constraints.get(name)
+        if alternatives is None or any(_accepts(c, value) for c in alternatives):
+            continue
+        numeric = [c for c in alternatives if isinstance(c, Interval) and _is_number(value, c.kind is int)]
+        if len(numeric) == 1:
+            integral = isinstance(value, (numbers.Integral, np.integer))
+            bound = _bound(numeric[0]) if integral or np.isfinite(value) else "finite"
+            raise ValueError(f"{where}{name} must be {bound}; got {value!r}")
+        if numeric or any(_kind_fits(c, value) for c in alternatives):
+            words = [w for c in alternatives for w in _words(c, bounds=True)]
+            raise ValueError(f"{where}{name} must be {_joined(words)}; got {value!r}")
+        objects = all(c is None or isinstance(c, Keywords) or (isinstance(c, type) and c not in (int, float, str))
+                      for c in alternatives)
+        got = type(value).__name__ if objects else reprlib.repr(value)
+        raise TypeError(f"{where}{name} must be {_joined([w for c in alternatives for w in _words(c, False)])}; "
+                        f"got {got}")
+
+
+def declare_params(constraints: dict):
+    """Decorator (after scikit-learn's ``@validate_params``): check a function's arguments against a
+    declared table of constraints before its body runs.
+
+    ``constraints`` maps parameter names to lists of accepted alternatives, in the language of
+    :func:`check_arguments`. At each call the arguments are bound to the signature
+    (``inspect.signature(func).bind``, an unknown or missing argument being the ``TypeError`` Python
+    raises), the defaults are applied, and every declared argument is checked, defaults included;
+    a failure names the function (``Class.method`` for a method), the argument, what was expected and
+    what came in. Arrays, and checks that depend on other arguments (shapes, boxes, the model's
+    dimensions), stay in the body.
+
+    The wrapper keeps the function's name, docstring, ``__wrapped__`` and ``__signature__``, and
+    holds the table, read-only, as ``_parameter_constraints`` (as an estimator class does).
+
+    Examples
+    --------
+    >>> @declare_params({"n": [Interval(int, 0, None, closed="neither")], "method": [Options(("a", "b"))]})
+    ... def f(n, method="a"):
+    ...     return n
+    >>> f(3), list(inspect.signature(f).parameters)
+    (3, ['n', 'method'])
+    >>> f(0)
+    Traceback (most recent call last):
+        ...
+    ValueError: f: n must be > 0; got 0
+    >>> f(3, method="c")
+    Traceback (most recent call last):
+        ...
+    ValueError: f: method must be one of ('a', 'b'); got 'c'
+    """
+    def decorate(func):
+        sig = inspect.signature(func)
+        names = [p.name for p in sig.parameters.values() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+        unknown = sorted(set(constraints) - set(names))
+        if unknown:                                                   # a coding error, caught at import
+            raise TypeError(f"declare_params: {func.__qualname__} has no parameter(s) {unknown}")
+        for alternatives in constraints.values():
+            for c in alternatives:
+                _accepts(c, None)                                     # an unknown kind of constraint raises
+        is_method = bool(names) and names[0] == "self"
+
+        @functools.wraps(func)
+        def checked(*args, **kwargs):
+            try:
+                bound = sig.bind(*args, **kwargs)
+            except TypeError as exc:
+                raise TypeError(f"{func.__qualname__}() {exc}") from None
+            bound.apply_defaults()
+            owner = f"{type(bound.arguments['self']).__name__}." if is_method else ""
+            check_arguments(constraints, bound.arguments, owner + func.__name__)
+            return func(*args, **kwargs)
+
+        checked.__signature__ = sig
+        checked._parameter_constraints = MappingProxyType(dict(constraints))
+        return checked
+
+    return decorate
 
 
 def check_is_fitted(estimator, attribute: str = "n_samples_") -> None:
