@@ -134,7 +134,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from kncontrol._blas import blas_threads as limit_blas_threads
-from kncontrol._validation import as_box, check_in_box, check_positive
+from kncontrol._params import Interval, Options, declare_params
+from kncontrol._validation import as_box, check_in_box
 from kncontrol.optimize.checks import Z_TOL, in_box, nu_check
 from kncontrol.optimize.dual import prepare_form, solve_dual
 from kncontrol.optimize.inputs import (as_points, as_values, check_duplicates, kernel_function, kernel_matrix,
@@ -165,7 +166,22 @@ _ABORT_GAP = 0.1
 #: ``Q3 + OUTLIER_FENCE * IQR`` are left out of the solve (module docstring).
 OUTLIER_FENCE = 10.0
 
+_POSITIVE = Interval(float, 0, None, closed="neither")
+_NON_NEGATIVE = Interval(float, 0, None, closed="left")
+#: :func:`kernel_sos_minimize`'s declared checks (the arrays, the bounds and the kernel are checked in the body).
+#: ``linalg``'s options are listed one by one, so that the message reads "'auto', 'inverse' or 'features'".
+SOS_CONSTRAINTS = {
+    "kernel_scale": [None, Options(("median",)), Options(("loo",)), _POSITIVE],
+    "lam": [_POSITIVE], "eps": [_POSITIVE], "nu": [None, Options(("auto",)), _NON_NEGATIVE],
+    "max_iter": [Interval(int, 0, None, closed="neither")], "tol": [None, _POSITIVE],
+    "normalize": ["boolean"], "polish": ["boolean"],
+    "linalg": [Options(("auto",)), Options(("inverse",)), Options(("features",))],
+    "rank_tol": [Interval(float, 0, 1, closed="neither")],
+    "blas_threads": [None, Interval(int, 0, None, closed="neither")], "outlier_fence": [None, _NON_NEGATIVE],
+}
 
+
+@declare_params(SOS_CONSTRAINTS)
 def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
                         lam: float = 1e-3, eps: float = 1e-2,
                         nu=None, max_iter: int = 300, tol: float | None = None, bounds=None,
@@ -312,15 +328,12 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
     >>> round(out.minimum, 2), np.round(out.minimizer, 4).tolist()
     (-0.31, [-1.0356])
     """
-    if blas_threads is not None:
-        blas_threads = int(check_positive(blas_threads, "blas_threads", integer=True))
-    with limit_blas_threads(blas_threads):
+    with limit_blas_threads(None if blas_threads is None else int(blas_threads)):
         return _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
                          bounds, normalize, polish, linalg, rank_tol, outlier_fence)
 
 
-def _checked_arguments(points, values, lam, eps, max_iter, tol, rank_tol, linalg, normalize, polish, fence, nu,
-                       bounds):
+def _checked_arguments(points, values, lam, eps, max_iter, tol, rank_tol, fence, nu, bounds):
     """:func:`kernel_sos_minimize`'s arguments checked: ``(X_in, f_in, lam, eps, max_iter, tol, rank_tol, fence,
     nu, nu_rule, box)``, the box the points' bounding box (padded where flat) when ``bounds`` is ``None``."""
     X_in = as_points(points, "points")
@@ -330,28 +343,12 @@ def _checked_arguments(points, values, lam, eps, max_iter, tol, rank_tol, linalg
     if n_in < 2:
         raise ValueError(f"points must have at least 2 rows; got {n_in}")
     f_in = as_values(values, n_in, finite=False)
-    lam = check_positive(lam, "lam")
-    eps = check_positive(eps, "eps")
-    max_iter = int(check_positive(max_iter, "max_iter", integer=True))
-    if tol is not None:
-        tol = check_positive(tol, "tol")
-    rank_tol = check_positive(rank_tol, "rank_tol")
-    if rank_tol >= 1:
-        raise ValueError(f"rank_tol must be in (0, 1); got {rank_tol!r}")
-    if linalg not in ("auto", "inverse", "features"):
-        raise ValueError(f"linalg must be 'auto', 'inverse' or 'features'; got {linalg!r}")
-    for flag, name in ((normalize, "normalize"), (polish, "polish")):
-        if not isinstance(flag, (bool, np.bool_)):
-            raise TypeError(f"{name} must be True or False; got {flag!r}")
-    if fence is not None:
-        fence = check_positive(fence, "outlier_fence", strict=False)
-    if nu is None or (isinstance(nu, str) and nu == "auto"):
-        nu_rule = "auto"
-    elif isinstance(nu, str):
-        raise ValueError(f"nu must be None, 'auto' or a number >= 0; got {nu!r}")
-    else:
-        nu = check_positive(nu, "nu", strict=False)
-        nu_rule = "given"
+    # the scalars passed the declared checks (SOS_CONSTRAINTS); what they are used as
+    lam, eps, max_iter, rank_tol = float(lam), float(eps), int(max_iter), float(rank_tol)
+    tol = None if tol is None else float(tol)
+    fence = None if fence is None else float(fence)
+    nu_rule = "auto" if nu is None or isinstance(nu, str) else "given"
+    nu = float(nu) if nu_rule == "given" else nu
     if bounds is None:
         lo, hi = X_in.min(axis=0), X_in.max(axis=0)
         pad = np.where(hi > lo, 0.0, 0.5)
@@ -403,13 +400,10 @@ def _default_kernel(kernel, kernel_scale, X, f_s):
         from kncontrol.kernels.radial import RadialKernel
         if kernel_scale is None or (isinstance(kernel_scale, str) and kernel_scale == "median"):
             kernel_scale = default_kernel_scale(X)
-        elif isinstance(kernel_scale, str) and kernel_scale == "loo":
+        elif isinstance(kernel_scale, str):                        # "loo" (SOS_CONSTRAINTS)
             kernel_scale = loo_kernel_scale(X, f_s)
-        elif isinstance(kernel_scale, str):
-            raise ValueError(f"kernel_scale must be None, 'median', 'loo' or a positive number; "
-                             f"got {kernel_scale!r}")
         else:
-            kernel_scale = check_positive(kernel_scale, "kernel_scale")
+            kernel_scale = float(kernel_scale)
         kernel = RadialKernel(dim=d, k=2, scale=kernel_scale)
     elif kernel_scale is not None:
         raise TypeError("kernel_scale applies to the default kernel only; got a kernel and "
@@ -531,7 +525,7 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
     kernel form, eq. (rudi) then eq. (rudi.2), the centre's checks, the polish and the result."""
     t_start = time.perf_counter()
     X_in, f_in, lam, eps, max_iter, tol, rank_tol, fence, nu, nu_rule, box = _checked_arguments(
-        points, values, lam, eps, max_iter, tol, rank_tol, linalg, normalize, polish, fence, nu, bounds)
+        points, values, lam, eps, max_iter, tol, rank_tol, fence, nu, bounds)
     n_in, d = X_in.shape
     X, f, nonfinite, outliers, level, spread, spread_rule, offset, scale, f_s = _kept_values(X_in, f_in, fence,
                                                                                              normalize)
