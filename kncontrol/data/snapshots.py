@@ -21,6 +21,7 @@ from typing import Any, ClassVar, Iterator, NamedTuple
 
 import numpy as np
 
+from kncontrol._params import Interval, Options, declare_params
 from kncontrol._validation import as_array, as_box, check_finite, check_positive
 from kncontrol._io import atomic_write
 from kncontrol.data.boxes import METHODS, box_chunks, sample_box  # noqa: F401 - sample_box is public here too
@@ -511,6 +512,19 @@ class LazySnapshots(Snapshots):
                 f"chunks={len(self.row_chunks)}, path={str(self.path)!r})")
 
 
+_COUNT = [Interval(int, 0, None, closed="neither")]
+_SEED = [None, Interval(int, 0, None, closed="left")]
+#: The samplers' declared checks (the plant, the family and the boxes are checked in the bodies).
+SAMPLER_CONSTRAINTS = {"n": _COUNT, "n_orbits": _COUNT, "steps": _COUNT, "method": [Options(METHODS)], "seed": _SEED,
+                       "clip": ["boolean"]}
+
+
+def _declared(*names):
+    """:func:`declare_params` with the samplers' constraints on ``names``."""
+    return declare_params({k: SAMPLER_CONSTRAINTS[k] for k in names})
+
+
+@_declared("n", "method", "seed", "clip")
 def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int | None = 0,
                      x_bounds=None, v_bounds=None, clip: bool = True, *, out=None,
                      chunk: int = 100_000) -> Snapshots:
@@ -558,8 +572,7 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
     (True, [[-1.0, 1.0]], True)
     """
     _check_pair(plant, family)
-    n = check_positive(n, "n", integer=True)
-    clip = _check_bool(clip, "clip")
+    clip = bool(clip)
     xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)
     vb = family.bounds if v_bounds is None else as_box(v_bounds, "v_bounds", family.n_params)
     box = np.vstack([xb, vb])
@@ -601,6 +614,7 @@ def _sample_to_store(plant, family, n, method, seed, box, clip, out, chunk) -> S
     return Snapshots.open(path)
 
 
+@_declared("n_orbits", "steps", "method", "seed", "clip")
 def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int | None = 0,
                         method: str = "uniform", x_bounds=None, v_bounds=None,
                         clip: bool = True) -> Snapshots:
@@ -655,9 +669,7 @@ def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int |
     (True, True)
     """
     _check_pair(plant, family)
-    n_orbits = check_positive(n_orbits, "n_orbits", integer=True)
-    steps = check_positive(steps, "steps", integer=True)
-    clip = _check_bool(clip, "clip")
+    clip = bool(clip)
     xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)
     outside = (xb[:, 0] < plant.x_bounds[:, 0]) | (xb[:, 1] > plant.x_bounds[:, 1])
     if np.any(outside):
@@ -704,6 +716,7 @@ def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int |
                      family=family).check_finite()
 
 
+@_declared("n", "method", "seed")
 def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 0,
                      x_bounds=None, a_bounds=None) -> Snapshots:
     """Open-loop snapshots: ``(x, a)`` sampled from ``X x A``, ``y = F(x, a)``.
@@ -724,7 +737,6 @@ def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 
 
     if not isinstance(plant, Plant):
         raise TypeError(f"plant must be a kncontrol.Plant; got {type(plant).__name__}")
-    n = check_positive(n, "n", integer=True)
     xb = plant.x_bounds if x_bounds is None else as_box(x_bounds, "x_bounds", plant.n_states)
     ab = plant.a_bounds if a_bounds is None else as_box(a_bounds, "a_bounds", plant.n_actions)
     box = np.vstack([xb, ab])
@@ -734,12 +746,6 @@ def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 
     meta = {"plant": plant.name, "method": method, "seed": seed,
             "integrator": plant.integrator, "substeps": plant.substeps, "box": box.tolist()}
     return Snapshots(X, None, A, Y, "open-loop", meta).check_finite()
-
-
-def _check_bool(value, name: str) -> bool:
-    if not isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{name} must be True or False; got {value!r}")
-    return bool(value)
 
 
 def _applied_actions(plant, family, X, V, clip: bool, rows=None):
