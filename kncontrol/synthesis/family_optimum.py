@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from kncontrol._validation import as_batch, check_in_box, check_no_kwargs, check_positive
+from kncontrol._params import Interval, Options, declare_params
+from kncontrol._validation import as_batch, check_in_box, check_no_kwargs
 from kncontrol.systems.cost import QuadraticCost
 from kncontrol.systems.plant import Plant
 from kncontrol.policies.family import PolicyFamily
@@ -257,6 +258,16 @@ class _ClosedLoopCost:
 _KEYWORDS = ("budget", "seed", "n_screen", "n_starts", "method", "gtol", "clip", "extra_starts")
 
 
+_COUNT = Interval(int, 0, None, closed="left")
+#: :func:`best_in_family`'s declared checks (the plant, family, cost, states and extra starts: :func:`_check_inputs`).
+FAMILY_OPTIMUM_CONSTRAINTS = {
+    "budget": [Interval(int, 0, None, closed="neither")], "seed": [_COUNT], "n_screen": [_COUNT],
+    "n_starts": [_COUNT], "gtol": [Interval(float, 0, None, closed="neither")], "clip": ["boolean"],
+    "method": [Options(METHODS, ignore_case=True)],
+}
+
+
+@declare_params(FAMILY_OPTIMUM_CONSTRAINTS)
 def best_in_family(plant, family, cost, x0, *, budget: int = 2000, seed: int = 0, n_screen: int = 256,
                    n_starts: int = 4, method: str = "auto", gtol: float = 1e-10, clip: bool = True,
                    extra_starts=None, **kwargs) -> FamilyOptimum:
@@ -334,16 +345,7 @@ def best_in_family(plant, family, cost, x0, *, budget: int = 2000, seed: int = 0
     t_start = time.perf_counter()
     check_no_kwargs(kwargs, "best_in_family", allowed=_KEYWORDS)
     X0, V0 = _check_inputs(plant, family, cost, x0, extra_starts)
-    check_positive(budget, "budget", integer=True)
-    check_positive(seed, "seed", strict=False, integer=True)
-    check_positive(n_screen, "n_screen", strict=False, integer=True)
-    check_positive(n_starts, "n_starts", strict=False, integer=True)
-    gtol = check_positive(gtol, "gtol")
-    if not isinstance(clip, (bool, np.bool_)):
-        raise TypeError(f"clip must be True or False; got {clip!r}")
-    key = str(method).lower() if isinstance(method, str) else method
-    if key not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    gtol, key = float(gtol), method.lower()
 
     # With method="auto", a rollout CasADi cannot differentiate falls back to Powell.
     objective = _ClosedLoopCost(plant, family, cost, X0, bool(clip), int(budget), gradient=key != "powell",
