@@ -7,6 +7,7 @@ never has to read a CasADi traceback to find out what was wrong.
 from __future__ import annotations
 
 import os
+import sys
 import warnings
 from pathlib import Path
 from typing import Iterable
@@ -32,6 +33,7 @@ __all__ = [
     "check_positive",
     "check_writable_folder",
     "check_seed",
+    "find_stack_level",
 ]
 
 
@@ -323,3 +325,25 @@ def check_seed(seed, name: str = "seed", *, allow_none: bool = True):
     if seed < 0:
         raise ValueError(f"{name} must be {what}; got {seed!r}")
     return seed
+
+
+def find_stack_level() -> int:
+    """The ``stacklevel`` at which a warning names the first caller outside ``kncontrol``.
+
+    A warning raised inside the library is about the user's call; counted from the function that
+    calls :func:`warnings.warn`, this is how many frames up that call is, whatever lies between
+    (private steps, the argument-checking wrapper of :func:`~kncontrol._params.declare_params`).
+    pandas' ``find_stack_level`` does the same.
+
+    Examples
+    --------
+    >>> def library_step():
+    ...     return find_stack_level()
+    >>> library_step()          # defined outside the package: the function calling warn is itself the one
+    1
+    """
+    package = os.path.dirname(os.path.abspath(__file__))
+    frame, level = sys._getframe(1), 0
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(package + os.sep):
+        frame, level = frame.f_back, level + 1
+    return level + 1

@@ -5,7 +5,7 @@ import warnings
 
 import numpy as np
 
-from kncontrol._validation import check_positive
+from kncontrol._validation import check_positive, find_stack_level
 
 __all__ = ["ACTION_COST_READINGS", "EVALUATE_METHODS", "FORMULATIONS", "METHOD_ALIASES", "RELIFT_BLOCK",
            "accumulate_cost", "check_steps", "report_non_finite", "resolve_batch_size", "resolve_method", "values_of"]
@@ -63,7 +63,7 @@ def report_non_finite(J: np.ndarray, formulation: str, owner: str = "KoopmanNemy
     if bad:
         warnings.warn(f"{owner}.evaluate: {bad} of {J.size} predicted costs are not finite (the {formulation} "
                       "prediction overflowed); synthesize leaves such candidates out and counts them",
-                      NonFiniteCostWarning, stacklevel=3)
+                      NonFiniteCostWarning, stacklevel=find_stack_level())
     return J
 
 

@@ -135,7 +135,7 @@ from scipy.spatial import cKDTree
 
 from kncontrol._blas import blas_threads as limit_blas_threads
 from kncontrol._params import Interval, Options, declare_params
-from kncontrol._validation import as_box, check_in_box
+from kncontrol._validation import as_box, check_in_box, find_stack_level
 from kncontrol.optimize.checks import Z_TOL, in_box, nu_check
 from kncontrol.optimize.dual import prepare_form, solve_dual
 from kncontrol.optimize.inputs import (as_points, as_values, check_duplicates, kernel_function, kernel_matrix,
@@ -598,5 +598,5 @@ def _minimize(points, values, kernel, kernel_scale, lam, eps, nu, max_iter, tol,
         spread_rule=spread_rule, n_outliers=int(outliers.size), outlier_index=outliers,
     )
     if not success:
-        warnings.warn(f"kernel_sos_minimize: {status}", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"kernel_sos_minimize: {status}", RuntimeWarning, stacklevel=find_stack_level())
     return result

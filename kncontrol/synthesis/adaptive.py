@@ -316,7 +316,7 @@ def _returned_law(res, chk, predicted, family):
 def _warn_if_off(chk, predicted_on_checks, n_check_states, n_checks, B, limit):
     """A :class:`~kncontrol.TrustWarning` when the model's cost at the returned law is off by more than ``limit``
     on the plant's check orbits."""
-    from kncontrol._validation import TrustWarning
+    from kncontrol._validation import TrustWarning, find_stack_level
 
     measured = chk.measured
     err = (abs(predicted_on_checks - measured) / abs(measured) if np.isfinite(measured) and measured != 0
@@ -327,7 +327,7 @@ def _warn_if_off(chk, predicted_on_checks, n_check_states, n_checks, B, limit):
                       f"{n_check_states} check states); the law is the best of {n_checks} policies the plant ran "
                       f"({chk.label}), chosen by their measured costs, and its regret to the family's optimum is not "
                       f"vouched for. remedy: a larger budget (budget={2 * B}), or a family box about a better "
-                      f"nominal design", TrustWarning, stacklevel=4)
+                      f"nominal design", TrustWarning, stacklevel=find_stack_level())
 
 
 def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, progress, synthesize_options):

@@ -16,11 +16,12 @@ import time
 
 import numpy as np
 
-from kncontrol._params import ParamsMixin, clone
-from kncontrol._validation import as_batch, as_box, check_in_box, check_no_kwargs, check_positive, check_seed
+from kncontrol._params import Interval, ParamsMixin, clone, declare_params
+from kncontrol._validation import as_batch, as_box, check_in_box, check_no_kwargs
 from kncontrol.synthesis.plant_data import box_snapshots as _snapshots  # noqa: F401 (the rounds' sampler)
 from kncontrol.synthesis.plant_data import check_plant_like, plant_cost
 from kncontrol.synthesis.rounds import RefinementRound
+from kncontrol.systems.cost import QuadraticCost
 
 __all__ = ["refine_synthesis"]
 
@@ -36,6 +37,17 @@ def _concat(parts):
                      np.vstack([p.a for p in parts]), np.vstack([p.y for p in parts]), "closed-loop", meta)
 
 
+#: :func:`refine_synthesis`'s declared checks (the plant, the model and ``x0`` are checked in the body, the
+#: synthesis options by :func:`~kncontrol.synthesize`).
+REFINE_CONSTRAINTS = {
+    "cost": [QuadraticCost], "rounds": [None, Interval(int, 0, None, closed="left")],
+    "m_per_round": [Interval(int, 0, None, closed="neither")], "seed": [Interval(int, 0, None, closed="left")],
+    "shrink": [Interval(float, 0, 1, closed="neither")], "budget": [None, Interval(int, 0, None, closed="neither")],
+    "progress": [None, "boolean"],
+}
+
+
+@declare_params(REFINE_CONSTRAINTS)
 def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_round: int = 1000, seed: int = 0,
                      shrink: float = 0.5, model=None, *, budget: int | None = None, progress: bool | None = None,
                      **synthesize_options):
@@ -111,31 +123,19 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
                     "refine_synthesis")
     t0 = time.perf_counter()
     check_plant_like(plant, family)
-    if rounds is not None:
-        rounds = int(check_positive(rounds, "rounds", strict=False, integer=True))
-    m_per_round = int(check_positive(m_per_round, "m_per_round", integer=True))
-    shrink = float(check_positive(shrink, "shrink"))
-    if not shrink < 1:
-        raise ValueError(f"shrink must be in (0, 1); got {shrink}")
-    check_seed(seed, allow_none=False)                  # every round's sampler is seeded from it
+    rounds = None if rounds is None else int(rounds)
+    m_per_round, shrink = int(m_per_round), float(shrink)
     if model is None:
         model = default_estimator()
     if not isinstance(model, ParamsMixin):
         raise TypeError(f"model must be an estimator with get_params() and fit(); got {type(model).__name__}")
     X0, _ = as_batch(x0, "x0", plant.n_states, allow_1d_as="point")
     check_in_box(X0, as_box(plant.x_bounds, "plant.x_bounds", plant.n_states), "x0", "error", tol=1e-9)
-    from kncontrol.systems.cost import QuadraticCost
-
-    if not isinstance(cost, QuadraticCost):
-        raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
     cost.check_dims(plant.n_states, plant.n_actions, "refine_synthesis")
-
-    if progress is not None and not isinstance(progress, (bool, np.bool_)):
-        raise TypeError(f"progress must be True, False or None; got {progress!r}")
     if budget is not None:
         from kncontrol.synthesis.adaptive import budgeted_refinement
 
-        budget = int(check_positive(budget, "budget", integer=True))
+        budget = int(budget)
         return budgeted_refinement(plant, family, cost, X0, budget, model, int(seed), rounds, progress,
                                    synthesize_options)
     rounds = 3 if rounds is None else rounds

@@ -10,53 +10,46 @@ import warnings
 
 import numpy as np
 
-from kncontrol._validation import as_batch, check_in_box, check_positive, check_seed
+from kncontrol._params import Interval, Keywords, Options
+from kncontrol._validation import as_batch, check_in_box
 from kncontrol.synthesis.plant_data import check_plant_like
+from kncontrol.systems.cost import QuadraticCost
 
-__all__ = ["OPTIMIZERS", "OBJECTIVES", "check_options", "evaluation_plan", "candidate_policies", "optimiser_stages"]
+__all__ = ["OPTIMIZERS", "OBJECTIVES", "SYNTHESIZE_CONSTRAINTS", "check_options", "evaluation_plan", "candidate_policies",
+           "optimiser_stages"]
 
 OPTIMIZERS = ("kernel-sos", "best-sample")
 OBJECTIVES = ("upper", "mean")
 
+_COUNT = Interval(int, 0, None, closed="neither")
+#: :func:`~kncontrol.synthesize`'s declared checks; the model, the family, ``x0``, the plant and the
+#: candidates depend on each other and are checked in its body (:func:`check_options`, :func:`candidate_policies`).
+SYNTHESIZE_CONSTRAINTS = {
+    "cost": [QuadraticCost], "n_candidates": [Options(("auto",)), _COUNT], "optimizer": [Options(OPTIMIZERS)],
+    "seed": [None, Interval(int, 0, None, closed="left")], "polish": [Options(("model", "none"))],
+    "sos_options": [Keywords("kernel_sos_minimize")], "progress": ["boolean"],
+    "polish_evaluations": [Options(("auto",)), _COUNT], "polish_iterations": [_COUNT],
+    "evaluate_options": [Keywords("model.evaluate")], "restrict_to_data": ["boolean"],
+    "objective": [Options(OBJECTIVES)], "confidence": [Interval(float, 0.5, 1, closed="neither")],
+    "n_screen": [_COUNT],
+}
 
-def check_options(model, family, cost, x0, plant, optimizer, polish, restrict_to_data, polish_iterations, seed,
-                  sos_options, objective, confidence, n_screen, evaluate_options):
+
+def check_options(model, family, cost, x0, plant, polish_iterations, confidence, n_screen, evaluate_options):
     """Check :func:`~kncontrol.synthesize`'s arguments (the model and family are checked before).
 
     Returns ``(X0, polish_iterations, confidence, n_screen, eval_kw)``, the last a copy of
     ``evaluate_options``.
     """
-    from kncontrol.systems.cost import QuadraticCost
-
     if plant is not None:
         check_plant_like(plant, family)
-    if not isinstance(cost, QuadraticCost):
-        raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
     cost.check_dims(model.n_states_, family.n_actions, "synthesize")
     X0, _ = as_batch(x0, "x0", model.n_states_, allow_1d_as="point")
     box = getattr(model, "state_box_", None)
     if box is not None:
         check_in_box(X0, box, "x0", "error", tol=1e-9)
-    if optimizer not in OPTIMIZERS:
-        raise ValueError(f"optimizer must be one of {OPTIMIZERS}; got {optimizer!r}")
-    if polish not in ("model", "none"):
-        raise ValueError(f"polish must be 'model' or 'none'; got {polish!r}")
-    if not isinstance(restrict_to_data, (bool, np.bool_)):
-        raise TypeError(f"restrict_to_data must be True or False; got {restrict_to_data!r}")
-    polish_iterations = check_positive(polish_iterations, "polish_iterations", integer=True)
-    check_seed(seed)
-    if sos_options is not None and not isinstance(sos_options, dict):
-        raise TypeError(f"sos_options must be a dict of kernel_sos_minimize keywords; got {type(sos_options).__name__}")
-    if objective not in OBJECTIVES:
-        raise ValueError(f"objective must be one of {OBJECTIVES}; got {objective!r}")
-    confidence = float(check_positive(confidence, "confidence"))
-    if not 0.5 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0.5, 1); got {confidence}")
-    n_screen = int(check_positive(n_screen, "n_screen", integer=True))
-    if evaluate_options is not None and not isinstance(evaluate_options, dict):
-        raise TypeError(f"evaluate_options must be a dict of model.evaluate keywords; "
-                        f"got {type(evaluate_options).__name__}")
-    return X0, polish_iterations, confidence, n_screen, dict(evaluate_options or {})
+    # the scalars passed the declared checks (SYNTHESIZE_CONSTRAINTS)
+    return X0, int(polish_iterations), float(confidence), int(n_screen), dict(evaluate_options or {})
 
 
 def evaluation_plan(model, cost, eval_kw, n_candidates, polish_evaluations):
@@ -75,7 +68,7 @@ def evaluation_plan(model, cost, eval_kw, n_candidates, polish_evaluations):
     n_candidates = budget if isinstance(n_candidates, str) and n_candidates == "auto" else n_candidates
     polish_evaluations = (budget if isinstance(polish_evaluations, str) and polish_evaluations == "auto"
                           else polish_evaluations)
-    return formulation, n_candidates, check_positive(polish_evaluations, "polish_evaluations", integer=True)
+    return formulation, n_candidates, polish_evaluations
 
 
 def candidate_policies(family, search_box, candidates, n_candidates, seed) -> np.ndarray:
@@ -84,7 +77,6 @@ def candidate_policies(family, search_box, candidates, n_candidates, seed) -> np
     from kncontrol.data.snapshots import sample_box
 
     if candidates is None:
-        n_candidates = check_positive(n_candidates, "n_candidates", integer=True)
         if n_candidates < family.n_params + 2:
             raise ValueError(f"n_candidates must be at least n_params + 2 = {family.n_params + 2}; got {n_candidates}")
         return sample_box(search_box, n_candidates, "sobol", seed)

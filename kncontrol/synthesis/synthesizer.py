@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kncontrol._params import check_is_fitted
+from kncontrol._params import check_is_fitted, declare_params
 from kncontrol.exceptions import NonFiniteCostWarning
 from kncontrol._validation import SolverError
 from kncontrol.learning.uncertainty import upper_bound
@@ -24,8 +24,8 @@ from kncontrol.policies.explicit import ExplicitController
 from kncontrol.protocols import is_cost_model
 from kncontrol.synthesis.pessimism import pessimistic_choice
 from kncontrol.synthesis.plant_data import plant_cost
-from kncontrol.synthesis.synthesis_steps import (OBJECTIVES, OPTIMIZERS, candidate_policies,  # noqa: F401
-                                                 check_options, evaluation_plan, optimiser_stages)
+from kncontrol.synthesis.synthesis_steps import (OBJECTIVES, OPTIMIZERS, SYNTHESIZE_CONSTRAINTS,  # noqa: F401
+                                                 candidate_policies, check_options, evaluation_plan, optimiser_stages)
 from kncontrol.synthesis.trust import TRUST_LIMITS, TrustDiagnostics, trust_diagnostics  # noqa: F401 (re-exported)
 
 __all__ = ["synthesize", "SynthesisResult", "TrustDiagnostics", "OPTIMIZERS", "TRUST_LIMITS"]
@@ -142,6 +142,7 @@ def _check_model(model, family):
                          f"{model.n_inputs_}: learn the model on this family's snapshots")
 
 
+@declare_params(SYNTHESIZE_CONSTRAINTS)
 def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimizer: str = "kernel-sos",
                seed: int | None = 0, polish: str = "model", sos_options: dict | None = None,
                candidates=None, progress: bool = False, polish_evaluations: int | str = "auto",
@@ -228,8 +229,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     t0 = time.perf_counter()
     _check_model(model, family)
     X0, polish_iterations, confidence, n_screen, eval_kw = check_options(
-        model, family, cost, x0, plant, optimizer, polish, restrict_to_data, polish_iterations, seed, sos_options,
-        objective, confidence, n_screen, evaluate_options)
+        model, family, cost, x0, plant, polish_iterations, confidence, n_screen, evaluate_options)
     closed_loop = bool(model.policy_indexed)
     formulation, n_candidates, polish_evaluations = evaluation_plan(model, cost, eval_kw, n_candidates,
                                                                     polish_evaluations)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kncontrol._validation import TrustWarning
+from kncontrol._validation import TrustWarning, find_stack_level
 from kncontrol.exceptions import NonFiniteCostWarning
 from kncontrol.synthesis.pessimism import Bound
 
@@ -211,7 +211,7 @@ def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval
     if reasons and remedies:
         reasons[-1] = reasons[-1] + "; remedy: " + " / ".join(remedies)
     for r in reasons:
-        warnings.warn(f"synthesize: {r}; see result.diagnostics", TrustWarning, stacklevel=3)
+        warnings.warn(f"synthesize: {r}; see result.diagnostics", TrustWarning, stacklevel=find_stack_level())
     sos_failed = tuple(opt_result.failed_checks or ()) if opt_result is not None else ()
     n_out = int(opt_result.n_outliers or 0) if opt_result is not None else 0
     return TrustDiagnostics(formulation=formulation, relift_gap=gap, spectral_radius=rho, in_support=in_support,
