@@ -12,11 +12,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kncontrol._params import check_is_fitted
+from kncontrol._params import Interval, Options, check_arguments, check_is_fitted
 from kncontrol._validation import as_batch
-from kncontrol.learning._common import ACTION_COST_READINGS, FORMULATIONS, resolve_batch_size, resolve_method
+from kncontrol.learning._common import (ACTION_COST_READINGS, EVALUATE_METHODS, FORMULATIONS, METHOD_ALIASES,
+                                        resolve_batch_size, resolve_method)
+from kncontrol.systems.cost import QuadraticCost
 
-__all__ = ["EVALUATE_DEFAULTS", "EvaluateArgs", "check_evaluate_args"]
+__all__ = ["EVALUATE_CONSTRAINTS", "EVALUATE_DEFAULTS", "EvaluateArgs", "check_evaluate_args"]
+
+#: Both operators' ``evaluate`` checks, declared once (``@declare_params(EVALUATE_CONSTRAINTS)`` on each method,
+#: and :func:`check_evaluate_args` for a direct call); the family, ``V`` and ``X0`` depend on the model.
+EVALUATE_CONSTRAINTS = {
+    "cost": [QuadraticCost], "action_cost": [Options(ACTION_COST_READINGS), None],
+    "batch_size": [None, Interval(int, 0, None, closed="neither")], "progress": ["boolean"],
+    "method": [Options(EVALUATE_METHODS + tuple(METHOD_ALIASES))], "formulation": [Options(FORMULATIONS)],
+    "return_std": ["boolean"],
+}
 
 #: ``evaluate``'s defaults, by what the operator is indexed by (``model.policy_indexed``):
 #:
@@ -76,13 +87,12 @@ def check_evaluate_args(model, cost, V, X0, family, action_cost, batch_size, met
     ValueError: action_cost must be one of ('observable', 'plugin') or None; got 'exact'
     """
     from kncontrol.policies.family import PolicyFamily
-    from kncontrol.systems.cost import QuadraticCost
 
     check_is_fitted(model)
+    check_arguments(EVALUATE_CONSTRAINTS, {"cost": cost, "action_cost": action_cost, "batch_size": batch_size,
+                                           "method": method, "formulation": formulation})
     indexed = bool(model.policy_indexed)
     defaults = EVALUATE_DEFAULTS[indexed]
-    if not isinstance(cost, QuadraticCost):
-        raise TypeError(f"cost must be a QuadraticCost; got {type(cost).__name__}")
     if family is None and defaults["family_from_fit"]:
         family = model.family_
     if family is None:
@@ -97,11 +107,7 @@ def check_evaluate_args(model, cost, V, X0, family, action_cost, batch_size, met
         raise ValueError(f"family {family.name!r} maps {family.n_states} states to {family.n_actions} "
                          f"actions; the model has {model.n_states_} states and {model.n_inputs_} actions")
     cost.check_dims(model.n_states_, family.n_actions, "evaluate")
-    if action_cost is not None and action_cost not in ACTION_COST_READINGS:
-        raise ValueError(f"action_cost must be one of {ACTION_COST_READINGS} or None; got {action_cost!r}")
     method = resolve_method(method)
-    if formulation not in FORMULATIONS:
-        raise ValueError(f"formulation must be one of {FORMULATIONS}; got {formulation!r}")
     batch_size = resolve_batch_size(batch_size, defaults["batch_size"])
     Vb = family.check_params(V, "V")
     X0b, _ = as_batch(X0, "X0", model.n_states_, allow_1d_as="point")

@@ -29,10 +29,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from kncontrol._params import Options, store_params
+from kncontrol._params import Options, declare_params, store_params
 from kncontrol._validation import as_array, as_batch, check_finite, check_positive
 from kncontrol.learning import open_loop_evaluation
 from kncontrol.learning.edmd import KernelEDMD
+from kncontrol.learning.evaluation_args import EVALUATE_CONSTRAINTS
 from kncontrol.learning.sparse import DEFAULT_N_NEIGHBORS
 from kncontrol.learning.surrogate import SurrogateModel
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
@@ -461,6 +462,7 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         return lift, step
 
     # -------------------------------------------------- policy evaluation
+    @declare_params(EVALUATE_CONSTRAINTS)
     def evaluate(self, cost, V, X0, family=None, action_cost: str | None = None,
                  batch_size: int | None = None, progress: bool = False, method: str = "auto",
                  formulation: str = "auto", return_std: bool = False) -> np.ndarray:

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from kncontrol._params import declare_params
 from kncontrol._validation import as_batch
 from kncontrol.learning._common import accumulate_cost, check_steps, report_non_finite
-from kncontrol.learning.evaluation_args import EVALUATE_DEFAULTS, check_evaluate_args
+from kncontrol.learning.evaluation_args import EVALUATE_CONSTRAINTS, EVALUATE_DEFAULTS, check_evaluate_args
 from kncontrol.learning.solvers.base import ARPACK_RESTARTS  # noqa: F401  (the spectral radius' restarts)
 
 __all__ = ["PolicyEvaluation"]
@@ -50,6 +51,7 @@ class PolicyEvaluation:
         return self.estimate_.states_cost_std
 
     # -------------------------------------------------- policy evaluation
+    @declare_params(EVALUATE_CONSTRAINTS)
     def evaluate(self, cost, V, X0, family=None, action_cost: str | None = None,
                  batch_size: int | None = None, progress: bool = False, method: str = "auto",
                  formulation: str = "auto", return_std: bool = False):
@@ -128,8 +130,6 @@ class PolicyEvaluation:
         True
         """
         self._check_fitted()
-        if not isinstance(return_std, (bool, np.bool_)):
-            raise TypeError(f"return_std must be True or False; got {return_std!r}")
         if return_std:
             from kncontrol.learning.uncertainty import calibrated_std
 
