@@ -284,8 +284,8 @@ def declare_params(constraints: dict):
 
     ``constraints`` maps parameter names to lists of accepted alternatives, in the language of
     :func:`check_arguments`. At each call the arguments are bound to the signature
-    (``inspect.signature(func).bind``, an unknown or missing argument being the ``TypeError`` Python
-    raises), the defaults are applied, and every declared argument is checked, defaults included;
+    (``inspect.signature(func).bind``; an unknown or missing argument raises the ``TypeError`` Python
+    raises for the undecorated function), the defaults are applied, and every declared argument is checked, defaults included;
     a failure names the function (``Class.method`` for a method), the argument, what was expected and
     what came in. Arrays, and checks that depend on other arguments (shapes, boxes, the model's
     dimensions), stay in the body.
@@ -324,8 +324,9 @@ def declare_params(constraints: dict):
         def checked(*args, **kwargs):
             try:
                 bound = sig.bind(*args, **kwargs)
-            except TypeError as exc:
-                raise TypeError(f"{func.__qualname__}() {exc}") from None
+            except TypeError:
+                func(*args, **kwargs)           # the call does not bind either: Python's own TypeError
+                raise
             bound.apply_defaults()
             owner = f"{type(bound.arguments['self']).__name__}." if is_method else ""
             check_arguments(constraints, bound.arguments, owner + func.__name__)
