@@ -14,27 +14,51 @@ import numpy as np
 __all__ = ["atomic_write", "jsonable"]
 
 
-def jsonable(value):
-    """``value`` with arrays as lists, numpy scalars as Python ones and non-finite floats as ``None``.
+def jsonable(value, *, nonfinite_as_none: bool = True, key_format: str | None = None, other=None):
+    """``value`` with arrays as lists, numpy scalars as Python ones and nested results as their ``to_dict()``.
+
+    The one JSON helper of the library: the result base (:class:`kncontrol._results.Result`) and every
+    JSON file written go through it.
+
+    Parameters
+    ----------
+    value : object
+        Dicts, lists, tuples, arrays, numpy and Python scalars, ``None``, or an object with ``to_dict()``.
+    nonfinite_as_none : bool, default=True
+        Write ``nan`` and ``inf`` as ``None`` (JSON has no non-finite number); ``False`` keeps them.
+    key_format : str or None, default=None
+        The format of float dictionary keys (``".6g"``); ``None``: ``str(key)``.
+    other : callable or None, default=None
+        Applied to any other object (``repr``); ``None`` keeps it as it is.
 
     Examples
     --------
     >>> jsonable({"a": np.array([1.0, np.nan]), 2: (np.int64(3), np.bool_(True), float("inf"))})
     {'a': [1.0, None], '2': [3, True, None]}
+    >>> jsonable({1e-06: np.float64(np.inf)}, nonfinite_as_none=False, key_format=".6g")
+    {'1e-06': inf}
     """
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
-    return value
+    def plain(v):
+        if isinstance(v, dict):
+            return {(format(k, key_format) if key_format and isinstance(k, float) else str(k)): plain(x)
+                    for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, np.ndarray):
+            return plain(v.tolist())
+        if isinstance(v, (bool, np.bool_)):
+            return bool(v)
+        if isinstance(v, (int, np.integer)):
+            return int(v)
+        if isinstance(v, (float, np.floating)):
+            return None if nonfinite_as_none and not np.isfinite(v) else float(v)
+        if v is None or isinstance(v, str):
+            return v
+        if callable(getattr(v, "to_dict", None)):
+            return v.to_dict()
+        return v if other is None else other(v)
+
+    return plain(value)
 
 
 def atomic_write(path, write, *, binary: bool = False) -> Path:

@@ -190,7 +190,7 @@ def test_holdout_ridge_and_fit_info():
     assert sf.gram_nnz == G.nnz and sf.factor_nnz == model._sparse_system._symbolic.L().nnz
     assert sf.predicted_factor_nnz <= sf.factor_nnz                  # supernodal padding adds entries
     assert fi.condition_number == sf.condition_number and "lanczos" in sf.summary()
-    assert sf.to_dict()["backend"] == "cholmod" and "held-out RMSE" in fi.summary()
+    assert sf.backend == "cholmod" and "held-out RMSE" in fi.summary()
 
 
 def test_no_dense_array_at_mid_size():

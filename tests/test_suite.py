@@ -60,7 +60,7 @@ def test_suite_on_a_dask_local_cluster_gives_the_local_rows(suite, tmp_path):
     ran = [t["key"].split("-")[0] for t in stream.data]
     n_rows = sum(r.status != "skipped" for res in local.results for r in res.rows)
     assert ran.count("_worker") == n_rows and "_learn_task" in ran      # both benchmarks' tasks on the cluster
-    assert remote.to_dict() != {} and remote.to_dict()["benchmarks"][0]["name"] == "tank"
+    assert remote.to_dict() != {} and remote.results[0].benchmark.name == "tank"
     for a, b in zip(local.results, remote.results):
         for ra, rb in zip(a.rows, b.rows):
             assert (ra.key, ra.status, ra.params, ra.regret, ra.orbit_costs) == \

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kncontrol._results import Result
 from kncontrol._validation import check_bool, check_positive, check_writable_folder
 from comparisons.engine.benchmark import Benchmark, source_of
 from comparisons.engine.targets import load_target
@@ -33,7 +34,7 @@ REGRET_WARN = 0.05
 
 
 @dataclass(frozen=True, eq=False)
-class ComparisonResult:
+class ComparisonResult(Result):
     """What :func:`compare` returns.
 
     Attributes
@@ -66,6 +67,18 @@ class ComparisonResult:
     log: tuple = ()
     initial_states: np.ndarray = field(default=None, repr=False)
     warnings: dict = field(default_factory=dict)
+
+    # to_dict(): results.json -- the benchmark's name, the run's settings, one entry per row, the initial states
+    _dict_fields = (("benchmark", "benchmark.name"), ("orbits", "settings.orbits"), ("steps", "settings.steps"),
+                    ("seed", "settings.seed"), ("m", "settings.m"), ("strategies", "strategy_entries"),
+                    "initial_states")
+
+    @property
+    def strategy_entries(self) -> list:
+        """Each row's entry of ``results.json`` (:func:`~comparisons.engine.rows.row_json`)."""
+        from comparisons.engine.rows import row_json
+
+        return [row_json(r, robustness=bool(getattr(self.settings, "robustness", False))) for r in self.rows]
 
     def row(self, key: str) -> ComparisonRow:
         for r in self.rows:
@@ -105,15 +118,6 @@ class ComparisonResult:
         head = (f"{self.benchmark.name}: {len(self.rows)} rows ({n['ok']} ok, {n['warn']} warn, {n['skipped']} "
                 f"skipped, {n['failed']} failed)")
         return head + ("" if best is None else f"; cheapest {best.key} ({best.cost:.4g})")
-
-    def to_dict(self) -> dict:
-        from comparisons.engine.rows import row_json
-
-        s = self.settings
-        return {"benchmark": self.benchmark.name, "orbits": s.orbits, "steps": s.steps, "seed": s.seed, "m": s.m,
-                "strategies": [row_json(r, robustness=bool(getattr(s, "robustness", False))) for r in self.rows],
-                "initial_states": np.asarray(self.initial_states).tolist()}
-
 
 def default_notes(res) -> str:
     """What the columns mean, for a benchmark without its own notes."""

@@ -11,17 +11,19 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+
+from kncontrol._results import Result
 
 __all__ = ["ComparisonRow", "Column", "COLUMNS", "ROBUSTNESS_COLUMNS", "robustness_notes", "to_markdown", "write_csv", "row_json", "warning_notes", "fmt_time",
            "fmt"]
 
 
 @dataclass(frozen=True)
-class ComparisonRow:
+class ComparisonRow(Result):
     """One strategy's result.
 
     ``cost`` is the geometric mean over the orbits of the orbit cost; ``cost_vs_lqr``
@@ -89,9 +91,6 @@ class ComparisonRow:
 
     def get(self, name, default=None):
         return getattr(self, name, default) if name in self.__dataclass_fields__ else default
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     def summary(self) -> str:
         if self.skipped:

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from kncontrol._io import atomic_write
+from kncontrol._results import Result
 from kncontrol._validation import check_bool, check_positive, check_writable_folder
 from comparisons.engine import scheduler
 from comparisons.engine.api import finish, make_logger, prepare_job
@@ -359,7 +360,7 @@ def run_suite(benchmarks=None, out=None, workers=None, dask=None, cache=None, pr
 
 
 @dataclass(frozen=True, eq=False)
-class SuiteSweepResult:
+class SuiteSweepResult(Result):
     """The suite over seeds (:func:`sweep_suite`): every benchmark's tables, one per seed, their aggregate
     over the seeds, and the throughput of the one task graph that ran them.
 
@@ -387,6 +388,15 @@ class SuiteSweepResult:
     where: str
     log: tuple = ()
 
+    # to_dict(): suite_sweep.json -- the run's sizes and throughput, then each benchmark's aggregate
+    _dict_fields = ("seeds", "rows", "tasks", "where", "rows_per_second", "seconds",
+                    ("benchmarks", "benchmark_strategies"))
+
+    @property
+    def benchmark_strategies(self) -> dict:
+        """``benchmark name -> {"strategies": aggregate}`` (the aggregate of :func:`sweep_suite`)."""
+        return {n: {"strategies": agg} for n, agg in self.aggregates.items()}
+
     @property
     def rows_per_second(self) -> float:
         """Rows simulated per second of the task graph's wall time."""
@@ -395,11 +405,6 @@ class SuiteSweepResult:
     def throughput(self) -> str:
         return (f"{len(self.results)} benchmarks x {len(self.seeds)} seeds: {self.rows} rows ({self.tasks} tasks) "
                 f"in {self.seconds['graph']:.1f} s wall on {self.where}: {self.rows_per_second:.3g} rows/s")
-
-    def to_dict(self) -> dict:
-        return {"seeds": list(self.seeds), "rows": self.rows, "tasks": self.tasks, "where": self.where,
-                "rows_per_second": self.rows_per_second, "seconds": self.seconds,
-                "benchmarks": {n: {"strategies": agg} for n, agg in self.aggregates.items()}}
 
     def to_markdown(self) -> str:
         parts = [f"# Benchmark suite over seeds {self.seeds[0]}..{self.seeds[-1]}\n",

@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kncontrol._results import Result
 from kncontrol.control.koopman_ocp import CondensedOCP, Trajectory, action_derivatives
 
 __all__ = ["BalancedReduction", "balanced_reduction", "ReducedLiftedOCP", "OsqpBoxQP", "DEFAULT_HANKEL_TOL"]
@@ -55,7 +56,7 @@ DEFAULT_SNAPSHOT_ORBITS = 32
 
 
 @dataclass(frozen=True)
-class BalancedReduction:
+class BalancedReduction(Result):
     """The balancing bases of an empirical balanced truncation and its Hankel singular values.
 
     Attributes
@@ -82,11 +83,19 @@ class BalancedReduction:
     tol: float
     neglected: float
 
-    def to_dict(self) -> dict:
-        s = self.hankel_singular_values
-        return {"order": int(self.order), "full_order": int(self.V.shape[0]), "tol": float(self.tol),
-                "neglected_hankel_share": float(self.neglected),
-                "hankel_singular_values": [float(v) for v in s[: self.order + 1]]}
+    # to_dict(): the order, the budget and the Hankel singular values up to the first one dropped
+    _dict_fields = ("order", "full_order", "tol", ("neglected_hankel_share", "neglected"),
+                    ("hankel_singular_values", "kept_hankel_singular_values"))
+
+    @property
+    def full_order(self) -> int:
+        """The lifted state's dimension before truncation."""
+        return int(self.V.shape[0])
+
+    @property
+    def kept_hankel_singular_values(self) -> np.ndarray:
+        """``hankel_singular_values[: order + 1]``: the kept ones and the first one dropped."""
+        return np.asarray(self.hankel_singular_values[: self.order + 1], dtype=float)
 
     def summary(self) -> str:
         return (f"balanced truncation: order {self.order} of {self.V.shape[0]}; neglected Hankel singular values "

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kncontrol._results import Result
 from kncontrol._validation import as_batch, check_positive
 from kncontrol.protocols import Controller, ControllerStats
 
@@ -39,7 +40,7 @@ class MarginsNotApplicable(ValueError):
 
 # ------------------------------------------------------------------ disk margins
 @dataclass(frozen=True)
-class DiskMargin:
+class DiskMargin(Result):
     """The disk margin ``alpha`` (skew ``sigma``) of a loop, its gain interval and phase margin.
 
     ``channels`` is the number of inputs; with more than one the margin is the smallest of the
@@ -56,17 +57,12 @@ class DiskMargin:
     channels: int = 1
     method: str = "siso"
 
+    _none_if_nonfinite = ("gain_max",)          # to_dict(): an infinite upper gain margin as None
+
     def summary(self) -> str:
         hi = "inf" if math.isinf(self.gain_max) else f"{self.gain_max:.3g}"
         return (f"disk margin {self.alpha:.3g} (skew {self.skew:g}): gain [{self.gain_min:.3g}, {hi}], "
                 f"phase {self.phase_margin_deg:.3g} deg")
-
-    def to_dict(self) -> dict:
-        return {"alpha": self.alpha, "skew": self.skew, "gain_min": self.gain_min,
-                "gain_max": None if math.isinf(self.gain_max) else self.gain_max,
-                "phase_margin_deg": self.phase_margin_deg, "gain_margin_db": self.gain_margin_db,
-                "frequency": self.frequency, "channels": self.channels, "method": self.method}
-
 
 def disk_interval(alpha: float, skew: float) -> tuple[float, float, float]:
     """``(gamma_min, gamma_max, phase margin in degrees)`` of the disk ``D(alpha, skew)``.
@@ -187,7 +183,7 @@ def disk_margin(controller, plant, *, skew: float = 0.0, n_frequencies: int = 20
 
 # ------------------------------------------------------------------ Monte Carlo
 @dataclass(frozen=True, eq=False)
-class RobustnessResult:
+class RobustnessResult(Result):
     """What :func:`robustness` found.
 
     ``factors[k]`` scales the nominal parameters of plant ``k``; ``costs[k]`` is the geometric mean over the
@@ -218,6 +214,12 @@ class RobustnessResult:
     disk_margin: DiskMargin | None = None
     margin_note: str | None = None
 
+    # to_dict(): the summary numbers first, then the per-plant arrays (the factors are left out)
+    _dict_fields = ("perturb", "n", "seed", "steps", "nominal", "nominal_cost", "cost_median", "cost_p90",
+                    "cost_worst", "unstable_share", "left_box_share", "failed_solve_share", "disk_margin",
+                    "margin_note", "costs", "unstable", "left_box", "failed_solves")
+    _none_if_nonfinite = True
+
     def summary(self) -> str:
         fs = "" if self.failed_solve_share is None else f", failed solves on {self.failed_solve_share:.0%}"
         dm = self.disk_margin.summary() if self.disk_margin is not None else f"no disk margin ({self.margin_note})"
@@ -225,22 +227,6 @@ class RobustnessResult:
                 f"cost median {self.cost_median:.4g}, p90 {self.cost_p90:.4g}, worst {self.cost_worst:.4g} "
                 f"(nominal {self.nominal_cost:.4g}); unstable on {self.unstable_share:.0%} (left the box on "
                 f"{self.left_box_share:.0%}){fs}; {dm}")
-
-    def to_dict(self) -> dict:
-        def num(v):
-            return None if v is None or not math.isfinite(v) else float(v)
-
-        return {"perturb": self.perturb, "n": self.n, "seed": self.seed, "steps": self.steps,
-                "nominal": list(self.nominal), "nominal_cost": num(self.nominal_cost),
-                "cost_median": num(self.cost_median), "cost_p90": num(self.cost_p90),
-                "cost_worst": num(self.cost_worst), "unstable_share": self.unstable_share,
-                "left_box_share": self.left_box_share,
-                "failed_solve_share": self.failed_solve_share,
-                "disk_margin": None if self.disk_margin is None else self.disk_margin.to_dict(),
-                "margin_note": self.margin_note, "costs": [num(c) for c in self.costs],
-                "unstable": [bool(u) for u in self.unstable], "left_box": [bool(u) for u in self.left_box],
-                "failed_solves": None if self.failed_solves is None else [int(f) for f in self.failed_solves]}
-
 
 def _solve_failures(ctrl) -> int:
     stats = ctrl.stats

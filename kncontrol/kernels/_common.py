@@ -19,6 +19,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from kncontrol._io import jsonable
 from kncontrol._validation import as_array, as_batch, check_no_kwargs, check_positive
 
 __all__ = [
@@ -185,9 +186,25 @@ class KernelBase:
     def __hash__(self) -> int:
         return hash(json.dumps(self.to_dict(), sort_keys=True))
 
-    def to_dict(self) -> dict[str, Any]:  # pragma: no cover - every registered kernel overrides it
-        """JSON-able description: ``{"type": class name, <constructor arguments>}``."""
-        raise NotImplementedError(f"{type(self).__name__} does not define to_dict")
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able description: ``{"type": class name, <constructor arguments>}``.
+
+        The arguments are the ``fields`` the class was registered with (:func:`register_kernel`), nested
+        kernels by their own ``to_dict()``; :meth:`from_dict` (or :func:`kernel_from_dict`) rebuilds it.
+
+        Examples
+        --------
+        >>> from kncontrol.kernels import RadialKernel
+        >>> RadialKernel(dim=2, k=1, scale=[0.5, 2]).to_dict()
+        {'type': 'RadialKernel', 'dim': 2, 'k': 1, 'scale': [0.5, 2.0]}
+        >>> RadialKernel.from_dict({'type': 'RadialKernel', 'dim': 2, 'k': 1, 'scale': 0.5})
+        RadialKernel(dim=2, k=1, scale=0.5)
+        """
+        kind = type(self).__name__
+        if kind not in _KERNEL_TYPES:
+            raise NotImplementedError(f"{kind} is not registered (register_kernel): it has no to_dict")
+        return {"type": kind, **{f: jsonable(getattr(self, f), nonfinite_as_none=False)
+                                 for f in _KERNEL_TYPES[kind][1]}}
 
     @classmethod
     def from_dict(cls, d: dict, *, name: str = "kernel parameters"):

@@ -1,7 +1,6 @@
 r"""Product kernel on concatenated inputs, e.g. state × policy (algorithms.md §1)."""
 from __future__ import annotations
 
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -56,11 +55,6 @@ class ProductKernel(KernelBase):
 
     def __repr__(self) -> str:
         return f"ProductKernel({self.first!r}, {self.second!r}, split={self.split})"
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-able description (the factors' nested); :meth:`from_dict` rebuilds the kernel."""
-        return {"type": "ProductKernel", "first": self.first.to_dict(),
-                "second": self.second.to_dict(), "split": self.split}
 
     def _split(self, Z, name: str, width: int | None, ref=None):
         Za = as_points(Z, name, width, ref)

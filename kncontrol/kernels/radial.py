@@ -13,8 +13,6 @@ and whose CasADi derivatives stay finite at ``x == centre``; ``to_dict`` /
 """
 from __future__ import annotations
 
-from typing import Any
-
 import casadi as ca
 import numpy as np
 from scipy.spatial import cKDTree
@@ -85,19 +83,6 @@ class RadialKernel(KernelBase):
     def __repr__(self) -> str:
         scale = self.scale if np.ndim(self.scale) == 0 else np.asarray(self.scale).tolist()
         return f"RadialKernel(dim={self.dim}, k={self.k}, scale={scale!r})"
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-able description; :meth:`from_dict` (or :func:`~kncontrol.kernels.kernel_from_dict`) rebuilds it.
-
-        Examples
-        --------
-        >>> RadialKernel(dim=2, k=1, scale=[0.5, 2]).to_dict()
-        {'type': 'RadialKernel', 'dim': 2, 'k': 1, 'scale': [0.5, 2.0]}
-        >>> RadialKernel.from_dict({'type': 'RadialKernel', 'dim': 2, 'k': 1, 'scale': 0.5})
-        RadialKernel(dim=2, k=1, scale=0.5)
-        """
-        scale = self.scale if np.ndim(self.scale) == 0 else [float(s) for s in self.scale]
-        return {"type": "RadialKernel", "dim": self.dim, "k": self.k, "scale": scale}
 
     def with_scale(self, scale) -> "RadialKernel":
         """A copy with another support radius (scalar or per coordinate).
@@ -332,10 +317,6 @@ class LinearRadialKernel(KernelBase):
 
     def __repr__(self) -> str:
         return f"LinearRadialKernel({self.radial!r})"
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-able description (the radial factor's nested); :meth:`from_dict` rebuilds the kernel."""
-        return {"type": "LinearRadialKernel", "radial": self.radial.to_dict()}
 
     def with_scale(self, scale) -> "LinearRadialKernel":
         """A copy with another support radius."""

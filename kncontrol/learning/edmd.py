@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kncontrol._results import Result
 from kncontrol._params import Interval, Options, ParamsMixin, check_is_fitted, store_params
 from kncontrol._validation import as_batch, check_finite
 from kncontrol.kernels import LinearRadialKernel, RadialKernel
@@ -48,7 +49,7 @@ def _check_spread(arr: np.ndarray, name: str) -> None:
 
 
 @dataclass(frozen=True)
-class FitInfo:
+class FitInfo(Result):
     """What ``fit`` chose and measured (kept as ``fit_info_``)."""
 
     state_scale: float
@@ -76,21 +77,6 @@ class FitInfo:
                 f"over {len(self.selection)} candidates; condition number {self.condition_number:.3g}; Gram "
                 f"{100 * self.gram_sparsity:.1f}% zeros; {self.n_dropped_origin} origin samples dropped; "
                 f"{self.seconds:.3g} s")
-
-    def to_dict(self) -> dict:
-        """Plain numbers and lists (JSON-ready)."""
-        return {k: _plain(v) for k, v in dataclasses.asdict(self).items()}
-
-
-def _plain(value):
-    if isinstance(value, (np.ndarray, np.floating, np.integer)):
-        return value.tolist()
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    return value
-
 
 def _scale_shape(kernel, Z: np.ndarray, what: str, owner: str, box=None):
     """Relative per-coordinate radii (geometric mean 1) for the scale search, or ``None`` (isotropic).

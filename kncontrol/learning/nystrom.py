@@ -47,6 +47,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from kncontrol._linalg import cholesky_with_jitter
+from kncontrol._results import Result
 from kncontrol._validation import as_array, check_finite, check_positive
 from kncontrol.learning.reduced_rank import ReducedRankFit, check_rank, reduced_rank_nystrom
 
@@ -77,7 +78,7 @@ NYSTROM_EXTRA_DOUBLINGS = 4
 
 
 @dataclass(frozen=True)
-class NystromFit:
+class NystromFit(Result):
     """The Nyström estimate: centres, readout ``C``, propagator ``P`` and their factors.
 
     Attributes
@@ -149,21 +150,15 @@ class NystromFit:
     reduced_rank: ReducedRankFit | None = None
     propagator_factors: tuple | None = field(default=None, repr=False)
 
+    # to_dict(): scalar diagnostics (the arrays stay on the object)
+    _dict_fields = ("n_centers", "n_samples", "method", "regularization", "jitter", "kcc_jitter", "pivot_residual",
+                    "trace_residual", "condition_kcc", "condition_system", "kmc_sparsity", "validation",
+                    "reduced_rank", "timings")
+
     @property
     def n_centers(self) -> int:
         """``M``."""
         return int(self.center_indices.size)
-
-    def to_dict(self) -> dict:
-        """Scalar diagnostics and shapes (JSON-able; the arrays stay on the object)."""
-        return {"n_centers": self.n_centers, "n_samples": int(self.n_samples), "method": self.method,
-                "regularization": float(self.regularization), "jitter": float(self.jitter),
-                "kcc_jitter": float(self.kcc_jitter), "pivot_residual": float(self.pivot_residual),
-                "trace_residual": float(self.trace_residual), "condition_kcc": float(self.condition_kcc),
-                "condition_system": float(self.condition_system), "kmc_sparsity": float(self.kmc_sparsity),
-                "validation": {f"{b:.6g}": float(e) for b, e in self.validation.items()},
-                "reduced_rank": None if self.reduced_rank is None else self.reduced_rank.to_dict(),
-                "timings": {k: float(v) for k, v in self.timings.items()}}
 
     def summary(self) -> str:
         """One line: sizes, residuals, conditioning and time."""

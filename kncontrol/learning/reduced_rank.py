@@ -46,12 +46,13 @@ import numpy as np
 import scipy.linalg as sla
 
 from kncontrol._linalg import cholesky_with_jitter
+from kncontrol._results import Result
 
 __all__ = ["ReducedRankFit", "reduced_rank_dense", "reduced_rank_nystrom", "check_rank"]
 
 
 @dataclass(frozen=True)
-class ReducedRankFit:
+class ReducedRankFit(Result):
     """The rank-``r`` coefficients ``A = left @ right.T`` and the kept ``sigma``.
 
     Attributes
@@ -72,16 +73,13 @@ class ReducedRankFit:
     rank: int
     requested_rank: int
 
+    _dict_fields = ("rank", "requested_rank", "singular_values")      # to_dict(): the factors are the model's arrays
+
     def summary(self) -> str:
         """One line: the rank kept and the singular values' span."""
         s = self.singular_values
         return (f"reduced-rank regression: rank {self.rank} (requested {self.requested_rank}); sigma "
                 f"{s[0]:.3g} .. {s[-1]:.3g}" if s.size else "reduced-rank regression: rank 0")
-
-    def to_dict(self) -> dict:
-        """The rank and singular values (the factors are arrays of the model)."""
-        return {"rank": self.rank, "requested_rank": self.requested_rank,
-                "singular_values": self.singular_values.tolist()}
 
 
 def check_rank(rank, limit: int, what: str) -> int:

@@ -31,6 +31,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
+from kncontrol._results import Result
 from kncontrol._validation import check_positive
 from kncontrol.exceptions import SolverError
 
@@ -227,7 +228,7 @@ _JITTERS = range(-12, 3, 2)
 
 
 @dataclass(frozen=True)
-class SparseFit:
+class SparseFit(Result):
     """What the sparse fit built and measured (kept as ``sparse_``).
 
     Attributes
@@ -269,6 +270,12 @@ class SparseFit:
     selection: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
 
+    # to_dict(): the scalars, then the two derived ones, then the ridge selection and timings
+    _dict_fields = ("backend", "n_samples", "gram_nnz", "n_neighbors", "neighbour_factor", "regularization", "jitter",
+                    "factor_nnz", "predicted_factor_nnz", "factor_flops", "condition_number", "condition_method",
+                    "cg_iterations", "cg_residual", "gxy_nnz_estimate", "reason", "linear_baseline_rmse",
+                    "mean_neighbors", "fill", "selection", "timings")
+
     @property
     def mean_neighbors(self) -> float:
         """Mean nonzeros per row of ``G``."""
@@ -279,18 +286,6 @@ class SparseFit:
         """``nnz(L) / nnz(tril G)`` (NaN without a factor)."""
         tril = 0.5 * (self.gram_nnz + self.n_samples)
         return float("nan") if self.factor_nnz is None else self.factor_nnz / tril
-
-    def to_dict(self) -> dict:
-        """Scalars, JSON-ready."""
-        out = {k: getattr(self, k) for k in ("backend", "n_samples", "gram_nnz", "n_neighbors", "neighbour_factor",
-                                             "regularization", "jitter", "factor_nnz", "predicted_factor_nnz",
-                                             "factor_flops", "condition_number", "condition_method",
-                                             "cg_iterations", "cg_residual", "gxy_nnz_estimate", "reason",
-                                             "linear_baseline_rmse")}
-        out.update(mean_neighbors=self.mean_neighbors, fill=self.fill,
-                   selection={f"{b:.6g}": float(e) for b, e in self.selection.items()},
-                   timings={k: float(v) for k, v in self.timings.items()})
-        return out
 
     def summary(self) -> str:
         """One line: backend, sizes, fill, conditioning, time."""

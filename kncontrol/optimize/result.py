@@ -1,13 +1,13 @@
 """The result of :func:`~kncontrol.optimize.kernel_sos_minimize`: :class:`KernelSOSResult`."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from scipy.linalg import lapack
 
-from kncontrol._io import jsonable
+from kncontrol._results import Result
 from kncontrol.optimize.dual import pivoted_features
 from kncontrol.optimize.inputs import gram, kernel_function
 
@@ -15,7 +15,7 @@ __all__ = ["KernelSOSResult"]
 
 
 @dataclass(frozen=True, repr=False)
-class KernelSOSResult:
+class KernelSOSResult(Result):
     """Outcome of :func:`~kncontrol.optimize.kernel_sos_minimize`; all values are in the caller's units.
 
     Frozen (its arrays are not copied: treat them as read-only); :meth:`summary`
@@ -259,6 +259,12 @@ class KernelSOSResult:
     n_outliers: int = 0
     outlier_index: np.ndarray = field(default=None)  # type: ignore[assignment]
 
+    # to_dict(): every field (non-finite numbers as None), the kernel last (its to_dict(), else its repr),
+    # then the checks
+    _exclude = ("kernel",)
+    _dict_extra = ("kernel", "checks", "failed_checks")
+    _none_if_nonfinite = True
+
     @property
     def checks(self) -> dict:
         """The checks behind ``success``: name -> ``True``/``False`` (``None``: not applicable).
@@ -329,31 +335,6 @@ class KernelSOSResult:
             f"{self.n_outliers} outliers"
             + ("" if not self.n_outliers else f" above {self.outlier_level:.6g} left out")
         )
-
-    def to_dict(self) -> dict:
-        """A JSON-able dict of every field, and of ``checks`` and ``failed_checks``.
-
-        Arrays become (nested) lists, numpy scalars Python ones, non-finite
-        numbers ``None``; ``kernel`` is its ``to_dict()`` when it has one, else
-        its ``repr``.
-
-        Examples
-        --------
-        >>> import json
-        >>> from kncontrol.optimize import kernel_sos_minimize
-        >>> u = np.linspace(-1.0, 1.0, 21)
-        >>> d = json.loads(json.dumps(kernel_sos_minimize(u, (u - 0.3) ** 2, bounds=[(-1.0, 1.0)]).to_dict()))
-        >>> d["success"], d["minimizer_source"], d["kernel"]["type"], len(d["alpha"]), d["failed_checks"]
-        (True, 'polish', 'RadialKernel', 21, [])
-        >>> round(d["minimizer"][0], 2), d["outlier_fence"], d["bounds"]
-        (0.3, 10.0, [[-1.0, 1.0]])
-        """
-        out = {f.name: jsonable(getattr(self, f.name)) for f in fields(self) if f.name != "kernel"}
-        to_dict = getattr(self.kernel, "to_dict", None)
-        out["kernel"] = to_dict() if callable(to_dict) else repr(self.kernel)
-        out["checks"] = jsonable(self.checks)
-        out["failed_checks"] = list(self.failed_checks)
-        return out
 
     __repr__ = summary
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from kncontrol._results import Result
 from kncontrol._validation import as_batch, check_in_box, check_no_kwargs, check_positive
 from kncontrol.systems.cost import QuadraticCost
 from kncontrol.systems.plant import Plant
@@ -42,7 +43,7 @@ FTOL = 1e-15   # L-BFGS-B's relative-reduction test on log J: a few ulps, it fir
 
 
 @dataclass(frozen=True, eq=False)
-class FamilyOptimum:
+class FamilyOptimum(Result):
     """What :func:`best_in_family` found.
 
     Attributes
@@ -89,6 +90,8 @@ class FamilyOptimum:
     seed: int
     n_x0: int
 
+    _none_if_nonfinite = True          # to_dict(): every field, an infinite cost as None
+
     def summary(self) -> str:
         """One line: the optimum, its cost and what it took.
 
@@ -103,32 +106,6 @@ class FamilyOptimum:
         return (f"best in family v = ({p}), cost {self.cost:.6g}; {self.method} from {len(self.starts)} starts, "
                 f"{self.n_evaluations} of {self.budget} evaluations ({self.n_rollouts} rollouts), "
                 f"{self.seconds:.2f} s: {self.message}")
-
-    def to_dict(self) -> dict:
-        """A JSON-able dict of every field (arrays as lists, infinite costs as ``None``).
-
-        Examples
-        --------
-        >>> import json
-        >>> r = FamilyOptimum(np.array([-0.5]), 1.5, 3, 3, np.array([[0.0]]), np.array([np.inf]),
-        ...                   False, "budget exhausted", 0.1, "L-BFGS-B", 0, 3, 0, 1)
-        >>> d = json.loads(json.dumps(r.to_dict()))
-        >>> d["params"], d["cost"], d["start_costs"], d["success"]
-        ([-0.5], 1.5, [None], False)
-        """
-        def num(x):
-            x = float(x)
-            return x if np.isfinite(x) else None
-
-        return {
-            "params": [float(x) for x in self.params], "cost": num(self.cost),
-            "n_evaluations": int(self.n_evaluations), "n_rollouts": int(self.n_rollouts),
-            "starts": np.asarray(self.starts, float).tolist(),
-            "start_costs": [num(c) for c in self.start_costs],
-            "success": bool(self.success), "message": str(self.message), "seconds": float(self.seconds),
-            "method": self.method, "n_screened": int(self.n_screened),
-            "budget": int(self.budget), "seed": int(self.seed), "n_x0": int(self.n_x0),
-        }
 
     def __repr__(self) -> str:
         return f"FamilyOptimum({self.summary()})"

@@ -5,32 +5,17 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
+
+from kncontrol._results import Result
 
 __all__ = ["CheckedLaw", "RefinementRound"]
 
 
-def _plain(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, tuple):
-        return [_plain(v) for v in value]
-    if hasattr(value, "to_dict"):
-        return value.to_dict()
-    return value
-
-
-class _FieldDict:
-    """``to_dict()`` from the dataclass fields (arrays as lists, nested results by their own ``to_dict``)."""
-
-    def to_dict(self) -> dict:
-        return {f.name: _plain(getattr(self, f.name)) for f in fields(self)}
-
-
 @dataclass(frozen=True)
-class CheckedLaw(_FieldDict):
+class CheckedLaw(Result):
     """One law the plant ran in a budgeted refinement, from the common check states over the whole horizon.
 
     Attributes
@@ -56,7 +41,7 @@ class CheckedLaw(_FieldDict):
 
 
 @dataclass(frozen=True)
-class RefinementRound(_FieldDict):
+class RefinementRound(Result):
     """One round of :func:`~kncontrol.refine_synthesis`.
 
     Attributes

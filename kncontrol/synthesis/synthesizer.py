@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kncontrol._params import check_is_fitted
+from kncontrol._results import Result
 from kncontrol.exceptions import NonFiniteCostWarning
 from kncontrol._validation import SolverError
 from kncontrol.learning.uncertainty import upper_bound
@@ -41,7 +42,7 @@ SCREEN_STATES = 16
 
 
 @dataclass(frozen=True, eq=False)
-class SynthesisResult:
+class SynthesisResult(Result):
     """What :func:`synthesize` found.
 
     Attributes
@@ -85,6 +86,11 @@ class SynthesisResult:
     predicted_std: float | None = None
     upper_bound: float | None = None
 
+    # to_dict(): plain numbers, lists and the law's own dict; the candidate arrays are left out
+    _dict_fields = ("params", "predicted_cost", "controller", "n_candidates", "sos_params", "sos_predicted_cost",
+                    "polish", "stage", "objective", "confidence", "predicted_std", "upper_bound", "stage_costs",
+                    "seconds", "optimizer_result", "diagnostics", "rounds")
+
     def summary(self) -> str:
         p = ", ".join(f"{x:.4f}" for x in self.params)
         z = ", ".join(f"{x:.4f}" for x in self.sos_params)
@@ -101,23 +107,10 @@ class SynthesisResult:
             text += "\n" + self.diagnostics.summary()
         return text
 
-    def to_dict(self) -> dict:
-        """Plain numbers, lists and the law's own dict (JSON-ready); the candidate arrays are left out."""
-        def num(x):
-            return None if x is None else float(x)
-
-        opt = self.optimizer_result
-        return {"params": np.asarray(self.params).tolist(), "predicted_cost": num(self.predicted_cost),
-                "controller": self.controller.to_dict(), "n_candidates": int(len(self.candidates)),
-                "sos_params": np.asarray(self.sos_params).tolist(), "sos_predicted_cost": num(self.sos_predicted_cost),
-                "polish": self.polish, "stage": self.stage, "objective": self.objective,
-                "confidence": num(self.confidence), "predicted_std": num(self.predicted_std),
-                "upper_bound": num(self.upper_bound),
-                "stage_costs": {k: num(v) for k, v in self.stage_costs.items()},
-                "seconds": {k: num(v) for k, v in self.seconds.items()},
-                "optimizer_result": None if opt is None else opt.to_dict(),
-                "diagnostics": None if self.diagnostics is None else self.diagnostics.to_dict(),
-                "rounds": [r.to_dict() for r in self.rounds]}
+    @property
+    def n_candidates(self) -> int:
+        """How many candidate policies were scored."""
+        return int(len(self.candidates))
 
     def __repr__(self) -> str:
         return f"SynthesisResult({self.summary()})"

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kncontrol._results import Result
 from kncontrol._validation import TrustWarning
 from kncontrol.exceptions import NonFiniteCostWarning
 from kncontrol.synthesis.pessimism import Bound
@@ -27,7 +28,7 @@ TRUST_LIMITS = {"relift_gap": 0.2, "holdout_cost_error": 0.2, "excluded_share": 
                 "relative_std": 0.2}
 
 @dataclass(frozen=True)
-class TrustDiagnostics:
+class TrustDiagnostics(Result):
     """Why (or why not) to believe a synthesised law; printed by :meth:`SynthesisResult.summary`.
 
     Attributes
@@ -93,16 +94,6 @@ class TrustDiagnostics:
         lines += [f"TrustWarning: {w}" for w in self.warnings] or ["no trust warning"]
         lines += [f"remedy: {r}" for r in self.remedies]
         return "\n".join(lines)
-
-    def to_dict(self) -> dict:
-        return {"formulation": self.formulation, "relift_gap": self.relift_gap,
-                "spectral_radius": self.spectral_radius, "in_support": bool(self.in_support),
-                "holdout_cost_error": self.holdout_cost_error, "n_excluded": int(self.n_excluded),
-                "search_box": np.asarray(self.search_box).tolist(), "box_shrunk": bool(self.box_shrunk),
-                "warnings": list(self.warnings), "sos_failed_checks": list(self.sos_failed_checks),
-                "n_sos_outliers": int(self.n_sos_outliers), "remedies": list(self.remedies),
-                "std_calibrated": self.std_calibrated, "unstable_share": self.unstable_share,
-                "plant_cost": self.plant_cost, "plant_cost_error": self.plant_cost_error}
 
 
 def _remedies(reasons_kind, model, family, cost, v_star, search_box, bound, validation, unstable_share):

@@ -14,6 +14,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
+from kncontrol._results import Result
 from kncontrol.protocols import Controller
 from kncontrol._validation import (
     SolverError,
@@ -78,7 +79,7 @@ def _rk4_map(x, a, rhs_fun: ca.Function, dt: float, substeps: int):
 
 
 @dataclass(frozen=True)
-class Linearization:
+class Linearization(Result):
     """Jacobians of a plant at its equilibrium (the origin).
 
     ``A``, ``B`` are the discrete-time Jacobians of ``F``; ``Ac``, ``Bc`` the
@@ -98,12 +99,6 @@ class Linearization:
         if self.Ac is not None:
             text += f"; continuous: max Re(eig(Ac)) {float(np.max(np.linalg.eigvals(self.Ac).real)):.4g}"
         return text
-
-    def to_dict(self) -> dict:
-        """The matrices as nested lists (JSON-ready)."""
-        return {"A": self.A.tolist(), "B": self.B.tolist(), "dt": self.dt,
-                "Ac": None if self.Ac is None else self.Ac.tolist(),
-                "Bc": None if self.Bc is None else self.Bc.tolist()}
 
     def to_statespace(self, kind: str = "discrete"):
         """Return a python-control ``StateSpace`` with full state output.
@@ -141,7 +136,7 @@ class Linearization:
 
 
 @dataclass(frozen=True, eq=False)
-class SimulationResult:
+class SimulationResult(Result):
     """Closed-loop trajectories of a plant under one controller.
 
     Attributes
@@ -172,12 +167,6 @@ class SimulationResult:
         return (f"{self.n_orbits} orbits x {self.steps} steps (dt = {self.dt:g}); cost (identity weights) "
                 f"median {float(np.median(J)):.4g}, max {float(np.max(J)):.4g}; controller call median "
                 f"{1e6 * float(np.median(t)) if t.size else float('nan'):.3g} us; {self.failures} failures")
-
-    def to_dict(self) -> dict:
-        """Arrays as nested lists (JSON-ready)."""
-        return {"states": self.states.tolist(), "actions": self.actions.tolist(),
-                "compute_times": self.compute_times.tolist(), "dt": self.dt, "failures": int(self.failures),
-                "messages": list(self.messages)}
 
     @property
     def steps(self) -> int:
