@@ -13,6 +13,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "Plant": "systems", "Linearization": "systems", "SimulationResult": "systems", "QuadraticCost": "systems",
     "PolicyFamily": "policies", "ExplicitController": "policies", "LawStats": "policies",
+    "SolveStats": "policies",
     "Controller": "protocols", "ControllerStats": "protocols", "PredictionModel": "protocols",
     "Snapshots": "data", "sample_snapshots": "data", "sample_open_loop": "data",
     "sample_trajectories": "data", "Orbit": "data",

@@ -17,8 +17,6 @@ signatures), so no code needs ``hasattr`` probing.
 from __future__ import annotations
 
 import abc
-import math
-from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -27,120 +25,65 @@ __all__ = ["COST_MODEL_MEMBERS", "Controller", "ControllerStats", "CostModel", "
            "is_cost_model"]
 
 
-@dataclass
-class ControllerStats:
+@runtime_checkable
+class ControllerStats(Protocol):
     """What a controller did: steps, failed solves, fallbacks, timings and iterations.
 
-    Every controller keeps one as ``controller.stats`` and appends one record per
-    call through :meth:`record`; ``reset()`` clears it. It also behaves as the
-    sequence of its per-step records (``len(stats)``, ``stats[-1]``, iteration),
-    each a dict with at least ``step``, ``success``, ``time_s``, ``iterations``
-    and ``fallback``.
+    Every controller keeps one as ``controller.stats`` and appends one record per call through
+    :meth:`record`; ``clear()`` forgets them. It also behaves as the sequence of its per-step records
+    (``len(stats)``, ``stats[-1]``, iteration), each a dict with at least ``step``, ``success``,
+    ``time_s``, ``iterations`` and ``fallback``. Two implementations:
+    :class:`~kncontrol.policies.stats.SolveStats` (a record dict per call: the MPCs, LQR, the peers) and
+    :class:`~kncontrol.LawStats` (counters: explicit laws). ``isinstance(obj, ControllerStats)`` checks
+    that the members exist.
 
-    Examples
-    --------
-    >>> s = ControllerStats()
-    >>> _ = s.record(time_s=2e-3, iterations=4)
-    >>> _ = s.record(time_s=4e-3, iterations=9, success=False, fallback="shift", status="max_iter")
-    >>> s.steps, s.failures, s.fallbacks, s.iterations, round(s.median_time_s, 6)
-    (2, 1, 1, 13, 0.003)
-    >>> print(s)
-    2 steps, 1 failed solve, 1 fallback (shift: 1); time per step median 3 ms, max 4 ms; 13 iterations
+    Attributes
+    ----------
+    records : list of dict
+        The per-call records.
+    steps, failures, fallbacks, iterations : int
+        Calls recorded, failed solves, calls a fallback answered, total solver iterations.
+    times_s : ndarray
+        Each call's wall-clock seconds.
+    median_time_s, max_time_s : float
+        ``nan`` before the first call.
+
+    Methods
+    -------
+    record(*, time_s, iterations=0, success=True, fallback=None, status="", **extra)
+        Append the record of one call and return it.
+    clear()
+        Forget every record.
+    fallback_counts()
+        ``{fallback name: calls}``.
+    to_dict()
+        The aggregates as plain numbers (times ``None`` when there are none).
     """
 
-    records: list[dict] = field(default_factory=list)
+    records: list
 
     def record(self, *, time_s: float, iterations: int = 0, success: bool = True,
-               fallback: str | None = None, status: str = "", **extra: Any) -> dict:
-        """Append the record of one call and return it."""
-        rec = {"step": len(self.records), "success": bool(success), "status": str(status),
-               "iterations": int(iterations), "time_s": float(time_s), "fallback": fallback, **extra}
-        self.records.append(rec)
-        return rec
+               fallback: str | None = None, status: str = "", **extra: Any) -> dict: ...
 
-    def clear(self) -> None:
-        """Forget every record (what ``controller.reset()`` calls)."""
-        self.records.clear()
+    def clear(self) -> None: ...
 
-    # the sequence of records -------------------------------------------------------------
-    def __len__(self) -> int:
-        return len(self.records)
+    def __len__(self) -> int: ...
 
-    def __iter__(self):
-        return iter(self.records)
+    def __iter__(self): ...
 
-    def __getitem__(self, i):
-        return self.records[i]
+    def __getitem__(self, i): ...
 
-    def __bool__(self) -> bool:      # an empty record list is still a stats object
-        return True
+    steps: int
+    failures: int
+    fallbacks: int
+    iterations: int
+    times_s: np.ndarray
+    median_time_s: float
+    max_time_s: float
 
-    # aggregates ----------------------------------------------------------------------------
-    @property
-    def steps(self) -> int:
-        """Number of calls recorded."""
-        return len(self.records)
+    def fallback_counts(self) -> dict: ...
 
-    @property
-    def failures(self) -> int:
-        """Calls whose solve failed (the action came from a fallback)."""
-        return sum(1 for r in self.records if not r["success"])
-
-    @property
-    def fallbacks(self) -> int:
-        """Calls answered by a fallback (shifted plan, LQR or zero action)."""
-        return sum(1 for r in self.records if r.get("fallback"))
-
-    @property
-    def iterations(self) -> int:
-        """Total solver iterations over all calls."""
-        return int(sum(r["iterations"] for r in self.records))
-
-    @property
-    def times_s(self) -> np.ndarray:
-        """Wall-clock seconds of each call."""
-        return np.array([r["time_s"] for r in self.records], dtype=float)
-
-    @property
-    def median_time_s(self) -> float:
-        """Median seconds per call (``nan`` before the first call)."""
-        return float(np.median(self.times_s)) if self.records else math.nan
-
-    @property
-    def max_time_s(self) -> float:
-        """Longest call in seconds (``nan`` before the first call)."""
-        return float(np.max(self.times_s)) if self.records else math.nan
-
-    def fallback_counts(self) -> dict:
-        """How often each fallback answered: ``{"shift": 3, "lqr": 1}``."""
-        out: dict = {}
-        for r in self.records:
-            if r.get("fallback"):
-                out[r["fallback"]] = out.get(r["fallback"], 0) + 1
-        return out
-
-    def to_dict(self) -> dict:
-        """The aggregates as plain numbers (JSON-ready)."""
-        return {"steps": self.steps, "failures": self.failures, "fallbacks": self.fallbacks,
-                "fallback_counts": self.fallback_counts(), "iterations": self.iterations,
-                "median_time_s": None if not self.records else self.median_time_s,
-                "max_time_s": None if not self.records else self.max_time_s}
-
-    def __str__(self) -> str:
-        if not self.records:
-            return "0 steps"
-
-        def ms(t):
-            return f"{t * 1e3:.3g} ms"
-
-        def plural(n, word):
-            return f"{n} {word}" + ("" if n == 1 else "s")
-
-        fb = self.fallback_counts()
-        fb_text = f" ({', '.join(f'{k}: {v}' for k, v in sorted(fb.items()))})" if fb else ""
-        return (f"{plural(self.steps, 'step')}, {plural(self.failures, 'failed solve')}, "
-                f"{plural(self.fallbacks, 'fallback')}{fb_text}; time per step median "
-                f"{ms(self.median_time_s)}, max {ms(self.max_time_s)}; {plural(self.iterations, 'iteration')}")
+    def to_dict(self) -> dict: ...
 
 
 @runtime_checkable

@@ -55,7 +55,7 @@ import warnings
 
 import numpy as np
 
-from kncontrol import ControllerStats
+from kncontrol.policies import SolveStats
 
 from ._common import (PeerInputError, check_int, check_plant_cost, check_real, check_seed, import_peer)
 
@@ -232,7 +232,7 @@ class DeePCController:
                 self.problem.init_DeePCsolver(uloss="u", opts=opts)
         self.pe_warnings = [str(c.message) for c in caught if "Persistently" in str(c.message)]
         self.g_dim = int(self.problem.g_dim)
-        self.stats = ControllerStats()
+        self.stats = SolveStats()
         self._last_action = np.zeros(na)
         self._plan = None
         self._plan_age = 0

@@ -28,7 +28,7 @@ from kncontrol._validation import as_batch, as_box
 from kncontrol.control.checks import check_prediction_model, describe_model, resolve_cost
 from kncontrol.control.lqr import lqr_gain
 from kncontrol.control.warm_start import WarmStart
-from kncontrol.protocols import ControllerStats
+from kncontrol.policies.stats import SolveStats
 
 __all__ = ["FALLBACKS", "MPCController", "SolveOutcome"]
 
@@ -115,7 +115,7 @@ class MPCController:
         self.n_states, self.n_actions = int(model.n_states), int(model.n_actions)
         box = model.a_bounds if a_bounds is None else a_bounds
         self.a_bounds = as_box(box, "a_bounds", self.n_actions)
-        self.stats = ControllerStats()
+        self.stats = SolveStats()
         self.last_plan = WarmStart()
         self._K = None
         self.lqr_note = None          # why the LQR gain was replaced, if it was

@@ -3,6 +3,6 @@ from __future__ import annotations
 
 from kncontrol.policies.family import PolicyFamily  # noqa: F401
 from kncontrol.policies.explicit import ExplicitController, FORMAT  # noqa: F401
-from kncontrol.policies.stats import LawStats  # noqa: F401
+from kncontrol.policies.stats import LawStats, SolveStats  # noqa: F401
 
-__all__ = ["ExplicitController", "FORMAT", "LawStats", "PolicyFamily"]
+__all__ = ["ExplicitController", "FORMAT", "LawStats", "PolicyFamily", "SolveStats"]
