@@ -96,7 +96,7 @@ def _add_compare(sub) -> None:
     cp.add_argument("--out", default=None, help="output folder (default results/compare-<name>)")
     cp.add_argument("--strategies", default=None, metavar="KEYS",
                     help="comma-separated strategy keys to run (default: the benchmark's default set)")
-    cp.add_argument("--only", default=None, metavar="KEYS", help="alias of --strategies")
+    cp.add_argument("--only", default=None, metavar="KEYS", help="deprecated alias of --strategies (warns)")
     cp.add_argument("--peers", action="store_true",
                     help="add the peers' rows (SINDy, EDMDc, policy search) where the default leaves them out (cstr)")
     cp.add_argument("--orbits", type=_positive_int, default=None, help="initial states (default: the benchmark's, 12)")

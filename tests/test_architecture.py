@@ -163,17 +163,20 @@ def test_no_library_module_is_over_about_400_lines_of_code():
 
 
 def test_import_kncontrol_is_quiet_and_lazy():
-    """``import kncontrol`` prints nothing and loads no layer; attribute access loads one on demand."""
-    code = ("import sys, kncontrol; heavy = sorted(m for m in sys.modules if m.startswith('kncontrol.'));"
-            "import json; print(json.dumps(heavy));"
-            "kncontrol.baselines.NonlinearMPC; kncontrol.control.LinearMPC;"
-            "print(json.dumps([kncontrol.baselines.lqr is kncontrol.control.lqr,"
-            " 'kncontrol.control.nmpc' in sys.modules]))")
+    """``import kncontrol`` prints nothing and loads no layer; attribute access loads one on demand, and the
+    deprecated alias ``kncontrol.baselines`` gives the same object with one FutureWarning naming the new name."""
+    code = ("import sys, warnings, kncontrol; heavy = sorted(m for m in sys.modules if m.startswith('kncontrol.'));"
+            "import json; print(json.dumps(heavy)); kncontrol.control.NonlinearMPC; kncontrol.control.LinearMPC\n"
+            "with warnings.catch_warnings(record=True) as caught:\n"
+            "    warnings.simplefilter('always'); same = kncontrol.baselines.lqr is kncontrol.control.lqr\n"
+            "print(json.dumps([same, 'kncontrol.control.nmpc' in sys.modules,"
+            " [(w.category.__name__, str(w.message)) for w in caught]]))")
     run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     first, second = run.stdout.splitlines()
     assert json.loads(first) == []
-    assert json.loads(second) == [True, True]
+    assert json.loads(second) == [True, True, [["FutureWarning", "kncontrol.baselines.lqr is a deprecated alias "
+                                                 "of kncontrol.control.lqr; use kncontrol.control.lqr"]]]
     assert run.stderr == ""
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from kncontrol._deprecation import deprecated_alias
 from kncontrol._validation import check_writable_folder
 
 __all__ = ["UsageError", "run_from_cli", "run_suite_from_cli", "list_benchmarks"]
@@ -33,6 +34,8 @@ def _keys(args):
     if not given:
         return None, None
     flag, text = given[0]
+    if flag == "--only":
+        deprecated_alias("--only", "--strategies", stacklevel=3)
     keys = [k.strip() for k in text.split(",") if k.strip()]
     return flag, keys
 

@@ -5,6 +5,7 @@ import warnings
 
 import numpy as np
 
+from kncontrol._deprecation import resolve_alias
 from kncontrol._validation import check_positive
 
 __all__ = ["ACTION_COST_READINGS", "EVALUATE_METHODS", "FORMULATIONS", "METHOD_ALIASES", "RELIFT_BLOCK",
@@ -15,14 +16,18 @@ ACTION_COST_READINGS = ("observable", "plugin")
 RELIFT_BLOCK = 1 << 18
 FORMULATIONS = ("auto", "lifted", "relift")
 # evaluate(method=...) of both operators: "batched" (the batched exact recursion), "reference" (the plain
-# per-policy recursion, slow) or "auto"; older names kept as aliases
+# per-policy recursion, slow) or "auto"; older names kept as deprecated aliases (they warn)
 EVALUATE_METHODS = ("auto", "batched", "reference")
 METHOD_ALIASES = {"reduced": "batched", "dense": "reference", "exact": "batched", "loop": "reference"}
 
 
 def resolve_method(method) -> str:
-    """``method`` of ``evaluate`` in its canonical name, or a ``ValueError`` naming the choices."""
-    name = METHOD_ALIASES.get(method, method) if isinstance(method, str) else method
+    """``method`` of ``evaluate`` in its canonical name, or a ``ValueError`` naming the choices.
+
+    An old name (``METHOD_ALIASES``) gives the new one with a ``FutureWarning`` naming both.
+    """
+    # stacklevel 4: resolve_method <- check_evaluate_args <- evaluate <- the caller of evaluate
+    name = resolve_alias(method, METHOD_ALIASES, "method", stacklevel=4)
     if name not in EVALUATE_METHODS:
         raise ValueError(f"method must be one of {EVALUATE_METHODS} (aliases {sorted(METHOD_ALIASES)}); "
                          f"got {method!r}")
