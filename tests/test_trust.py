@@ -60,7 +60,7 @@ def test_stable_model_lifted_and_relift_agree_and_match_the_plant(cstr_fit):
     relift = m.evaluate(CSTR_COST, V, X0, formulation="relift").mean(1)
     assert np.max(np.abs(lifted / true - 1)) < 0.01
     assert np.max(np.abs(relift / true - 1)) < 0.01
-    assert m.formulation_for(25) == "lifted" and m.formulation_checks_[25]["max_gap"] < 0.05
+    assert m.formulation_for(25) == "lifted" and m.formulation_checks_[25].max_gap < 0.05
     np.testing.assert_array_equal(m.evaluate(CSTR_COST, V, X0), m.evaluate(CSTR_COST, V, X0, formulation="lifted"))
 
 
@@ -82,9 +82,9 @@ def test_auto_picks_relift_where_the_two_recursions_disagree():
         scale = np.maximum(np.linalg.norm(rel, axis=2).max(1), np.linalg.norm(Xp, axis=1))
         gaps.append(np.linalg.norm(lif - rel, axis=2).max(1) / scale)
     gaps = np.concatenate(gaps)
-    np.testing.assert_allclose(chk["q90_gap"], np.quantile(gaps, 0.9), rtol=1e-6)
-    np.testing.assert_allclose(chk["max_gap"], gaps.max(), rtol=1e-6)
-    assert chk["q90_gap"] > 0.05 and form == "relift"
+    np.testing.assert_allclose(chk.q90_gap, np.quantile(gaps, 0.9), rtol=1e-6)
+    np.testing.assert_allclose(chk.max_gap, gaps.max(), rtol=1e-6)
+    assert chk.q90_gap > 0.05 and form == "relift"
     cost = QuadraticCost.create(1, 1, horizon=64)
     X0 = np.linspace(-1.8, 1.8, 5)[:, None]
     np.testing.assert_array_equal(m.evaluate(cost, [[0.2]], X0), m.evaluate(cost, [[0.2]], X0, formulation="relift"))

@@ -35,10 +35,10 @@ def main(argv=None) -> int:
             form = m.formulation_for(T)
         c = m.formulation_checks_[T]
         rows.append({"plant": name, "family": fam.name, "horizon": T, "formulation": form,
-                     "median_gap": c["median_gap"], "q90_gap": c["q90_gap"], "max_gap": c["max_gap"]})
+                     "median_gap": c.median_gap, "q90_gap": c.q90_gap, "max_gap": c.max_gap})
         if not args.json:
-            print(f"{name} {fam.name} T={T}: {form} (gap median {c['median_gap']:.2%}, 90% {c['q90_gap']:.2%}, "
-                  f"max {c['max_gap']:.2%})", flush=True)
+            print(f"{name} {fam.name} T={T}: {form} (gap median {c.median_gap:.2%}, 90% {c.q90_gap:.2%}, "
+                  f"max {c.max_gap:.2%})", flush=True)
     if args.json:
         print(json.dumps({"results": rows}, indent=1))
     return 0

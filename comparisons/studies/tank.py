@@ -66,7 +66,7 @@ def run(out="results/tank", seed: int = 0, m: int = 1000, figures: bool = True, 
         info = model.fit_info_
         metrics["configurations"][name] = {
             "single_step_rmse": single_step_rmse(model, test),
-            "sector_bound_max": sb["max"], "sector_bound_p99": sb["p99"],
+            "sector_bound_max": sb.max, "sector_bound_p99": sb.quantile,
             "multistep": multi,
             "cost_prediction": {k: cp[k] for k in ("max_abs_error", "rmse", "max_rel_error")},
             "kernels": {"state": model.state_kernel_.to_dict(), "policy": model.policy_kernel_.to_dict()},
@@ -112,7 +112,7 @@ def _figures(out, plant, family, train, test, models, xg, vg):
     sb = sector_bound(model, test)
     ax[1, 1].scatter(np.abs(test.x[:, 0]), np.abs(err) + 1e-300, s=3, c=test.v[:, 0], cmap="viridis")
     xs = np.linspace(1e-3, 2, 50)
-    ax[1, 1].plot(xs, sb["max"] * xs, "r--", lw=1, label=f"|x_hat+ - x+| = {sb['max']:.3g} |x|")
+    ax[1, 1].plot(xs, sb.max * xs, "r--", lw=1, label=f"|x_hat+ - x+| = {sb.max:.3g} |x|")
     ax[1, 1].set(xscale="log", yscale="log", xlabel="|x|", ylabel="|x_hat+ - x+|", title="error vs |x| (log)")
     ax[1, 1].legend(fontsize=8)
     fig.tight_layout()

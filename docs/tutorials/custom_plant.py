@@ -80,7 +80,7 @@ report("condition number", info.condition_number, "{:.3g}")
 
 test = sample_snapshots(plant, family, 500, method="uniform", seed=1)
 report("one-step RMSE", single_step_rmse(model, test), "{:.3e}")
-report("sector bound max", sector_bound(model, test)["max"], "{:.4f}")
+report("sector bound max", sector_bound(model, test).max, "{:.4f}")
 report("prediction at the origin", model.predict([0.0, 0.0], [-2.0, -1.5]), "{:.1f}")
 
 # Multi-step prediction: the operator recursion and re-lifting, against the truth.

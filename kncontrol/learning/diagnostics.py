@@ -5,9 +5,13 @@ returns plain numbers or arrays, so that studies and tests share them.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["single_step_rmse", "sector_bound", "multistep_errors", "cost_prediction_errors",
+from kncontrol._results import Result
+
+__all__ = ["SectorBound", "single_step_rmse", "sector_bound", "multistep_errors", "cost_prediction_errors",
            "true_costs", "lifted_spectral_radius"]
 
 
@@ -44,7 +48,29 @@ def single_step_rmse(model, test) -> float:
     return float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))
 
 
-def sector_bound(model, test, percentile: float = 99.0, min_norm: float = 1e-3) -> dict:
+@dataclass(frozen=True)
+class SectorBound(Result):
+    """The ratio ``|x_hat+ - x+| / |x|`` over the test states (:func:`sector_bound`).
+
+    Attributes
+    ----------
+    max : float
+        Its largest value: the estimate of ``c``.
+    quantile : float
+        Its ``percentile``-th percentile.
+    percentile : float
+        The percentile asked for.
+    n : int
+        States in the ratio (``|x| >= min_norm``).
+    """
+
+    max: float
+    quantile: float
+    percentile: float
+    n: int
+
+
+def sector_bound(model, test, percentile: float = 99.0, min_norm: float = 1e-3) -> SectorBound:
     """Estimate ``c`` in ``|x_hat+ - x+| <= c |x|`` (Theorem 4.1): max and percentile ratio.
 
     States with ``|x| < min_norm`` are left out of the ratio (both sides vanish).
@@ -61,14 +87,14 @@ def sector_bound(model, test, percentile: float = 99.0, min_norm: float = 1e-3) 
     ...     def predict(self, x, v):
     ...         return 1.5 * x
     >>> sector_bound(HalfOff(), test)
-    {'max': 0.5, 'p99': 0.5, 'n': 3}
+    SectorBound(max=0.5, quantile=0.5, percentile=99.0, n=3)
     """
     err = np.linalg.norm(model.predict(test.x, test.inputs) - test.y, axis=1)
     nx = np.linalg.norm(test.x, axis=1)
     keep = nx >= min_norm
     ratio = err[keep] / nx[keep]
-    return {"max": float(ratio.max()), f"p{percentile:g}": float(np.percentile(ratio, percentile)),
-            "n": int(keep.sum())}
+    return SectorBound(float(ratio.max()), float(np.percentile(ratio, percentile)), float(percentile),
+                       int(keep.sum()))
 
 
 def multistep_errors(model, plant, family, X0, V, times) -> dict:

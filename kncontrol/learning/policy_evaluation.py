@@ -7,14 +7,57 @@ lifted (operator-recursion) and relift formulations, the measured choice between
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from kncontrol._results import Result
 from kncontrol._validation import as_batch
 from kncontrol.learning._common import accumulate_cost, check_steps, report_non_finite
 from kncontrol.learning.evaluation_args import EVALUATE_DEFAULTS, check_evaluate_args
 from kncontrol.learning.solvers.base import ARPACK_RESTARTS  # noqa: F401  (the spectral radius' restarts)
 
-__all__ = ["PolicyEvaluation"]
+__all__ = ["FormulationCheck", "PolicyEvaluation"]
+
+
+@dataclass(frozen=True)
+class FormulationCheck(Result):
+    """What ``formulation_for(horizon)`` measured, kept per horizon in ``formulation_checks_``.
+
+    Attributes
+    ----------
+    formulation : str
+        ``"lifted"`` or ``"relift"``: what ``evaluate(formulation="auto")`` runs at this horizon.
+    criterion : str
+        ``"lifted-relift gap"`` (the probes' gap), ``"validation orbits"`` (the error against the orbits
+        given to ``fit``), or ``"solver='sparse'"``-like (the solver forms no propagator: relift).
+    horizon : int or None, default=None
+        The horizon measured (``None`` with validation orbits: their own length, ``steps``).
+    max_gap, q90_gap, median_gap : float or None, default=None
+        The lifted-relift gap over the probes (largest state-norm gap along the orbit, relative):
+        largest, 90% quantile, median.
+    tolerance : float or None, default=None
+        The 90% quantile at or below which the lifted recursion is kept.
+    n_probes : int or None, default=None
+        Probe orbits (policies x states).
+    lifted_error, relift_error : float or None, default=None
+        With validation orbits: each recursion's multi-step error against them.
+    steps, n_orbits : int or None, default=None
+        With validation orbits: their length and number.
+    """
+
+    formulation: str
+    criterion: str
+    horizon: int | None = None
+    max_gap: float | None = None
+    q90_gap: float | None = None
+    median_gap: float | None = None
+    tolerance: float | None = None
+    n_probes: int | None = None
+    lifted_error: float | None = None
+    relift_error: float | None = None
+    steps: int | None = None
+    n_orbits: int | None = None
 
 
 class PolicyEvaluation:
@@ -245,18 +288,19 @@ class PolicyEvaluation:
             val = self.validation_errors_
             if not self.estimate_.forms_propagator:
                 # the lifted recursion is a sparse solve per step: relift is the large-m path
-                cache[horizon] = {"formulation": "relift", "criterion": f"solver={self.solver_!r}",
-                                  "horizon": int(horizon)}
+                cache[horizon] = FormulationCheck("relift", f"solver={self.solver_!r}", horizon=int(horizon))
             elif val is not None:
                 # measured against the truth: the formulation with the smaller multi-step error
                 # on the validation orbits given to fit
                 form = "lifted" if val["lifted"] <= val["relift"] else "relift"
-                cache[horizon] = {"formulation": form, "criterion": "validation orbits", **val}
+                cache[horizon] = FormulationCheck(form, "validation orbits", lifted_error=val["lifted"],
+                                                  relift_error=val["relift"], steps=val["steps"],
+                                                  n_orbits=val["n_orbits"])
             else:
                 cache[horizon] = self._formulation_check(horizon, n_policies, n_states, tolerance)
-        return cache[horizon]["formulation"]
+        return cache[horizon].formulation
 
-    def _formulation_check(self, horizon, n_policies, n_states, tolerance) -> dict:
+    def _formulation_check(self, horizon, n_policies, n_states, tolerance) -> FormulationCheck:
         rng = np.random.default_rng(self.seed)
         # probes from the training data (solver="nystrom": all of it, not only the centres)
         Xd, Wd, _ = self.estimate_.data
@@ -274,10 +318,9 @@ class PolicyEvaluation:
         gaps = np.concatenate(gaps)
         worst = float(np.max(gaps))
         q90 = float(np.quantile(gaps, 0.9))
-        return {"formulation": "lifted" if q90 <= tolerance else "relift", "criterion": "lifted-relift gap",
-                "max_gap": worst, "q90_gap": q90,
-                "median_gap": float(np.median(gaps)), "tolerance": float(tolerance), "horizon": int(horizon),
-                "n_probes": int(gaps.size)}
+        return FormulationCheck("lifted" if q90 <= tolerance else "relift", "lifted-relift gap",
+                                horizon=int(horizon), max_gap=worst, q90_gap=q90, median_gap=float(np.median(gaps)),
+                                tolerance=float(tolerance), n_probes=int(gaps.size))
 
     def spectral_radius(self, v) -> float:
         r"""Spectral radius of the learned closed-loop propagator for the policy ``v``.
