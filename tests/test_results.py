@@ -185,3 +185,60 @@ def test_sector_bound_is_a_result_with_attributes():
     assert isinstance(sb, SectorBound) and sb.n == 4 and sb.percentile == 50.0
     assert sb.max == pytest.approx(ratios.max(), rel=1e-15) and sb.quantile == pytest.approx(np.median(ratios), rel=1e-15)
     assert sb.to_dict() == {"max": sb.max, "quantile": sb.quantile, "percentile": 50.0, "n": 4}
+
+
+# ------------------------------------------------------------------ the one pivoted Cholesky
+def _column_loop_reference(kernel, Z, r):
+    """The greedy loop as it was written in reduced_rank.compress_kernel (factor columns, not rows)."""
+    d = np.asarray(kernel.diag(Z), dtype=float).copy()
+    total, L, piv = float(d.sum()), np.zeros((Z.shape[0], r)), []
+    for i in range(r):
+        p = int(np.argmax(d))
+        if d[p] <= 0:
+            return L[:, :i], float(d.sum() / total), piv
+        L[:, i] = (kernel.gram(Z, Z[p:p + 1])[:, 0] - L[:, :i] @ L[p, :i]) / np.sqrt(d[p])
+        d = np.maximum(d - L[:, i] ** 2, 0.0)
+        piv.append(p)
+    return L, float(d.sum() / total), piv
+
+
+@pytest.mark.parametrize("n, r", [(300, 25), (200, 200)])
+def test_compress_kernel_is_the_one_pivoted_cholesky_and_matches_the_old_loop(n, r):
+    from kncontrol._linalg import pivoted_cholesky
+    from kncontrol.kernels import RadialKernel
+    from kncontrol.learning.reduced_rank import compress_kernel
+
+    Z = np.random.default_rng(1).uniform(-1, 1, (n, 2))
+    kern = RadialKernel(dim=2, k=2, scale=1.5)
+    K = kern.gram(Z)
+    L, res = compress_kernel(kern, Z, r)
+    LT, piv, res2 = pivoted_cholesky(kern.diag(Z), lambda p: K[:, p], r, rtol=0.0)
+    np.testing.assert_array_equal(L, LT.T)
+    assert res == res2
+    L0, res0, piv0 = _column_loop_reference(kern, Z, r)
+    assert piv.tolist() == piv0
+    # the two loops sum the same i products in another order: each entry of L L^T moves by at most
+    # ~ r eps sqrt(K_jj K_kk) (Cauchy-Schwarz on the rows of L), so the product by r n eps max K_jj in norm
+    bound = r * n * np.finfo(float).eps * float(np.max(np.diag(K)))
+    assert np.linalg.norm(L @ L.T - L0 @ L0.T) <= bound
+    assert abs(np.linalg.norm(L @ L.T - K) - np.linalg.norm(L0 @ L0.T - K)) <= bound
+    assert abs(res - res0) <= n * np.finfo(float).eps
+
+
+def test_full_matrix_path_dpstrf_agrees_with_the_column_loop():
+    from kncontrol._linalg import pivoted_cholesky, pivoted_cholesky_matrix
+    from kncontrol.kernels import RadialKernel
+    from kncontrol.optimize.dual import pivoted_features
+
+    Z = np.random.default_rng(2).uniform(-1, 1, (150, 1))
+    K = RadialKernel(dim=1, k=1, scale=0.8).gram(Z)           # numerically rank-deficient
+    LT, piv, res = pivoted_cholesky_matrix(K, 1e-10)
+    LT2, piv2, res2 = pivoted_cholesky(np.diag(K), lambda p: K[:, p], K.shape[0], rtol=1e-10)
+    np.testing.assert_array_equal(pivoted_features(K, 1e-10), LT)
+    # both stop once the largest residual is below 1e-10 max K_jj: the error is at most n times that
+    tol = 1e-10 * float(np.max(np.diag(K)))
+    assert np.max(np.abs(LT.T @ LT - K)) <= K.shape[0] * tol and np.max(np.abs(LT2.T @ LT2 - K)) <= K.shape[0] * tol
+    k = min(piv.size, piv2.size)
+    assert abs(piv.size - piv2.size) <= 2 and piv[: k // 2].tolist() == piv2[: k // 2].tolist()
+    eps = K.shape[0] * np.finfo(float).eps                    # the residual's own round-off
+    assert -eps <= res <= K.shape[0] * tol / np.trace(K) + eps and 0 <= res2 <= K.shape[0] * tol / np.trace(K)

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
-from kncontrol._linalg import cholesky_with_jitter
+from kncontrol._linalg import PIVOT_RTOL, cholesky_with_jitter, pivoted_cholesky  # noqa: F401 (re-exported)
 from kncontrol._results import Result
 from kncontrol._validation import as_array, check_finite, check_positive
 from kncontrol.learning.reduced_rank import ReducedRankFit, check_rank, reduced_rank_nystrom
@@ -59,8 +59,6 @@ __all__ = ["NystromFit", "CENTER_METHODS", "SOLVERS", "pivoted_cholesky", "selec
 CENTER_METHODS = ("greedy", "rpcholesky", "uniform")
 #: entries of one ``(rows x M)`` block of the streaming pass (2 MB of float64)
 BLOCK_ELEMENTS = 1 << 18
-#: a pivot whose residual falls below this share of the largest diagonal ends the factorisation
-PIVOT_RTOL = 1e-13
 #: default candidate pool of the pivoted Cholesky, per centre (see :func:`select_centers`)
 CANDIDATES_PER_CENTER = 10
 #: the ``solver`` options of the kernel-EDMD estimators
@@ -277,57 +275,6 @@ def select_centers(X, W, kx, kw, n_centers: int, method: str = "greedy", n_candi
     diag = np.asarray(kx.diag(Xc), float) * np.asarray(kw.diag(Wc), float)
     _, piv, residual = pivoted_cholesky(diag, lambda p: _product_column(kx, kw, Xc, Wc, p), M, method, rng)
     return cand[piv], residual
-
-
-def pivoted_cholesky(diag, column, r: int, method: str = "greedy", rng=None, rtol: float = PIVOT_RTOL):
-    r"""Pivoted Cholesky ``K ~= L L^T`` of a PSD matrix given by its diagonal and a column oracle.
-
-    Parameters
-    ----------
-    diag : ndarray, shape ``(n,)``
-        ``K_ii``.
-    column : callable ``p -> K[:, p]`` (shape ``(n,)``); only the ``r`` pivot columns are formed.
-    r : int
-        Largest rank; the factorisation stops early when the next pivot's residual is at
-        most ``rtol`` times the largest diagonal entry.
-    method : ``"greedy"`` (largest residual) or ``"rpcholesky"`` (residual-proportional draws from ``rng``).
-
-    Returns
-    -------
-    LT : ndarray, shape ``(r', n)``
-        ``L^T`` (rows are the factor's columns, contiguous for the ``O(n r)`` updates).
-    pivots : ndarray of int, shape ``(r',)``
-    residual : float
-        Relative trace residual :math:`\operatorname{tr}(K - L L^\top) / \operatorname{tr} K`.
-    """
-    d = np.array(diag, dtype=float)
-    n = d.size
-    total = float(d.sum())
-    floor = rtol * float(d.max()) if n else 0.0
-    LT = np.zeros((min(r, n), n))
-    piv = np.empty(LT.shape[0], dtype=np.intp)
-    chosen = np.zeros(n, dtype=bool)
-    k = LT.shape[0]
-    for i in range(LT.shape[0]):
-        if method == "greedy":
-            p = int(np.argmax(np.where(chosen, -np.inf, d)))
-        else:
-            w = np.where(chosen, 0.0, d)
-            s = w.sum()
-            p = int(rng.choice(n, p=w / s)) if s > 0 else int(np.argmax(w))
-        if not d[p] > floor:
-            k = i
-            break
-        col = np.array(column(p), dtype=float)
-        if i:
-            col -= LT[:i, p] @ LT[:i]
-        LT[i] = col / np.sqrt(d[p])
-        d -= LT[i] ** 2
-        np.maximum(d, 0.0, out=d)
-        d[p] = 0.0
-        chosen[p] = True
-        piv[i] = p
-    return LT[:k], piv[:k], float(d[~chosen].sum() / max(total, 1e-300))
 
 
 # ------------------------------------------------------------------- fit

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-from kncontrol._linalg import cholesky_with_jitter
+from kncontrol._linalg import cholesky_with_jitter, pivoted_cholesky
 from kncontrol._results import Result
 
 __all__ = ["ReducedRankFit", "reduced_rank_dense", "reduced_rank_nystrom", "check_rank"]
@@ -168,23 +168,13 @@ def reduced_rank_nystrom(S_factor: np.ndarray, QY: np.ndarray, GYC: np.ndarray, 
                           requested_rank=int(rank))
 
 
-def compress_kernel(kernel, Z: np.ndarray, r: int, tol: float = 0.0):
+def compress_kernel(kernel, Z: np.ndarray, r: int):
     """Greedy pivoted Cholesky of ``kernel(Z, Z)``: ``K ~= L L^T`` with ``L`` of shape ``(n, r)``.
 
     The ``rank=r`` compression of the full estimate's propagator (without ``reduced_rank``):
-    only ``r`` kernel columns are formed. Returns ``(L, relative trace residual)``.
+    only ``r`` kernel columns are formed (:func:`kncontrol._linalg.pivoted_cholesky`, stopping only
+    at a zero residual). Returns ``(L, relative trace residual)``.
     """
-    n = Z.shape[0]
-    d = np.asarray(kernel.diag(Z), dtype=float).copy()
-    total = float(d.sum())
-    L = np.zeros((n, r))
-    for i in range(r):
-        p = int(np.argmax(d))
-        if d[p] <= tol * max(total, 1e-300) or d[p] <= 0:
-            L = L[:, :i]
-            break
-        col = kernel.gram(Z, Z[p:p + 1])[:, 0] - L[:, :i] @ L[p, :i]
-        L[:, i] = col / np.sqrt(d[p])
-        d -= L[:, i] ** 2
-        np.maximum(d, 0.0, out=d)
-    return L, float(d.sum() / max(total, 1e-300))
+    LT, _, residual = pivoted_cholesky(kernel.diag(Z), lambda p: kernel.gram(Z, Z[p:p + 1])[:, 0],
+                                       int(min(r, Z.shape[0])), rtol=0.0)
+    return np.ascontiguousarray(LT.T), residual

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack
 
-from kncontrol._linalg import NotPositiveDefiniteError, cholesky_with_jitter
+from kncontrol._linalg import NotPositiveDefiniteError, cholesky_with_jitter, pivoted_cholesky_matrix
 from kncontrol.exceptions import SolverError
 
 __all__ = [
@@ -63,16 +63,7 @@ def pivoted_features(K: np.ndarray, rank_tol: float) -> np.ndarray:
     >>> Phi.shape, bool(np.allclose(Phi.T @ Phi, K))
     ((2, 3), True)
     """
-    n = K.shape[0]
-    tol = rank_tol * float(np.max(np.diag(K)))
-    c, piv, rank, info = lapack.dpstrf(K, tol=tol, lower=1)
-    if info < 0:  # pragma: no cover - LAPACK argument error
-        raise SolverError(f"pivoted Cholesky (dpstrf) failed with info = {info}")
-    rank = int(rank)
-    L = np.tril(c[:, :rank])
-    Phi = np.empty((rank, n))
-    Phi[:, piv - 1] = L.T
-    return Phi
+    return pivoted_cholesky_matrix(K, rank_tol)[0]
 
 
 class InverseForm:

@@ -15,6 +15,7 @@ import numpy as np
 
 from kncontrol.learning import nystrom as ny
 from kncontrol.learning import streaming
+from kncontrol.learning.reduced_rank import compress_kernel
 from kncontrol.learning.solvers.base import Problem, PropagatorEstimate, Selection
 from kncontrol.learning.solvers.dense import search
 
@@ -120,10 +121,8 @@ def fit_nystrom(problem: Problem) -> NystromEstimate:
         # G_{X_C Y} ~= Phi_C Phi_Y^T (pivoted Cholesky of the state kernel on the centres and all
         # successors), so P ~= Phi_C (A K_mC^T Phi_Y)^T: one more pass over the data
         Z = np.vstack([X[idx], Y])
-        LT, _, residual = ny.pivoted_cholesky(kx.diag(Z), lambda p: kx.gram(Z, Z[p:p + 1])[:, 0],
-                                              int(min(opt["rank"], Z.shape[0])), rtol=0.0)
-        factors = (np.ascontiguousarray(LT[:, : idx.size].T),
-                   ny.nystrom_readout(fit, X, W, np.ascontiguousarray(LT[:, idx.size:].T), kx, kw), None)
+        Phi, residual = compress_kernel(kx, Z, int(opt["rank"]))
+        factors = (Phi[: idx.size], ny.nystrom_readout(fit, X, W, Phi[idx.size:], kx, kw), None)
     if fit.condition_system > 1e12:
         warnings.warn(f"{owner}: the Nyström system Phi^T Phi + m beta I is ill-conditioned "
                       f"(condition number {fit.condition_system:.2e}); consider a larger regularization",
