@@ -242,3 +242,24 @@ def test_full_matrix_path_dpstrf_agrees_with_the_column_loop():
     assert abs(piv.size - piv2.size) <= 2 and piv[: k // 2].tolist() == piv2[: k // 2].tolist()
     eps = K.shape[0] * np.finfo(float).eps                    # the residual's own round-off
     assert -eps <= res <= K.shape[0] * tol / np.trace(K) + eps and 0 <= res2 <= K.shape[0] * tol / np.trace(K)
+
+
+def test_rank_compressed_costs_match_the_old_loop_within_the_conditioning(monkeypatch):
+    """Downstream of the factor: the dense ``rank=r`` model's predicted costs with the one pivoted Cholesky and
+    with the old column loop. The factors differ in the last bits; ``Theta`` (condition number ``kappa``)
+    can amplify that to ``kappa r eps`` relative, which bounds the change."""
+    from kncontrol import KoopmanNemytskii, QuadraticCost, sample_snapshots
+    from kncontrol.learning.solvers import dense
+    from models import cstr
+
+    plant, fam = cstr.plant(), cstr.policy_family(2)
+    data = sample_snapshots(plant, fam, 200, seed=0)
+    cost = QuadraticCost.create(2, 1, Q=1, R=1, Qf=3, horizon=10)
+    V = np.array([[-0.5, 0.1], [-0.2, -0.3], [-0.9, 0.4]])
+    X0 = np.random.default_rng(0).uniform(-0.25, 0.25, (6, 2))
+    model = KoopmanNemytskii(rank=15, regularization=1e-8).fit(data)
+    J = model.evaluate(cost, V, X0, formulation="lifted")
+    monkeypatch.setattr(dense, "compress_kernel", lambda k, Z, r: _column_loop_reference(k, Z, r)[:2])
+    J0 = KoopmanNemytskii(rank=15, regularization=1e-8).fit(data).evaluate(cost, V, X0, formulation="lifted")
+    kappa = model.fit_info_.condition_number
+    assert np.all(np.isfinite(J)) and np.max(np.abs(J / J0 - 1)) <= kappa * 15 * np.finfo(float).eps
