@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from kncontrol import KoopmanNemytskii, Plant, PolicyFamily, QuadraticCost, sample_snapshots, synthesize
-from kncontrol.baselines import NonlinearMPC, lqr
+from kncontrol.control import NonlinearMPC, lqr
 from kncontrol.learning.diagnostics import sector_bound, single_step_rmse, true_costs
 
 t_start = time.perf_counter()
@@ -100,7 +100,7 @@ cost = QuadraticCost.create(2, 1, Q=1.0, R=1.0, Qf=0.0, horizon=40)
 X0 = np.random.default_rng(3).uniform(-0.8, 0.8, (30, 2))
 V_probe = family.bounds[:, 0] + np.random.default_rng(4).random((8, 2)) * np.ptp(family.bounds, axis=1)
 J_rank = model.evaluate(cost, V_probe, X0).mean(1)
-J_exact = model.evaluate(cost, V_probe, X0, method="reduced").mean(1)
+J_exact = model.evaluate(cost, V_probe, X0, method="batched").mean(1)
 report("rank-60 vs exact evaluation, max rel diff", np.max(np.abs(J_rank / J_exact - 1)), "{:.2e}")
 
 t0 = time.perf_counter()
