@@ -45,13 +45,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-from kncontrol._linalg import cholesky_with_jitter
+from kncontrol._linalg import cholesky_with_jitter, pivoted_cholesky
+from kncontrol._results import Result
 
 __all__ = ["ReducedRankFit", "reduced_rank_dense", "reduced_rank_nystrom", "check_rank"]
 
 
 @dataclass(frozen=True)
-class ReducedRankFit:
+class ReducedRankFit(Result):
     """The rank-``r`` coefficients ``A = left @ right.T`` and the kept ``sigma``.
 
     Attributes
@@ -72,16 +73,13 @@ class ReducedRankFit:
     rank: int
     requested_rank: int
 
+    _dict_fields = ("rank", "requested_rank", "singular_values")      # to_dict(): the factors are the model's arrays
+
     def summary(self) -> str:
         """One line: the rank kept and the singular values' span."""
         s = self.singular_values
         return (f"reduced-rank regression: rank {self.rank} (requested {self.requested_rank}); sigma "
                 f"{s[0]:.3g} .. {s[-1]:.3g}" if s.size else "reduced-rank regression: rank 0")
-
-    def to_dict(self) -> dict:
-        """The rank and singular values (the factors are arrays of the model)."""
-        return {"rank": self.rank, "requested_rank": self.requested_rank,
-                "singular_values": self.singular_values.tolist()}
 
 
 def check_rank(rank, limit: int, what: str) -> int:
@@ -170,23 +168,13 @@ def reduced_rank_nystrom(S_factor: np.ndarray, QY: np.ndarray, GYC: np.ndarray, 
                           requested_rank=int(rank))
 
 
-def compress_kernel(kernel, Z: np.ndarray, r: int, tol: float = 0.0):
+def compress_kernel(kernel, Z: np.ndarray, r: int):
     """Greedy pivoted Cholesky of ``kernel(Z, Z)``: ``K ~= L L^T`` with ``L`` of shape ``(n, r)``.
 
     The ``rank=r`` compression of the full estimate's propagator (without ``reduced_rank``):
-    only ``r`` kernel columns are formed. Returns ``(L, relative trace residual)``.
+    only ``r`` kernel columns are formed (:func:`kncontrol._linalg.pivoted_cholesky`, stopping only
+    at a zero residual). Returns ``(L, relative trace residual)``.
     """
-    n = Z.shape[0]
-    d = np.asarray(kernel.diag(Z), dtype=float).copy()
-    total = float(d.sum())
-    L = np.zeros((n, r))
-    for i in range(r):
-        p = int(np.argmax(d))
-        if d[p] <= tol * max(total, 1e-300) or d[p] <= 0:
-            L = L[:, :i]
-            break
-        col = kernel.gram(Z, Z[p:p + 1])[:, 0] - L[:, :i] @ L[p, :i]
-        L[:, i] = col / np.sqrt(d[p])
-        d -= L[:, i] ** 2
-        np.maximum(d, 0.0, out=d)
-    return L, float(d.sum() / max(total, 1e-300))
+    LT, _, residual = pivoted_cholesky(kernel.diag(Z), lambda p: kernel.gram(Z, Z[p:p + 1])[:, 0],
+                                       int(min(r, Z.shape[0])), rtol=0.0)
+    return np.ascontiguousarray(LT.T), residual
