@@ -188,7 +188,13 @@ class ParamsMixin:
         return {p.name: p.default for p in sig.parameters.values() if p.name != "self"}
 
     def get_params(self, deep: bool = True) -> dict:
-        """The constructor parameters as a dict (``deep`` includes nested ``get_params``)."""
+        """The constructor parameters as a dict (``deep`` includes nested ``get_params``).
+
+        Parameters
+        ----------
+        deep : bool, default=True
+            Include the parameters of nested objects that have ``get_params``.
+        """
         out = {}
         for name in self._param_names():
             value = getattr(self, name)
@@ -199,7 +205,13 @@ class ParamsMixin:
         return out
 
     def set_params(self, **params):
-        """Set constructor parameters; returns ``self``. Unknown names raise ``ValueError``."""
+        """Set constructor parameters; returns ``self``. Unknown names raise ``ValueError``.
+
+        Parameters
+        ----------
+        **params
+            Constructor parameters and their new values.
+        """
         valid = set(self._param_names())
         for name, value in params.items():
             if name not in valid:

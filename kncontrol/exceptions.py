@@ -25,6 +25,15 @@ class StoreVersionError(KNControlError, ValueError):
     """A snapshot store written in another format version than this kncontrol reads.
 
     Attributes ``path``, ``expected`` (the version this kncontrol writes and reads) and ``found``.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The store or file.
+    expected : int
+        The format version this kncontrol reads.
+    found : object
+        The version found in the store.
     """
 
     def __init__(self, path, expected: int, found):

@@ -37,6 +37,11 @@ class ControllerStats:
     each a dict with at least ``step``, ``success``, ``time_s``, ``iterations``
     and ``fallback``.
 
+    Parameters
+    ----------
+    records : list[dict], default=list()
+        The per-call records, oldest first (one dict per call of :meth:`record`).
+
     Examples
     --------
     >>> s = ControllerStats()
@@ -52,7 +57,23 @@ class ControllerStats:
 
     def record(self, *, time_s: float, iterations: int = 0, success: bool = True,
                fallback: str | None = None, status: str = "", **extra: Any) -> dict:
-        """Append the record of one call and return it."""
+        """Append the record of one call and return it.
+
+        Parameters
+        ----------
+        time_s : float
+            Wall-clock seconds the call took.
+        iterations : int, default=0
+            Solver iterations of the call (0 for a law without a solver).
+        success : bool, default=True
+            Whether the call's solve succeeded.
+        fallback : str or None, default=None
+            The fallback used after a failed solve (``"shift"``, ``"lqr"``, ``"zero"``), or ``None``.
+        status : str, default=""
+            The solver's status message.
+        **extra
+            Further items stored in the record as given.
+        """
         rec = {"step": len(self.records), "success": bool(success), "status": str(status),
                "iterations": int(iterations), "time_s": float(time_s), "fallback": fallback, **extra}
         self.records.append(rec)
@@ -173,7 +194,14 @@ class Controller(Protocol):
     supports_batch: bool
     stats: ControllerStats
 
-    def __call__(self, x) -> np.ndarray: ...
+    def __call__(self, x) -> np.ndarray:
+        """The action for the state ``x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_states,)
+            The state (a controller with ``supports_batch`` also takes ``(n, n_states)``).
+        """
 
     def reset(self) -> None: ...
 
@@ -204,7 +232,16 @@ class PredictionModel(Protocol):
     a_bounds: np.ndarray
     dt: float
 
-    def step(self, x, a) -> np.ndarray: ...
+    def step(self, x, a) -> np.ndarray:
+        """The successor state ``f(x, a)``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_states,) or (n, n_states)
+            State(s).
+        a : array_like, shape (n_actions,) or (n, n_actions)
+            Action(s), one per state.
+        """
 
     def linearize(self): ...
 
@@ -231,14 +268,26 @@ class PolicyFamilyType(abc.ABC):
 
     @classmethod
     def register_family(cls, family_class):
-        """Register ``family_class`` as the policy family type (and the one :meth:`from_dict` builds)."""
+        """Register ``family_class`` as the policy family type (and the one :meth:`from_dict` builds).
+
+        Parameters
+        ----------
+        family_class : type
+            The policy family class.
+        """
         cls.register(family_class)
         cls._family_class = family_class
         return family_class
 
     @classmethod
     def from_dict(cls, d: dict):
-        """The registered family class's ``from_dict(d)``."""
+        """The registered family class's ``from_dict(d)``.
+
+        Parameters
+        ----------
+        d : dict
+            The output of the family's ``to_dict()``.
+        """
         return cls._family_class.from_dict(d)
 
 
@@ -275,13 +324,49 @@ class CostModel(Protocol):
     formulations: tuple
     predicts_cost_std: bool
 
-    def evaluate(self, cost, V, X0, family=None, **options) -> np.ndarray: ...
+    def evaluate(self, cost, V, X0, family=None, **options) -> np.ndarray:
+        """Predicted accumulated costs ``(n_policies, n_x0)``.
 
-    def resolve_formulation(self, horizon: int) -> str: ...
+        Parameters
+        ----------
+        cost : QuadraticCost
+            The accumulated cost to predict.
+        V : array_like, shape (n_policies, n_params)
+            Policy parameters.
+        X0 : array_like, shape (n_x0, n_states)
+            Initial states.
+        family : PolicyFamily or None, default=None
+            The policy family (``None``: the one the model was fitted with).
+        **options
+            The model's further keywords (``formulation``, ``batch_size``, ...).
+        """
 
-    def support_count(self, v): ...
+    def resolve_formulation(self, horizon: int) -> str:
+        """The formulation ``evaluate(formulation="auto")`` runs at that horizon.
 
-    def spectral_radius(self, v): ...
+        Parameters
+        ----------
+        horizon : int
+            The cost horizon.
+        """
+
+    def support_count(self, v):
+        """How many snapshots the policy kernel sees at ``v`` (``None``: no policy kernel).
+
+        Parameters
+        ----------
+        v : array_like, shape (n_params,)
+            Policy parameters.
+        """
+
+    def spectral_radius(self, v):
+        """The lifted propagator's spectral radius for ``v`` (``None``: not defined for the model).
+
+        Parameters
+        ----------
+        v : array_like, shape (n_params,)
+            Policy parameters.
+        """
 
 
 #: The members of :class:`CostModel`, for a check on the class (``isinstance`` on a runtime protocol reads
@@ -292,6 +377,11 @@ COST_MODEL_MEMBERS = ("policy_indexed", "formulations", "predicts_cost_std", "ev
 
 def is_cost_model(model) -> bool:
     """Whether ``model``'s class has every member of :class:`CostModel` (fitted or not).
+
+    Parameters
+    ----------
+    model : object
+        The model to check.
 
     Examples
     --------

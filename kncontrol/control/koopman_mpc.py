@@ -128,57 +128,60 @@ class KoopmanMPC(MPCController):
 
     Parameters
     ----------
-    model : InputStateKoopman (fitted)
+    model : PredictionModel
+        InputStateKoopman (fitted)
     cost : QuadraticCost
         Stage ``Q``, ``R`` (positive definite), terminal ``Qf``, discount.
-    horizon : int, optional
+    horizon : int, default=None
         Overrides ``cost.horizon``.
-    formulation : {"lifted", "relift"}, default "lifted"
+    formulation : {"lifted", "relift"}, default="lifted"
         The prediction model (see the module docstring).
-    solver : {"sqp", "ipopt"}, default "sqp"
-    hessian : {"gauss-newton", "exact"}, default "gauss-newton"
+    solver : {"sqp", "ipopt"}, default="sqp"
+        ``"sqp"`` (Gauss–Newton SQP with OSQP) or ``"ipopt"``.
+    hessian : {"gauss-newton", "exact"}, default=None
         SQP Hessian model (``"exact"``: lifted formulation only).
-    max_iter : int, optional
+    max_iter : int, default=None
         SQP iterations per warm-started step: default 1 for ``"lifted"`` (a
         real-time iteration: one Gauss–Newton QP per sampling instant, from
         the shifted previous plan) and 50 for ``"relift"``. IPOPT: its
         iteration limit.
-    cold_max_iter : int, optional
+    cold_max_iter : int, default=None
         SQP iterations on a cold start (first call after :meth:`reset`, or
         ``warm_start=False``); default 3 (lifted) or 50 (relift).
-    tol : float, optional
+    tol : float, default=None
         SQP: stop when the QP step ``max |d|`` is below ``tol`` (default
         ``1e-6``); IPOPT: its ``tol`` (default ``1e-10``).
-    warm_start : bool, default True
+    warm_start : bool, default=True
         Start from the previous plan shifted by one step, padded with the
         learned model's LQR loop (:meth:`MPCController.shifted_guess`).
-    initial_guess : {"lqr", "zero"}, default "lqr"
+    initial_guess : {"lqr", "zero"}, default="lqr"
         Cold-start actions: the LQR loop of the learned surrogate's
         linearisation at the origin, or zeros.
-    plant : Plant, optional
+    plant : Plant, default=None
         Only its action box and ``dt`` are used; the prediction model is the
         learned one. Default box: the action box of the training data
         (``model.a_bounds``).
-    a_bounds : (n_actions, 2), optional
+    a_bounds : (n_actions, 2), default=None
         The action box; overrides ``plant``.
-    blas_threads : int or None, default 1
+    blas_threads : int or None, default=1
         BLAS threads during an SQP solve (``None`` leaves them alone).
-    fallback : {"shift", "lqr", "zero"}, default "shift"
+    fallback : {"shift", "lqr", "zero"}, default="shift"
         See :class:`MPCController`; the LQR fallback uses the learned
         surrogate's linearisation, not the plant's.
-    name : str, optional
-    propagator : {"full", "reduced"}, default "full"
+    name : str, default=None
+        Name of the controller.
+    propagator : {"full", "reduced"}, default="full"
         ``"reduced"`` (lifted formulation, SQP only): the lifted recursion's empirical balanced
         truncation (:mod:`~kncontrol.control.koopman_reduced`), with its order ``r`` chosen by
         ``hankel_tol``, and each condensed Gauss–Newton QP solved by OSQP
         (:class:`~kncontrol.control.koopman_reduced.OsqpBoxQP`); ``"full"``: the ``m x m``
         propagator and the exact active-set QP.
-    hankel_tol : float, default 1e-5
+    hankel_tol : float, default=1e-05
         ``"reduced"``: keep the smallest order whose neglected Hankel singular values sum to at most
         this share of their total (the same rule picks the action-kernel expansion's size).
-    snapshot_orbits : int, default 32
+    snapshot_orbits : int, default=32
         ``"reduced"``: sampled predictions behind the empirical Gramians.
-    reduction_seed : int, default 0
+    reduction_seed : int, default=0
         ``"reduced"``: seed of those samples.
     **options
         SQP: ``line_search``: ``"auto"`` (default) checks every step with an
@@ -357,7 +360,15 @@ class KoopmanMPC(MPCController):
                                    "hessian_evaluations": info["hessian_evaluations"]})
 
     def predict(self, x, actions) -> np.ndarray:
-        """States ``(steps + 1, n_states)`` this controller's formulation predicts for a plan from ``x``."""
+        """States ``(steps + 1, n_states)`` this controller's formulation predicts for a plan from ``x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_states,)
+            The initial state.
+        actions : array_like, shape (steps, n_actions)
+            The plan's actions.
+        """
         if self.propagator == "reduced":
             return self.engine.problem.rollout(x, actions)
         if self.formulation == "lifted":

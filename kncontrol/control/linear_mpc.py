@@ -27,22 +27,29 @@ class LinearMPC(MPCController):
         (a learned surrogate's linearisation works too).
     cost : QuadraticCost
         ``Q``, ``R`` (positive definite), ``Qf`` and discount.
-    horizon : int, optional
+    horizon : int, default=None
         Overrides ``cost.horizon``.
-    state_constraints : bool, default False
+    state_constraints : bool, default=False
         Also impose ``plant.x_bounds`` on the predicted ``x_1..x_N`` (hard
         constraints: an infeasible QP is a failed solve).
-    eps_abs, eps_rel : float, default 1e-8
+    eps_abs : float, default=1e-08
         OSQP tolerances; ``polish=True`` then makes the solution exact on
         its active set.
-    polish : bool, default True
-    max_iter : int, default 20000
+    eps_rel : float, default=1e-08
+        OSQP tolerances; ``polish=True`` then makes the solution exact on
+        its active set.
+    polish : bool, default=True
+        OSQP's solution polishing.
+    max_iter : int, default=20000
         OSQP iterations.
-    osqp_options : dict, optional
+    osqp_options : dict, default=None
         Further OSQP settings.
-    fallback : {"shift", "lqr", "zero"}, default "shift"
+    fallback : {"shift", "lqr", "zero"}, default="shift"
         See :class:`MPCController`.
-    name : str, default "linear-mpc"
+    name : str, default="linear-mpc"
+        Name of the controller.
+    **kwargs
+        No keyword is accepted: an unknown one raises ``TypeError``.
 
     Examples
     --------
@@ -83,7 +90,15 @@ class LinearMPC(MPCController):
         self._last = None  # (z, y) of the last successful solve
 
     def model_step(self, x, a):
-        """The prediction model ``A x + B a`` (used for warm-start padding)."""
+        """The prediction model ``A x + B a`` (used for warm-start padding).
+
+        Parameters
+        ----------
+        x : ndarray
+            State.
+        a : ndarray
+            Action.
+        """
         return self.A @ x + self.B @ a
 
     def _reset_solver(self) -> None:

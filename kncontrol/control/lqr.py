@@ -27,11 +27,12 @@ def lqr_gain(plant, Q=1.0, R=1.0, kind: str = "continuous"):
     plant : Plant or PredictionModel
         Anything with ``linearize()`` (a learned surrogate too, for
         ``kind="discrete"``).
-    Q : array_like or float
+    Q : array_like or float, default=1.0
         State weight, ``(n_states, n_states)`` symmetric PSD (a scalar means ``Q * I``).
-    R : array_like or float
+    R : array_like or float, default=1.0
         Action weight, ``(n_actions, n_actions)`` symmetric positive definite.
-    kind : {"continuous", "discrete"}
+    kind : {"continuous", "discrete"}, default="continuous"
+        Continuous-time Riccati on ``(Ac, Bc)`` or the discrete-time one on ``(A, B)``.
 
     Returns
     -------
@@ -78,11 +79,15 @@ def lqr(plant, Q=1.0, R=1.0, kind: str = "continuous", *, name: str | None = Non
     Parameters
     ----------
     plant : Plant
-    Q, R : weights, see :func:`lqr_gain`.
-    kind : {"continuous", "discrete"}
+        The plant, linearised at the origin.
+    Q : array_like or float, default=1.0
+        Weights, see :func:`lqr_gain`.
+    R : array_like or float, default=1.0
+        Weights, see :func:`lqr_gain`.
+    kind : {"continuous", "discrete"}, default="continuous"
         Continuous-time Riccati on ``(Ac, Bc)`` (the paper's LQR) or the
         discrete-time one on ``(A, B)``.
-    name : str, optional
+    name : str, default=None
         Defaults to ``"lqr"`` (continuous) or ``"lqr-discrete"``.
 
     Returns

@@ -42,6 +42,25 @@ class SolveOutcome:
     ``states`` ``(N + 1, n_states)`` and ``actions`` ``(N, n_actions)`` are the
     optimal plan (``None`` if unavailable); ``success`` is the solver's own
     verdict; ``status`` its message; ``objective`` the optimal value.
+
+    Parameters
+    ----------
+    actions : ndarray or None
+        The optimal actions ``(N, n_actions)``, or ``None``.
+    states : ndarray or None, default=None
+        The optimal states ``(N + 1, n_states)``, or ``None``.
+    success : bool, default=True
+        The solver's verdict.
+    status : str, default="ok"
+        The solver's message.
+    iterations : int, default=0
+        Solver iterations.
+    objective : float, default=nan
+        The optimal value.
+    solver_time_s : float, default=nan
+        Solver seconds.
+    extra : dict, default=dict()
+        Back-end specific items.
     """
 
     actions: np.ndarray | None
@@ -66,16 +85,17 @@ class MPCController:
     cost : QuadraticCost
         Stage weights ``Q``, ``R`` (``R`` positive definite), terminal ``Qf``
         and discount.
-    horizon : int, optional
+    horizon : int, default=None
         Overrides ``cost.horizon``.
-    fallback : {"shift", "lqr", "zero"}
+    fallback : {"shift", "lqr", "zero"}, default="shift"
         Action used when a solve fails. ``"shift"`` takes the next action of
         the last successful plan and, once that plan is used up (or if there
         is none), the discrete LQR action ``-K x`` (``Q``, ``R`` of the cost,
         on ``model.linearize()``), clipped to the action box. ``"lqr"`` always
         takes the LQR action; ``"zero"`` the zero action.
-    name : str
-    a_bounds : (n_actions, 2), optional
+    name : str, default="mpc"
+        Name of the controller.
+    a_bounds : (n_actions, 2), default=None
         The action box; default ``model.a_bounds``.
 
     Attributes
@@ -122,7 +142,13 @@ class MPCController:
 
     # ---------------------------------------------------------- interface
     def __call__(self, x) -> np.ndarray:
-        """The action for one state ``(n_states,)``, shape ``(n_actions,)``."""
+        """The action for one state ``(n_states,)``, shape ``(n_actions,)``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_states,)
+            The current state.
+        """
         X, single = as_batch(x, "x", self.n_states, allow_1d_as="point")
         if not single:
             raise ValueError(f"x must be one state of shape ({self.n_states},): {type(self).__name__} "
@@ -183,11 +209,23 @@ class MPCController:
         return self._K
 
     def clip_actions(self, a) -> np.ndarray:
-        """Saturate actions to the controller's action box (componentwise)."""
+        """Saturate actions to the controller's action box (componentwise).
+
+        Parameters
+        ----------
+        a : array_like
+            Actions.
+        """
         return np.clip(np.asarray(a, float), self.a_bounds[:, 0], self.a_bounds[:, 1])
 
     def lqr_action(self, x: np.ndarray) -> np.ndarray:
-        """``clip(-K x)`` to the action box; zero if the linearisation has no LQR solution."""
+        """``clip(-K x)`` to the action box; zero if the linearisation has no LQR solution.
+
+        Parameters
+        ----------
+        x : ndarray
+            The state.
+        """
         try:
             K = self.lqr_gain
         except Exception:  # noqa: BLE001 - e.g. an unstabilisable linearisation
@@ -204,7 +242,15 @@ class MPCController:
         return self.lqr_action(x), "lqr"
 
     def lqr_rollout(self, x: np.ndarray, steps: int):
-        """States ``(steps + 1, n_states)`` and actions ``(steps, n_actions)`` of the clipped LQR loop."""
+        """States ``(steps + 1, n_states)`` and actions ``(steps, n_actions)`` of the clipped LQR loop.
+
+        Parameters
+        ----------
+        x : ndarray
+            The initial state.
+        steps : int
+            Number of steps.
+        """
         xs = np.empty((steps + 1, self.n_states))
         us = np.empty((steps, self.n_actions))
         xs[0] = x
@@ -218,7 +264,15 @@ class MPCController:
         return xs, us
 
     def model_step(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """One step of the prediction model ``model.step(x, a)`` (NaN if the evaluation fails)."""
+        """One step of the prediction model ``model.step(x, a)`` (NaN if the evaluation fails).
+
+        Parameters
+        ----------
+        x : ndarray
+            State.
+        a : ndarray
+            Action.
+        """
         try:
             with np.errstate(all="ignore"):
                 return np.asarray(self.model.step(x, a), float).reshape(self.n_states)
@@ -236,6 +290,13 @@ class MPCController:
         with ``states[0] = x`` (the measurement), or ``None`` without a usable
         plan. ``shift`` is how many steps the plan was moved. ``warm``
         defaults to :attr:`last_plan`.
+
+        Parameters
+        ----------
+        x : ndarray
+            The current state.
+        warm : WarmStart or None, default=None
+            The warm start to shift (default :attr:`last_plan`).
         """
         warm = self.last_plan if warm is None else warm
         if not warm.has_plan(self.horizon):
@@ -257,7 +318,15 @@ class MPCController:
         return states, actions, s
 
     def cold_guess(self, x: np.ndarray, kind: str):
-        """Initial guess without a plan: ``"lqr"`` (the LQR loop) or ``"zero"`` (``x_k = x``, ``a = 0``)."""
+        """Initial guess without a plan: ``"lqr"`` (the LQR loop) or ``"zero"`` (``x_k = x``, ``a = 0``).
+
+        Parameters
+        ----------
+        x : ndarray
+            The current state.
+        kind : str
+            ``"lqr"`` or ``"zero"``.
+        """
         if kind == "lqr":
             return self.lqr_rollout(x, self.horizon)
         return np.tile(x, (self.horizon + 1, 1)), np.zeros((self.horizon, self.n_actions))

@@ -74,31 +74,33 @@ class NonlinearMPC(MPCController):
     Parameters
     ----------
     plant : Plant
+        The plant, whose model is the prediction model.
     cost : QuadraticCost
         Stage ``Q``, ``R`` (``R`` positive definite), terminal ``Qf``,
         discount (the do-mpc backend needs ``discount = 1``).
-    horizon : int, optional
+    horizon : int, default=None
         Overrides ``cost.horizon``.
-    backend : {"casadi", "do-mpc"}, default "casadi"
-    solver : {"sqp", "ipopt"}, default "sqp"
+    backend : {"casadi", "do-mpc"}, default="casadi"
+        ``"casadi"`` (multiple shooting, SQP or IPOPT) or ``"do-mpc"`` (see the module docstring).
+    solver : {"sqp", "ipopt"}, default=None
         CasADi backend only.
-    state_constraints : bool, default False
+    state_constraints : bool, default=False
         Impose ``plant.x_bounds`` on the predicted states ``x_1..x_N`` (hard;
         do-mpc also bounds the collocation points inside each interval). The
         paper's NMPC has no state constraints; ``x_bounds`` is a sampling region.
-    initial_guess : {"lqr", "zero"}, default "lqr"
+    initial_guess : {"lqr", "zero"}, default="lqr"
         Cold-start guess (see the module docstring).
-    warm_start : bool, default True
+    warm_start : bool, default=True
         Start each solve from the previous plan; ``False`` starts every
         solve from ``initial_guess`` (to check that the answer does not
         depend on the start).
-    tol : float, default 1e-8
+    tol : float, default=1e-08
         SQP: bound on the last step ``max |dz|``; IPOPT: its ``tol``.
-    max_iter : int, optional
+    max_iter : int, default=None
         SQP iterations (default 50) or IPOPT iterations (IPOPT's default 3000).
-    fallback : {"shift", "lqr", "zero"}, default "shift"
+    fallback : {"shift", "lqr", "zero"}, default="shift"
         Action when a solve fails (see :class:`MPCController`).
-    name : str, optional
+    name : str, default=None
         Defaults to ``"nmpc-casadi"``, ``"nmpc-casadi-ipopt"`` or ``"nmpc-do-mpc"``.
     **options
         Backend options; anything else is a ``TypeError``.
@@ -182,7 +184,15 @@ class NonlinearMPC(MPCController):
         self.engine.reset()
 
     def model_step(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """One step of the plant's map ``F(x, a)`` (NaN if the evaluation fails), zero-copy."""
+        """One step of the plant's map ``F(x, a)`` (NaN if the evaluation fails), zero-copy.
+
+        Parameters
+        ----------
+        x : ndarray
+            State.
+        a : ndarray
+            Action.
+        """
         if self._F1 is None:
             self._F1 = BufferedFunction(self.plant.F)
         try:
@@ -197,6 +207,13 @@ class NonlinearMPC(MPCController):
         The override of ``warm_start`` (default :attr:`last_plan`) if it has
         one, else its plan shifted to now (``warm=True``), else the cold
         guess (``initial_guess``).
+
+        Parameters
+        ----------
+        x : ndarray
+            The current state.
+        warm_start : WarmStart or None, default=None
+            The warm start (default :attr:`last_plan`).
         """
         ws = self.last_plan if warm_start is None else warm_start
         if ws.override is not None:
@@ -215,8 +232,10 @@ class NonlinearMPC(MPCController):
 
         Parameters
         ----------
-        x : (n_states,)
-        guess : (states (N + 1, n_states), actions (N, n_actions)), optional
+        x : array_like, shape (n_states,)
+            The initial state.
+        guess : tuple or None, default=None
+            (states (N + 1, n_states), actions (N, n_actions)), optional
             Initial guess; by default the cold-start guess (``initial_guess``).
 
         Returns

@@ -24,13 +24,33 @@ class SparseOCPQP:
 
     Parameters
     ----------
-    n_states, n_actions, horizon : sizes.
-    Q, R, Qf : weights; ``discount`` the stage discount.
-    a_bounds : ``(n_actions, 2)``; x_bounds : ``(n_states, 2)`` or ``None``.
-    A, B : initial dynamics blocks, ``(n_states, n_states)``/``(n_states, n_actions)``
-        (shared by all stages) or stacks ``(N, ...)``.
-    settings : OSQP settings (defaults: ``eps_abs = eps_rel = 1e-8``,
+    n_states : int
+        Number of states.
+    n_actions : int
+        Number of actions.
+    horizon : int
+        Horizon ``N``.
+    Q : array_like or float
+        Stage state weight.
+    R : array_like or float
+        Stage action weight.
+    Qf : array_like or float
+        Terminal state weight.
+    a_bounds : array_like, shape (n_actions, 2)
+        Action box.
+    x_bounds : array_like or None, default=None
+        State box on ``x_1..x_N`` (``None``: unconstrained).
+    A : array_like
+        Initial dynamics blocks ``A_k``, ``(n_states, n_states)`` (shared by all stages) or a stack ``(N, n_states, n_states)``.
+    B : array_like
+        Initial dynamics blocks ``B_k``, ``(n_states, n_actions)`` (shared by all stages) or a stack ``(N, n_states, n_actions)``.
+    discount : float, default=1.0
+        Stage discount.
+    settings : dict or None, default=None
+        OSQP settings (defaults: ``eps_abs = eps_rel = 1e-8``,
         ``polish = True``, ``max_iter = 20000``, quiet).
+    settings_name : str, default="settings"
+        Name of ``settings`` in error messages.
 
     Examples
     --------
@@ -142,7 +162,17 @@ class SparseOCPQP:
         self._Adata[self._dyn_pos] = vals
 
     def update(self, *, A=None, B=None, c=None) -> None:
-        """New dynamics blocks ``A_k``, ``B_k`` (same sparsity) and offsets ``c_k`` ``(N, n_states)``."""
+        """New dynamics blocks ``A_k``, ``B_k`` (same sparsity) and offsets ``c_k`` ``(N, n_states)``.
+
+        Parameters
+        ----------
+        A : array_like or None, default=None
+            New ``A_k`` blocks (``None``: keep).
+        B : array_like or None, default=None
+            New ``B_k`` blocks (``None``: keep).
+        c : array_like or None, default=None
+            New offsets ``c_k`` (``None``: keep).
+        """
         if A is not None or B is not None:
             if A is None or B is None:
                 raise ValueError("update needs both A and B")
@@ -155,10 +185,25 @@ class SparseOCPQP:
             self.u[r0:r1] = c
 
     def warm_start(self, z=None, y=None) -> None:
+        """Warm-start OSQP with a primal point ``z`` and duals ``y`` (either may be ``None``).
+
+        Parameters
+        ----------
+        z : ndarray or None, default=None
+            Primal point, as :meth:`pack` returns it.
+        y : ndarray or None, default=None
+            Duals, as :meth:`pack_duals` returns them.
+        """
         self.solver.warm_start(x=z, y=y)
 
     def solve(self, x_init: np.ndarray) -> dict:
-        """Solve for ``x_0 = x_init``; returns plan, status, iterations, objective, duals."""
+        """Solve for ``x_0 = x_init``; returns plan, status, iterations, objective, duals.
+
+        Parameters
+        ----------
+        x_init : ndarray
+            The initial state.
+        """
         nx, na, N = self.nx, self.na, self.N
         self.l[:nx] = x_init
         self.u[:nx] = x_init
@@ -181,9 +226,25 @@ class SparseOCPQP:
         }
 
     def pack(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The variable vector ``z = [x_0, ..., x_N, a_0, ..., a_{N-1}]`` of a plan.
+
+        Parameters
+        ----------
+        states : ndarray, shape (N + 1, n_states)
+            The plan's states.
+        actions : ndarray, shape (N, n_actions)
+            The plan's actions.
+        """
         return np.concatenate([np.asarray(states, float).ravel(), np.asarray(actions, float).ravel()])
 
     def unpack_duals(self, y: np.ndarray) -> dict:
+        """The duals ``y`` split by constraint block: ``init``, ``dynamics``, ``a_box`` (and ``x_box``).
+
+        Parameters
+        ----------
+        y : ndarray
+            OSQP's dual vector.
+        """
         nx, na, N = self.nx, self.na, self.N
         r0, r1 = self._row_dyn
         out = {"init": y[:r0], "dynamics": y[r0:r1].reshape(N, nx), "a_box": y[r1:r1 + N * na].reshape(N, na)}
@@ -192,13 +253,34 @@ class SparseOCPQP:
         return out
 
     def pack_duals(self, init, dynamics, a_box, x_box=None) -> np.ndarray:
+        """The dual vector from its blocks (the inverse of :meth:`unpack_duals`).
+
+        Parameters
+        ----------
+        init : array_like, shape (n_states,)
+            Duals of ``x_0 = x_init``.
+        dynamics : array_like, shape (N, n_states)
+            Duals of the dynamics rows.
+        a_box : array_like, shape (N, n_actions)
+            Duals of the action box.
+        x_box : array_like or None, default=None
+            Duals of the state box (zeros when ``None``; used only with a state box).
+        """
         parts = [np.ravel(init), np.ravel(dynamics), np.ravel(a_box)]
         if self.state_box:
             parts.append(np.zeros(self.N * self.nx) if x_box is None else np.ravel(x_box))
         return np.concatenate(parts)
 
     def shifted_duals(self, y: np.ndarray, s: int) -> np.ndarray:
-        """The duals ``y`` of a plan moved ``s`` steps forward (stage rows shifted, the last repeated)."""
+        """The duals ``y`` of a plan moved ``s`` steps forward (stage rows shifted, the last repeated).
+
+        Parameters
+        ----------
+        y : ndarray
+            The duals of the plan.
+        s : int
+            Steps to shift.
+        """
         du = self.unpack_duals(y)
         return self.pack_duals(du["init"], shift_rows(du["dynamics"], s), shift_rows(du["a_box"], s),
                                None if "x_box" not in du else shift_rows(du["x_box"], s))

@@ -44,6 +44,27 @@ class DiskMargin:
 
     ``channels`` is the number of inputs; with more than one the margin is the smallest of the
     loop-at-a-time margins (each input's loop broken, the others closed).
+
+    Parameters
+    ----------
+    alpha : float
+        The disk margin.
+    skew : float
+        The skew ``sigma`` of the disk.
+    gain_min : float
+        Lower end of the gain interval the loop tolerates.
+    gain_max : float
+        Upper end of the gain interval the loop tolerates.
+    phase_margin_deg : float
+        Phase margin of the disk, in degrees.
+    gain_margin_db : float
+        Gain margin of the disk, in dB.
+    frequency : float
+        Frequency at which the margin is attained (rad/s).
+    channels : int, default=1
+        Number of inputs (loops) of the plant.
+    method : str, default="siso"
+        How the margin was found: ``"siso"`` for one loop, else the loop-at-a-time rule.
     """
 
     alpha: float
@@ -139,6 +160,17 @@ def disk_margin(controller, plant, *, skew: float = 0.0, n_frequencies: int = 20
     Raises :class:`MarginsNotApplicable` (a ValueError) for a controller that is not an explicit law,
     a law that is not zero at the origin, or a linearised closed loop that is unstable.
 
+    Parameters
+    ----------
+    controller : ExplicitController
+        The law, linearised at the origin.
+    plant : Plant
+        The plant, linearised at the origin.
+    skew : float, default=0.0
+        Skew ``sigma`` of the disk (0: the balanced disk).
+    n_frequencies : int, default=2000
+        Number of frequencies the loop is evaluated on.
+
     Examples
     --------
     A scalar loop ``x+ = 0.9 x + a`` with ``a = -0.5 x``: ``L(z) = 0.5 / (z - 0.9)`` and ``|1 + L|`` is
@@ -196,6 +228,47 @@ class RobustnessResult:
     state box; ``left_box[k]``: an orbit was outside the box at some step (it may have come back);
     ``failed_solves[k]``: failed solves the controller recorded on that plant (``None`` for a controller
     without solve statistics). Quantiles are ``numpy.quantile`` (linear) over the ``n`` plants.
+
+    Parameters
+    ----------
+    perturb : float
+        Relative spread of the parameter factors.
+    n : int
+        Number of perturbed plants.
+    seed : int
+        Seed of the factors.
+    steps : int
+        Steps of each closed-loop orbit.
+    nominal : tuple
+        The nominal parameters.
+    factors : ndarray
+        Factors ``(n, n_parameters)`` of the perturbed plants.
+    costs : ndarray
+        Cost on each plant, ``(n,)``.
+    unstable : ndarray
+        Whether each plant's loop was unstable, ``(n,)``.
+    left_box : ndarray
+        Whether an orbit left the state box on each plant, ``(n,)``.
+    failed_solves : ndarray or None
+        Failed solves on each plant, ``(n,)``, or ``None``.
+    nominal_cost : float
+        Cost on the nominal plant.
+    cost_median : float
+        Median of ``costs``.
+    cost_p90 : float
+        90th percentile of ``costs``.
+    cost_worst : float
+        Largest of ``costs``.
+    unstable_share : float
+        Share of unstable plants.
+    left_box_share : float
+        Share of plants on which an orbit left the box.
+    failed_solve_share : float or None
+        Share of plants with a failed solve, or ``None``.
+    disk_margin : DiskMargin or None, default=None
+        The disk margin on the nominal plant, if computed.
+    margin_note : str or None, default=None
+        Why no disk margin was computed, if so.
     """
 
     perturb: float
@@ -310,28 +383,31 @@ def robustness(controller, plant_factory, nominal, cost, x0, *, perturb: float =
 
     Parameters
     ----------
-    controller : callable ``controller(x) -> a`` (a :class:`~kncontrol.Controller`, an explicit law, an MPC)
+    controller : callable
+        Callable ``controller(x) -> a`` (a :class:`~kncontrol.Controller`, an explicit law, an MPC)
         Designed on the nominal plant; it is not changed.
     plant_factory : callable ``plant_factory(theta) -> kncontrol.Plant``
         The plant for a parameter vector (in the nominal plant's coordinates: its origin need not be an
         equilibrium of a perturbed plant).
     nominal : array_like (n_params,)
         The nominal parameters (finite).
-    cost : kncontrol.QuadraticCost
+    cost : QuadraticCost
+        Kncontrol.QuadraticCost
         Its ``Q`` and ``R`` weigh the orbits: ``sum_{t=0}^{steps} x_t'Q x_t + a_t'R a_t``.
     x0 : array_like (n_orbits, n_states)
         The initial states (each plant runs every one).
-    perturb : float in [0, 1)
+    perturb : float in [0, 1), default=0.1
         Every parameter is scaled by its own factor uniform in ``[1 - perturb, 1 + perturb]``
         (``numpy.random.default_rng(seed).uniform(1 - perturb, 1 + perturb, (n, n_params))``).
-    n : int >= 1
+    n : int >= 1, default=64
         Plants drawn.
-    seed : int >= 0
-    steps : int, optional
+    seed : int >= 0, default=0
+        Seed of the parameter factors.
+    steps : int, default=None
         Closed-loop steps per orbit (default: the cost's horizon).
-    skew : float in [-1, 1]
+    skew : float in [-1, 1], default=0.0
         The disk margin's skew (0: balanced).
-    margins : bool
+    margins : bool, default=True
         Compute the disk margin of the nominal loop (explicit laws; others get a ``margin_note``).
 
     Returns

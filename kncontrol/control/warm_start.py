@@ -23,15 +23,16 @@ class WarmStart:
 
     Attributes
     ----------
-    states : ndarray ``(N + 1, n_states)`` or None
+    states : ndarray ``(N + 1, n_states)`` or None, default=None
         Predicted states of the last successful plan (``None`` if the solver
         gave none, or before the first success).
-    actions : ndarray ``(N, n_actions)`` or None
+    actions : ndarray ``(N, n_actions)`` or None, default=None
         Its actions.
-    age : int
+    age : int, default=0
         Calls since it was computed: 0 right after a successful solve, one
         more after each failed one.
-    override : (states, actions) or None
+    override : tuple or None, default=None
+        (states, actions) or None
         A guess that replaces the plan for the next solve.
 
     Examples
@@ -61,7 +62,13 @@ class WarmStart:
         return self.age + 1
 
     def has_plan(self, horizon: int) -> bool:
-        """Whether a plan exists and still has actions after shifting it by :attr:`shift`."""
+        """Whether a plan exists and still has actions after shifting it by :attr:`shift`.
+
+        Parameters
+        ----------
+        horizon : int
+            The horizon ``N``.
+        """
         return self.actions is not None and self.shift < int(horizon)
 
     def next_action(self) -> np.ndarray | None:
@@ -71,7 +78,15 @@ class WarmStart:
         return self.actions[self.shift].copy()
 
     def store(self, states, actions) -> None:
-        """Remember a successful solve (age 0)."""
+        """Remember a successful solve (age 0).
+
+        Parameters
+        ----------
+        states : ndarray
+            The plan's states ``(N + 1, n_states)``.
+        actions : ndarray
+            The plan's actions ``(N, n_actions)``.
+        """
         self.actions = np.asarray(actions, float)
         self.states = None if states is None else np.asarray(states, float)
         self.age = 0

@@ -16,6 +16,17 @@ METHODS = ("uniform", "sobol", "halton", "grid")
 def sample_box(box: np.ndarray, n: int, method: str = "uniform", seed: int | None = 0) -> np.ndarray:
     """``n`` points in a box (``(d, 2)`` array), by ``method``: uniform, sobol, halton or grid.
 
+    Parameters
+    ----------
+    box : ndarray
+        The box, one ``(low, high)`` row per coordinate.
+    n : int
+        Number of points.
+    method : str, default="uniform"
+        ``"uniform"``, ``"sobol"``, ``"halton"`` or ``"grid"``.
+    seed : int or None, default=0
+        Seed of the draw.
+
     Examples
     --------
     >>> pts = sample_box(np.array([[0.0, 1.0], [-2.0, 2.0]]), 4, method="grid")

@@ -34,6 +34,19 @@ class Orbit(NamedTuple):
     data), ``states (T + 1, n_states)`` (``states[0] = x0``), ``actions (T, n_actions)``
     and ``index`` (the orbit number). :meth:`Snapshots.orbit_batch` stacks orbits
     along a new first axis.
+
+    Parameters
+    ----------
+    x0 : ndarray
+        Initial state(s), ``(n_states,)`` or ``(k, n_states)``.
+    v : ndarray or None
+        Policy parameters, ``(n_params,)`` or ``(k, n_params)``; ``None`` for open-loop data.
+    states : ndarray
+        States, ``(T + 1, n_states)`` or ``(k, T + 1, n_states)``; ``states[..., 0, :] = x0``.
+    actions : ndarray
+        Actions, ``(T, n_actions)`` or ``(k, T, n_actions)``.
+    index : int or ndarray
+        The orbit number(s).
     """
 
     x0: np.ndarray
@@ -49,16 +62,22 @@ class Snapshots:
 
     Attributes
     ----------
-    x : (n, n_states) states
-    v : (n, n_params) policy parameters, or ``None`` for open-loop data
-    a : (n, n_actions) applied actions ``u(x | v)`` (or the sampled actions)
-    y : (n, n_states) successors
-    kind : ``"closed-loop"`` or ``"open-loop"``
-    meta : provenance (plant, family, method, seed, integrator, clipping)
-    orbit : (n,) integer orbit index of each row, or ``None``. Set by
+    x : ndarray, shape (n, n_states)
+        States.
+    v : ndarray or None
+        (n, n_params) policy parameters, or ``None`` for open-loop data
+    a : ndarray
+        (n, n_actions) applied actions ``u(x | v)`` (or the sampled actions)
+    y : ndarray, shape (n, n_states)
+        Successors.
+    kind : {"continuous", "discrete"}, default="closed-loop"
+        ``"closed-loop"`` or ``"open-loop"``
+    meta : dict, default=dict()
+        Provenance (plant, family, method, seed, integrator, clipping)
+    orbit : (n,) integer orbit index of each row, or ``None``. Set by, default=None
         :func:`sample_trajectories`: the rows of one orbit are contiguous
         and consecutive in time (``y`` of a row is ``x`` of the next).
-    family : PolicyFamily or None
+    family : PolicyFamily or None, default=None
         The family the closed-loop data were sampled with (set by the samplers), so
         that ``KoopmanNemytskii().fit(snapshots)`` remembers it. Saved and loaded
         with the arrays; not part of :meth:`data_hash`.
@@ -146,6 +165,15 @@ class Snapshots:
         ``sup_{z in box} min_i |z - z_i|``, estimated on ``n_probe`` Sobol probes;
         the box defaults to ``meta["box"]`` or the data's bounding box.
 
+        Parameters
+        ----------
+        n_probe : int, default=20000
+            Number of Sobol probes.
+        seed : int, default=0
+            Seed of the probes.
+        box : ndarray or None, default=None
+            The box, ``(d, 2)``; ``None`` for the default.
+
         Examples
         --------
         A 5 x 5 grid of the unit square has fill distance ``(1/4) / sqrt(2)``
@@ -185,6 +213,15 @@ class Snapshots:
         the target and renamed at the end). Both record the format version
         (:data:`~kncontrol.data.store.FORMAT_VERSION`), ``kind``, ``meta`` and the family; the zarr
         store also the :meth:`data_hash`.
+
+        Parameters
+        ----------
+        path : str or path-like
+            Target file or store.
+        format : str, default="npz"
+            ``"npz"`` or ``"zarr"``.
+        chunk : int or None, default=None
+            Rows per zarr chunk (``None``: 100 000).
 
         Examples
         --------
@@ -229,6 +266,11 @@ class Snapshots:
     @classmethod
     def load(cls, path) -> "Snapshots":
         """Read snapshots written by :meth:`save`; a foreign file raises ``ValueError``.
+
+        Parameters
+        ----------
+        path : str or path-like
+            The ``.npz`` file.
 
         Examples
         --------
@@ -275,6 +317,11 @@ class Snapshots:
         A zarr store returns :class:`~kncontrol.data.snapshots.LazySnapshots` (its :meth:`data_hash` is the
         stored one); a store or file of another format version raises :class:`~kncontrol.StoreVersionError`
         (a ``ValueError``) naming the path, the version expected and the one found.
+
+        Parameters
+        ----------
+        path : str or path-like
+            The zarr store or ``.npz`` file.
 
         Examples
         --------
@@ -358,6 +405,11 @@ class Snapshots:
         ``model.rollout(batch.x0, batch.v, steps)``. ``steps`` defaults to
         ``meta["steps"]`` (the orbits that were not truncated).
 
+        Parameters
+        ----------
+        steps : int or None, default=None
+            Orbit length; ``None`` for ``meta["steps"]``.
+
         Examples
         --------
         >>> from models import cstr
@@ -403,6 +455,29 @@ class LazySnapshots(Snapshots):
     is the hash stored with the data when they were written (:meth:`verify_hash` recomputes it, chunk by
     chunk). :meth:`compute` reads everything into in-memory :class:`Snapshots`, for what needs all rows at
     once (orbits, fill distance). ``stored_hash`` and ``path`` come from the store.
+
+    Parameters
+    ----------
+    x : ndarray
+        States (a dask array).
+    v : ndarray or None
+        Policy parameters, or ``None`` for open-loop data.
+    a : ndarray
+        Actions.
+    y : ndarray
+        Successors.
+    kind : str, default="closed-loop"
+        ``"closed-loop"``, ``"open-loop"`` or ``"trajectories"``.
+    meta : dict, default=dict()
+        How the data were drawn.
+    orbit : ndarray or None, default=None
+        Orbit number of each row, for trajectory data.
+    family : Any, default=None
+        The policy family of closed-loop data.
+    stored_hash : str, default=""
+        The data hash stored with the data.
+    path : Path or None, default=None
+        The store the arrays are read from.
 
     Examples
     --------
@@ -497,12 +572,28 @@ class LazySnapshots(Snapshots):
                         "call .compute() first")
 
     def fill_distance(self, *args, **kwargs) -> float:
+        """Not offered on lazy data: raises, naming :meth:`compute` (which gives in-memory :class:`Snapshots`).
+
+        Parameters
+        ----------
+        *args
+            As :meth:`Snapshots.fill_distance`.
+        **kwargs
+            As :meth:`Snapshots.fill_distance`.
+        """
         self._in_memory_only("fill_distance")
 
     def orbits(self):
         self._in_memory_only("orbits")
 
     def orbit_batch(self, steps=None):
+        """Not offered on lazy data: raises, naming :meth:`compute` (which gives in-memory :class:`Snapshots`).
+
+        Parameters
+        ----------
+        steps : int or None, default=None
+            As :meth:`Snapshots.orbit_batch`.
+        """
         self._in_memory_only("orbit_batch")
 
     def __repr__(self) -> str:
@@ -519,22 +610,32 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
     Parameters
     ----------
     plant : Plant
-    family : PolicyFamily (its ``n_states`` must match the plant's).
-    n : number of snapshots.
-    method : ``"uniform"``, ``"sobol"``, ``"halton"`` or ``"grid"`` (``scipy.stats.qmc``).
-    seed : the same seed gives the same arrays.
-    x_bounds, v_bounds : optional sub-boxes; default the plant's and family's.
-    clip : saturate the actions to ``plant.a_bounds`` with :meth:`~kncontrol.Plant.clip_actions`
+        The plant.
+    family : PolicyFamily
+        PolicyFamily (its ``n_states`` must match the plant's).
+    n : int >= 1
+        Number of snapshots.
+    method : {"auto", "batched", "reference"}, default="uniform"
+        ``"uniform"``, ``"sobol"``, ``"halton"`` or ``"grid"`` (``scipy.stats.qmc``).
+    seed : int, default=0
+        The same seed gives the same arrays.
+    x_bounds : array_like or None, default=None
+        Optional sub-boxes; default the plant's and family's.
+    v_bounds : array_like or None, default=None
+        Optional sub-boxes; default the plant's and family's.
+    clip : bool, default=True
+        Saturate the actions to ``plant.a_bounds`` with :meth:`~kncontrol.Plant.clip_actions`
         before applying them, as :meth:`~kncontrol.Plant.simulate` does. ``Snapshots.a``
         holds the applied actions; ``meta`` records ``clip``, ``a_bounds`` and
         ``clipped`` (the number of rows whose action was changed).
-    out : path, optional
+    out : path, default=None
         Write the snapshots to a zarr store there (:meth:`Snapshots.save` with ``format="zarr"``),
         ``chunk`` rows at a time, and return it opened (:class:`~kncontrol.data.snapshots.LazySnapshots`):
         no more than one chunk is held in memory. The rows are those of the in-memory call with the
         same arguments (the box sampler's stream is drawn chunk by chunk, and the plant is stepped row
         by row), and so is the :meth:`~Snapshots.data_hash`.
-    chunk : rows per chunk with ``out`` (a positive integer).
+    chunk : int, default=100000
+        Rows per chunk with ``out`` (a positive integer).
 
     Examples
     --------
@@ -620,13 +721,23 @@ def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int |
     Parameters
     ----------
     plant : Plant
+        The plant.
     family : PolicyFamily
-    n_orbits : number of orbits (> 0).
-    steps : steps per orbit (> 0).
-    seed, method : as for :func:`sample_snapshots` (the draw of ``(x0, v)``).
-    x_bounds : box of initial states (inside ``plant.x_bounds``; default that box).
-    v_bounds : box of policy parameters (default ``family.bounds``).
-    clip : saturate actions to ``plant.a_bounds`` (:meth:`~kncontrol.Plant.clip_actions`).
+        The policy family.
+    n_orbits : int
+        Number of orbits (> 0).
+    steps : int
+        Steps per orbit (> 0).
+    seed : int, default=0
+        As for :func:`sample_snapshots` (the draw of ``(x0, v)``).
+    method : {"auto", "batched", "reference"}, default="uniform"
+        As for :func:`sample_snapshots` (the draw of ``(x0, v)``).
+    x_bounds : array_like or None, default=None
+        Box of initial states (inside ``plant.x_bounds``; default that box).
+    v_bounds : array_like or None, default=None
+        Box of policy parameters (default ``family.bounds``).
+    clip : bool, default=True
+        Saturate actions to ``plant.a_bounds`` (:meth:`~kncontrol.Plant.clip_actions`).
 
     Returns
     -------
@@ -707,6 +818,21 @@ def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int |
 def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 0,
                      x_bounds=None, a_bounds=None) -> Snapshots:
     """Open-loop snapshots: ``(x, a)`` sampled from ``X x A``, ``y = F(x, a)``.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant.
+    n : int
+        Number of snapshots.
+    method : str, default="uniform"
+        ``"uniform"``, ``"sobol"``, ``"halton"`` or ``"grid"``.
+    seed : int or None, default=0
+        Seed of the draw.
+    x_bounds : array_like or None, default=None
+        State box to sample (default the plant's).
+    a_bounds : array_like or None, default=None
+        Action box to sample (default the plant's).
 
     Examples
     --------

@@ -177,6 +177,15 @@ class KernelBase:
     """
 
     def __call__(self, X, Y=None):
+        """The Gram matrix, as :meth:`gram`.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dim)
+            Points.
+        Y : array_like or None, default=None
+            Second points, ``(n_Y, dim)``; ``None`` for ``X``.
+        """
         return self.gram(X, Y)
 
     def __eq__(self, other) -> bool:
@@ -194,6 +203,13 @@ class KernelBase:
         """Rebuild a kernel of this class (or a subclass) from :meth:`to_dict` output.
 
         ``name`` names ``d`` in error messages. See :func:`kernel_from_dict`.
+
+        Parameters
+        ----------
+        d : dict
+            The output of :meth:`to_dict`.
+        name : str, default="kernel parameters"
+            Name of ``d`` in error messages.
 
         Raises
         ------
@@ -228,7 +244,7 @@ def kernel_from_dict(d: dict, *, name: str = "kernel parameters"):
         ``{"type": "RadialKernel" | "LinearRadialKernel" | "ProductKernel", ...}``
         with the keys that kernel's ``to_dict`` gives (a missing ``dim``,
         ``k`` or ``scale`` of a ``RadialKernel`` takes the constructor's default).
-    name : str
+    name : str, default="kernel parameters"
         How ``d`` is named in error messages (nested kernels get ``name['first']`` etc.).
 
     Raises

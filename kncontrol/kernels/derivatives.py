@@ -46,11 +46,15 @@ def kernel_derivatives(kernel, centres: np.ndarray, A: np.ndarray, order: int = 
 
     Parameters
     ----------
-    kernel : RadialKernel or LinearRadialKernel (Wendland ``k >= 1``, so that
+    kernel : RadialKernel or LinearRadialKernel
+        RadialKernel or LinearRadialKernel (Wendland ``k >= 1``, so that
         the kernel is differentiable at its centres).
-    centres : (m, d) array
-    A : (n, d) array of evaluation points.
-    order : 1 or 2
+    centres : ndarray, shape (m, d)
+        The centres ``c_j``.
+    A : ndarray
+        (n, d) array of evaluation points.
+    order : int, default=1
+        1 or 2
 
     Returns
     -------

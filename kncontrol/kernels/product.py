@@ -74,6 +74,15 @@ class ProductKernel(KernelBase):
         ``sparse`` as in :meth:`RadialKernel.gram`; with ``True`` both factors
         are built sparse and multiplied on their common pattern.
 
+        Parameters
+        ----------
+        Z : array_like, shape (n, dim)
+            Points ``[x, w]``.
+        Z2 : array_like or None, default=None
+            Second points; ``None`` for ``Z``.
+        sparse : bool, default=False
+            Return a scipy sparse matrix.
+
         Examples
         --------
         Against the closed forms of the factors, ``(x . x') (1 - r)_+^3 (3 r + 1)``
@@ -109,12 +118,25 @@ class ProductKernel(KernelBase):
         return G
 
     def diag(self, Z) -> np.ndarray:
-        """``k(z_i, z_i)`` for every row of ``Z``."""
+        """``k(z_i, z_i)`` for every row of ``Z``.
+
+        Parameters
+        ----------
+        Z : array_like, shape (n, dim)
+            Points ``[x, w]``.
+        """
         X, W = self._split(Z, "Z", self.dim)
         return self.first.diag(X) * self.second.diag(W)
 
     def casadi(self, z, centres):
         """CasADi column ``[k(c_j, z)]_j`` for a column ``z = [x; w]``.
+
+        Parameters
+        ----------
+        z : casadi.SX, casadi.MX or casadi.DM
+            The point ``[x; w]``, a column.
+        centres : ndarray, shape (m, dim)
+            The centres ``c_j``.
 
         Examples
         --------

@@ -40,15 +40,15 @@ class RadialKernel(KernelBase):
 
     Parameters
     ----------
-    dim : int or None
+    dim : int or None, default=None
         Space dimension ``d`` (sets the Wendland profile). ``None`` takes it
         from the data at each call (the number of columns of ``X``, or the
         length of ``x`` in :meth:`casadi`); the object itself is not changed.
         Use :meth:`with_dim` to fix it. An array ``scale`` fixes ``dim`` to
         its length.
-    k : int
+    k : int, default=2
         Wendland smoothness index ``0..3``.
-    scale : float or array_like
+    scale : float or array_like, default=1.0
         Support radius :math:`\sigma > 0`, or one radius per coordinate.
         ``k(x, x') = 0`` exactly when :math:`|(x - x')/\sigma| \ge 1`.
 
@@ -102,6 +102,11 @@ class RadialKernel(KernelBase):
     def with_scale(self, scale) -> "RadialKernel":
         """A copy with another support radius (scalar or per coordinate).
 
+        Parameters
+        ----------
+        scale : float or array_like
+            The new support radius (scalar or per coordinate).
+
         Examples
         --------
         Scaling the radius by 3 is scaling the points by 1/3:
@@ -115,7 +120,13 @@ class RadialKernel(KernelBase):
         return RadialKernel(self.dim, self.k, scale)
 
     def with_dim(self, dim: int) -> "RadialKernel":
-        """A copy with the space dimension fixed to ``dim``."""
+        """A copy with the space dimension fixed to ``dim``.
+
+        Parameters
+        ----------
+        dim : int
+            The space dimension.
+        """
         return RadialKernel(dim, self.k, self.scale)
 
     # -- numpy ---------------------------------------------------------------
@@ -167,6 +178,13 @@ class RadialKernel(KernelBase):
         coordinate by coordinate), so each value equals its Gram entry bit for bit; used to assemble
         a sparse Gram on the pairs a k-d tree proposes (:mod:`kncontrol.learning.sparse_gram`).
 
+        Parameters
+        ----------
+        X : array_like, shape (n, dim)
+            First points.
+        Y : array_like, shape (n, dim)
+            Second points.
+
         Examples
         --------
         >>> kern = RadialKernel(dim=2, k=1, scale=[1.0, 0.6])
@@ -194,10 +212,10 @@ class RadialKernel(KernelBase):
         ----------
         X : array_like, shape (n_X, dim)
             Points; shape ``(n,)`` is read as ``n`` points when ``dim`` is 1.
-        Y : array_like, shape (n_Y, dim), optional
+        Y : array_like, shape (n_Y, dim), default=None
             Second point set; defaults to ``X`` (the result is then exactly
             symmetric).
-        sparse : bool or "auto"
+        sparse : bool or "auto", default=False
             ``False``: dense ndarray. ``True``: ``scipy.sparse.csr_matrix``
             holding only the nonzero entries (found with a k-d tree, so the
             cost scales with the number of pairs within the support).
@@ -234,6 +252,11 @@ class RadialKernel(KernelBase):
 
     def diag(self, X) -> np.ndarray:
         """``k(x_i, x_i)`` for every row of ``X`` (all ones: ``phi(0) = 1``).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dim)
+            Points.
 
         Examples
         --------
@@ -300,7 +323,7 @@ class LinearRadialKernel(KernelBase):
 
     Parameters
     ----------
-    radial : RadialKernel, optional
+    radial : RadialKernel, default=None
         The radial factor. Give either this or the keyword arguments.
     **radial_kwargs
         ``dim``, ``k``, ``scale`` for a new :class:`RadialKernel`.
@@ -338,15 +361,36 @@ class LinearRadialKernel(KernelBase):
         return {"type": "LinearRadialKernel", "radial": self.radial.to_dict()}
 
     def with_scale(self, scale) -> "LinearRadialKernel":
-        """A copy with another support radius."""
+        """A copy with another support radius.
+
+        Parameters
+        ----------
+        scale : float or array_like
+            The new support radius.
+        """
         return LinearRadialKernel(self.radial.with_scale(scale))
 
     def with_dim(self, dim: int) -> "LinearRadialKernel":
-        """A copy with the space dimension fixed to ``dim``."""
+        """A copy with the space dimension fixed to ``dim``.
+
+        Parameters
+        ----------
+        dim : int
+            The space dimension.
+        """
         return LinearRadialKernel(self.radial.with_dim(dim))
 
     def gram(self, X, Y=None, sparse=False):
         """Gram matrix ``(X @ Y.T) * radial.gram(X, Y)``; arguments as :meth:`RadialKernel.gram`.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dim)
+            Points.
+        Y : array_like or None, default=None
+            Second points, ``(n_Y, dim)``; ``None`` for ``X``.
+        sparse : bool, default=False
+            Return a scipy sparse matrix, as :meth:`RadialKernel.gram`.
 
         Examples
         --------
@@ -382,6 +426,13 @@ class LinearRadialKernel(KernelBase):
         :meth:`RadialKernel.pair_values` (the dense :meth:`gram` takes ``x . y`` from a matrix
         product, which may round its last bit differently).
 
+        Parameters
+        ----------
+        X : array_like, shape (n, dim)
+            First points.
+        Y : array_like, shape (n, dim)
+            Second points.
+
         Examples
         --------
         >>> kern = LinearRadialKernel(dim=2, k=2, scale=1.5)
@@ -397,12 +448,25 @@ class LinearRadialKernel(KernelBase):
         return dot * rad
 
     def diag(self, X) -> np.ndarray:
-        """``kappa(x_i, x_i) = |x_i|^2``."""
+        """``kappa(x_i, x_i) = |x_i|^2``.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dim)
+            Points.
+        """
         Xa = as_points(X, "X", self.dim)
         return np.einsum("ij,ij->i", Xa, Xa)
 
     def casadi(self, x, centres):
         """CasADi column ``[kappa(c_j, x)]_j``; arguments as :meth:`RadialKernel.casadi`.
+
+        Parameters
+        ----------
+        x : casadi.SX, casadi.MX or casadi.DM
+            The point, a column.
+        centres : ndarray, shape (m, dim)
+            The centres ``c_j``.
 
         Examples
         --------

@@ -88,14 +88,14 @@ def pairwise_distance_quantile(X, q: float, scale_weights=None, max_pairs: int =
         Points (``n >= 2``); shape ``(n,)`` is read as ``n`` scalars.
     q : float
         Quantile level in ``[0, 1]`` (``numpy.quantile``, linear interpolation).
-    scale_weights : float or array_like (dim,), optional
+    scale_weights : float or array_like (dim,), default=None
         Relative per-coordinate length scales ``w``: coordinate ``c`` is divided
         by ``w[c]``. The result :math:`s` then makes ``RadialKernel(scale=s * w)``
         cut off at this quantile.
-    max_pairs : int
+    max_pairs : int, default=200000
         Above ``n (n - 1) / 2 > max_pairs`` pairs, ``max_pairs`` random pairs are
         used instead of all of them.
-    seed : int
+    seed : int, default=0
         Seed of the pair subsample (the result is deterministic).
 
     Examples
@@ -134,15 +134,17 @@ def scale_for_sparsity(X, target: float = 0.5, *, per_dimension: bool = False,
     ----------
     X : array_like, shape (n, dim)
         The points the Gram matrix will be built on.
-    target : float
+    target : float, default=0.5
         Share of zeros among the off-diagonal entries, in ``(0, 1)``.
         The paper keeps it below 0.5.
-    per_dimension : bool
+    per_dimension : bool, default=False
         If True, each coordinate is first divided by its range
         ``max - min`` over ``X`` (a constant coordinate by 1), and the result is
         the per-coordinate radius ``sigma * range`` (an array of length ``dim``)
         for an anisotropic kernel.
-    max_pairs, seed : int
+    max_pairs : int, default=200000
+        As in :func:`pairwise_distance_quantile`.
+    seed : int, default=0
         As in :func:`pairwise_distance_quantile`.
 
     Returns
@@ -186,7 +188,8 @@ def sparsity(G, *, off_diagonal: bool = False) -> float:
     Parameters
     ----------
     G : ndarray or scipy.sparse matrix, shape (n, m)
-    off_diagonal : bool
+        The matrix.
+    off_diagonal : bool, default=False
         Count only the entries ``i != j`` (a Gram matrix of a radial kernel has
         a nonzero diagonal).
 

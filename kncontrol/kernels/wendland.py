@@ -112,6 +112,11 @@ class Wendland:
     def evaluate_unchecked(self, r: np.ndarray) -> np.ndarray:
         """Profile at radii ``r >= 0`` the caller has validated (no checks: the kernels' hot path).
 
+        Parameters
+        ----------
+        r : ndarray
+            Validated radii ``>= 0``.
+
         Examples
         --------
         >>> phi = Wendland(1, 1)
@@ -132,13 +137,24 @@ class Wendland:
         return out
 
     def __call__(self, r) -> np.ndarray:
-        """Evaluate the profile at radii ``r >= 0`` (any shape)."""
+        """Evaluate the profile at radii ``r >= 0`` (any shape).
+
+        Parameters
+        ----------
+        r : array_like
+            Radii ``>= 0``.
+        """
         return self.evaluate_unchecked(self._as_radius(r))
 
     def derivative(self, r) -> np.ndarray:
         r"""First derivative :math:`\phi'(r)` at radii ``r >= 0`` (any shape).
 
         At ``r = 0`` this is the right derivative (``-l`` for ``k = 0``, else 0).
+
+        Parameters
+        ----------
+        r : array_like
+            Radii ``>= 0``.
 
         Examples
         --------
@@ -164,6 +180,11 @@ class Wendland:
         :math:`r = \sqrt{r^2 + 10^{-40}}`, and for ``k >= 1`` the odd part has
         no linear term, so that its derivative is exact at ``r2 = 0``.
         Beyond ``r2 >= 1/4`` the factored form with ``fmax(1 - r, 0)`` is used.
+
+        Parameters
+        ----------
+        r2 : casadi.SX, casadi.MX, casadi.DM or float
+            The squared radius.
 
         Examples
         --------
@@ -270,6 +291,13 @@ def wendland_by_recursion(dim: int, k: int, r) -> np.ndarray:
 @functools.lru_cache(maxsize=None)
 def wendland_profile(dim: int, k: int) -> Wendland:
     """The :class:`Wendland` profile ``(dim, k)``, built once per pair (cached; treat it as read-only).
+
+    Parameters
+    ----------
+    dim : int
+        The space dimension.
+    k : int
+        The smoothness ``k``.
 
     Examples
     --------

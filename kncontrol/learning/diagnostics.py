@@ -14,6 +14,13 @@ __all__ = ["single_step_rmse", "sector_bound", "multistep_errors", "cost_predict
 def single_step_rmse(model, test) -> float:
     """RMSE of one-step predictions on test snapshots ``(x, v, y)``.
 
+    Parameters
+    ----------
+    model : KoopmanNemytskii
+        A fitted model.
+    test : Snapshots
+        Test snapshots.
+
     Examples
     --------
     A stand-in model off by ``(0.03, 0.04)`` everywhere has RMSE ``0.05``:
@@ -49,6 +56,17 @@ def sector_bound(model, test, percentile: float = 99.0, min_norm: float = 1e-3) 
 
     States with ``|x| < min_norm`` are left out of the ratio (both sides vanish).
 
+    Parameters
+    ----------
+    model : KoopmanNemytskii
+        A fitted model.
+    test : Snapshots
+        Test snapshots.
+    percentile : float, default=99.0
+        Percentile of the ratio reported.
+    min_norm : float, default=0.001
+        States with a smaller norm are left out.
+
     Examples
     --------
     A stand-in model with error exactly ``x / 2`` has ``c = 1/2``; the state
@@ -75,6 +93,21 @@ def multistep_errors(model, plant, family, X0, V, times) -> dict:
     """``|x_hat_t - x_t|`` for each ``t`` in ``times``, by the operator recursion.
 
     Returns ``{t: errors (n,)}`` for paired ``(X0[i], V[i])``.
+
+    Parameters
+    ----------
+    model : KoopmanNemytskii
+        A fitted model.
+    plant : Plant
+        The true plant.
+    family : PolicyFamily
+        The policy family.
+    X0 : array_like, shape (n, n_states)
+        Initial states.
+    V : array_like, shape (n, n_params)
+        Policy parameters, paired with ``X0``.
+    times : sequence of int
+        Steps at which the error is measured.
 
     Examples
     --------
@@ -111,6 +144,19 @@ def true_costs(plant, family, cost, V, X0) -> np.ndarray:
     the plant's ``a_bounds`` before they are applied and costed, as :meth:`~kncontrol.Plant.simulate`
     does and as the snapshots record them.
 
+    Parameters
+    ----------
+    plant : Plant
+        The true plant.
+    family : PolicyFamily
+        The policy family.
+    cost : QuadraticCost
+        The cost.
+    V : array_like, shape (n_policies, n_params)
+        Policy parameters.
+    X0 : array_like, shape (n_x0, n_states)
+        Initial states.
+
     Examples
     --------
     Against :meth:`~kncontrol.Plant.simulate` and
@@ -144,6 +190,21 @@ def true_costs(plant, family, cost, V, X0) -> np.ndarray:
 
 def cost_prediction_errors(model, plant, family, cost, V, X0) -> dict:
     """Predicted against true accumulated cost on the grid ``V x X0`` (arrays ``(n_policies, n_x0)``).
+
+    Parameters
+    ----------
+    model : KoopmanNemytskii
+        A fitted model.
+    plant : Plant
+        The true plant.
+    family : PolicyFamily
+        The policy family.
+    cost : QuadraticCost
+        The cost.
+    V : array_like, shape (n_policies, n_params)
+        Policy parameters.
+    X0 : array_like, shape (n_x0, n_states)
+        Initial states.
 
     Examples
     --------
@@ -189,8 +250,10 @@ def lifted_spectral_radius(model, action=None) -> float:
 
     Parameters
     ----------
-    model : fitted InputStateKoopman
-    action : (n_actions,), optional — the constant action (default: zero).
+    model : PredictionModel
+        Fitted InputStateKoopman
+    action : (n_actions,), default=None
+        The constant action (default: zero).
 
     Examples
     --------

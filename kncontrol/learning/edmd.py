@@ -49,7 +49,39 @@ def _check_spread(arr: np.ndarray, name: str) -> None:
 
 @dataclass(frozen=True)
 class FitInfo:
-    """What ``fit`` chose and measured (kept as ``fit_info_``)."""
+    """What ``fit`` chose and measured (kept as ``fit_info_``).
+
+    Parameters
+    ----------
+    state_scale : float
+        Support radius of the state kernel.
+    input_scale : float
+        Support radius of the second kernel.
+    regularization : float
+        The ridge ``beta``.
+    loo_rmse : float or None
+        Leave-one-out RMSE of the selected fit, if computed.
+    condition_number : float
+        Condition number of the regularised Gram matrix.
+    jitter : float
+        Diagonal jitter added for the factorisation.
+    n_dropped_origin : int
+        Snapshots at the origin left out.
+    gram_sparsity : float
+        Share of exact zeros in the Gram matrix.
+    selection : list
+        The candidates the selection scored.
+    seconds : float
+        Wall-clock seconds of the fit.
+    criterion : str, default="loo"
+        The selection criterion (``"loo"``, ``"multistep"``, ...).
+    multistep_error : float or None, default=None
+        Multi-step error of the selection, if used.
+    holdout_rmse : float or None, default=None
+        RMSE on held-out data, if any.
+    grid_edges : list, default=list()
+        Selection-grid parameters that ended at an edge of the grid.
+    """
 
     state_scale: float
     input_scale: float
@@ -178,28 +210,47 @@ class KernelEDMD(ParamsMixin):
 
     Parameters
     ----------
-    state_kernel : kernel on states (default: linear–radial Wendland, ``k = 2``).
-    input_kernel : kernel on the second variable (default: radial Wendland, ``k = 2``).
-    regularization : float or "auto"
+    state_kernel : RadialKernel or LinearRadialKernel, default=None
+        Kernel on states (default: linear–radial Wendland, ``k = 2``).
+    input_kernel : RadialKernel or None, default=None
+        Kernel on the second variable (default: radial Wendland, ``k = 2``).
+    regularization : float or "auto", default="auto"
         ``beta`` in :math:`\\Theta = (G + m \\beta I)^{-1}`, or ``"auto"``
         (chosen with the scales by leave-one-out error, relative to the mean
         Gram diagonal).
-    rank : ``None`` for the full estimate, or ``r``: a rank-``r`` compression of
+    rank : None, default=None
+        ``None`` for the full estimate, or ``r``: a rank-``r`` compression of
         the multi-step propagator :math:`P = G_{XY}\\Theta`, from a rank-``r``
         pivoted-Cholesky (Nyström) factorisation of the state kernel on the
         states and successors, :math:`G_{XY} \\approx \\Phi_X \\Phi_Y^\\top`, so
         :math:`P \\approx \\Phi_X (\\Theta\\Phi_Y)^\\top`. One-step predictions are
         unchanged; policy evaluation becomes an ``r x r`` recursion per policy.
-    reduced_rank : bool, default False
+    reduced_rank : bool, default=False
         With ``rank=r``: the estimator itself is of rank ``r``, the reduced-rank regression of
         Kostic et al. (:mod:`kncontrol.learning.reduced_rank`) instead of the compression above:
         ``Theta_`` is the rank-``r`` minimiser of the regularised one-step risk (one-step
         predictions change too) and ``P = U V^T`` exactly. ``solver="dense"`` or ``"nystrom"``.
-    scales : ``"auto"`` (leave-one-out one-step error over a grid of support
+    scales : {"auto", "sparsity", "fixed"}, default="auto"
+        ``"auto"`` (leave-one-out one-step error over a grid of support
         radii around the sparsity rule), ``"sparsity"`` (the paper's rule:
         Gram share of zeros = ``sparsity_target``) or ``"fixed"`` (the kernels'
         own ``scale``).
-    solver : ``"dense"`` (default: the ``m x m`` estimate above), ``"nystrom"``
+    sparsity_target : float, default=0.5
+        Share of zero Gram entries the ``"sparsity"`` scale rule aims at.
+    scale_factors : tuple of float, default=(0.5, 1.0, 2.0, 4.0, 8.0)
+        Multiples of the base scale tried by the ``"auto"`` selection.
+    regularization_grid : tuple of float, default=(1e-10, 1e-07, 0.0001)
+        Ridges tried by ``regularization="auto"``.
+    drop_origin : bool, default=True
+        Leave out snapshots at the origin (their successor is 0 under any policy).
+    selection_subsample : int, default=600
+        Rows the selection scores on (a seeded subsample).
+    seed : int, default=0
+        Seed of the subsample and of every random choice of the fit.
+    selection : str, default="auto"
+        The selection criterion (``"auto"``, ``"loo"``, ...).
+    solver : {"sqp", "ipopt"}, default="dense"
+        ``"dense"`` (default: the ``m x m`` estimate above), ``"nystrom"``
         (:mod:`kncontrol.learning.nystrom`: ``n_centers`` centres chosen among the data by
         greedy pivoted Cholesky; ``O(m M^2)`` time, ``O(M^2)`` memory) or ``"auto"``
         (``"nystrom"`` above ``AUTO_NYSTROM_ABOVE = 5000`` samples). With ``"nystrom"``, ``X_``,
@@ -214,8 +265,9 @@ class KernelEDMD(ParamsMixin):
         ``"sparse"`` (:mod:`kncontrol.learning.sparse`): compactly supported kernels with radii for
         ``n_neighbors``, a sparse Gram and a sparse Cholesky (CHOLMOD, from the ``sparse`` extra) or
         conjugate gradients; the ridge by a 10% hold-out; relift is its evaluation path.
-    n_centers : ``None`` (``min(m, DEFAULT_N_CENTERS)``, 1000) or the number ``M`` of Nyström centres.
-    n_neighbors : int, default 64 (``DEFAULT_N_NEIGHBORS``)
+    n_centers : int or None, default=None
+        ``None`` (``min(m, DEFAULT_N_CENTERS)``, 1000) or the number ``M`` of Nyström centres.
+    n_neighbors : int, default=64
         ``solver="sparse"`` only (unless ``scales="fixed"``): the state and second kernels' radii are the
         sparsity rule's times one common factor for which a datum has on average ``n_neighbors`` data
         points (itself included) inside the product kernel's support; the Gram then has about
@@ -402,7 +454,13 @@ class KernelEDMD(ParamsMixin):
         self.input_box_ = box[X.shape[1]:] if box is not None else np.asarray(np.stack([W.min(0), W.max(0)], axis=1))
 
     def fit(self, snapshots):
-        """Learn the operator from snapshots; returns ``self``."""
+        """Learn the operator from snapshots; returns ``self``.
+
+        Parameters
+        ----------
+        snapshots : Snapshots
+            The snapshots to learn from.
+        """
         return self._fit(snapshots)
 
     def _extra_fit(self, snapshots, kwargs):
@@ -448,6 +506,13 @@ class KernelEDMD(ParamsMixin):
         With ``solver="nystrom"``: ``alpha = K_mC A k_C(x, w)``, still over all ``m`` data
         (``alpha @ g(y)`` for values on the data's successors).
 
+        Parameters
+        ----------
+        x : array_like, shape (n, n_states)
+            States, one per row.
+        w : array_like, shape (n, n_w)
+            The second variable (policy parameters or actions), one row per state, or one row for all.
+
         Examples
         --------
         Against a direct solve with ``(G + m beta I)``, and ``x_hat+ = Y^T alpha``:
@@ -473,5 +538,15 @@ class KernelEDMD(ParamsMixin):
         return self.estimate_.coefficients(X, Wq)
 
     def predict_observable_values(self, g_values: np.ndarray, x, w) -> np.ndarray:
-        """``sum_i alpha_i g(y_i)`` for given values ``g(y_i)`` (shape ``(m, p)``)."""
+        """``sum_i alpha_i g(y_i)`` for given values ``g(y_i)`` (shape ``(m, p)``).
+
+        Parameters
+        ----------
+        g_values : ndarray, shape (m, p)
+            The observable's values ``g(y_i)`` on the data's successors.
+        x : array_like, shape (n, n_states)
+            States, one per row.
+        w : array_like, shape (n, n_w)
+            The second variable, one row per state, or one row for all.
+        """
         return self.coefficients(x, w) @ g_values

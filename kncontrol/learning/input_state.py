@@ -48,30 +48,51 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
 
     Parameters
     ----------
-    state_kernel : RadialKernel or LinearRadialKernel, optional
+    state_kernel : RadialKernel or LinearRadialKernel, default=None
         Default: linear–radial Wendland (``k = 2``), whose predictions are
         exactly 0 at ``x = 0`` for every action.
-    action_kernel : RadialKernel, optional
+    action_kernel : RadialKernel, default=None
         Kernel on actions; default radial Wendland (``k = 2``).
-    regularization : float or "auto"
+    regularization : float or "auto", default="auto"
         ``beta`` in :math:`\Theta = (G + m\beta I)^{-1}`, or chosen by
         leave-one-out error (see :class:`~kncontrol.learning.edmd.KernelEDMD`).
-    scales : {"auto", "sparsity", "fixed"}
-    add_equilibrium : bool or None, default None
+    rank : None, default=None
+        Kept for the same option set as :class:`KoopmanNemytskii`; only ``None``
+        (the full model) is offered here.
+    reduced_rank : bool, default=False
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    scales : {"auto", "sparsity", "fixed"}, default="auto"
+        ``"auto"`` (leave-one-out), ``"sparsity"`` or ``"fixed"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    sparsity_target : float, default=0.5
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    scale_factors : tuple of float, default=(0.5, 1.0, 2.0, 4.0, 8.0)
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    regularization_grid : tuple of float, default=(1e-10, 1e-07, 0.0001)
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    drop_origin : bool, default=True
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    selection_subsample : int, default=600
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    seed : int, default=0
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    selection : {"auto", "loo"}, default="auto"
+        Leave-one-out one-step selection (open-loop data has no validation orbits).
+    add_equilibrium : bool or None, default=None
         Append the datum ``(x, a) = (0, 0) -> 0`` (Bold et al.), so that a
         radial surrogate is (up to the ridge term) exact at the equilibrium.
         ``None`` means True for a radial state kernel and False for a
         linear–radial one, for which it would be a zero row of the Gram
         matrix (``kappa(0, .) = 0``); ``True`` with a linear–radial kernel is
         an error.
-    rank : None
-        Kept for the same option set as :class:`KoopmanNemytskii`; only ``None``
-        (the full model) is offered here.
-    sparsity_target, scale_factors, regularization_grid, drop_origin, selection_subsample,
-    seed : see :class:`~kncontrol.learning.edmd.KernelEDMD`.
-    selection : {"auto", "loo"}
-        Leave-one-out one-step selection (open-loop data has no validation orbits).
-    solver, n_centers, n_neighbors : ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
+    solver : {"sqp", "ipopt"}, default="dense"
+        ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
+        ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`; no
+        ``P_`` or ``Theta_``, so no :meth:`to_casadi_lifted`), or ``"auto"``; see
+        :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    n_centers : int or None, default=None
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    n_neighbors : int, default=64
+        ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
         ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`; no
         ``P_`` or ``Theta_``, so no :meth:`to_casadi_lifted`), or ``"auto"``; see
         :class:`~kncontrol.learning.edmd.KernelEDMD`.
@@ -134,16 +155,34 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
     def resolve_formulation(self, horizon: int) -> str:
         """The formulation ``evaluate(formulation="auto")`` runs: the composed lifted recursion, or relift
         for a fit without a propagator (``solver="sparse"``, where a lifted step is a sparse solve).
-        The horizon does not enter."""
+        The horizon does not enter.
+
+        Parameters
+        ----------
+        horizon : int
+            The cost horizon (not used).
+        """
         self._check_fitted()
         return "lifted" if self.estimate_.forms_propagator else "relift"
 
     def support_count(self, v) -> None:
-        """``None``: every policy is composed with the same operator; no policy kernel limits its support."""
+        """``None``: every policy is composed with the same operator; no policy kernel limits its support.
+
+        Parameters
+        ----------
+        v : array_like
+            A policy parameter vector (not used).
+        """
         return None
 
     def spectral_radius(self, v) -> None:
-        """``None``: the composed recursion's propagator depends on the predicted states, not on ``v`` alone."""
+        """``None``: the composed recursion's propagator depends on the predicted states, not on ``v`` alone.
+
+        Parameters
+        ----------
+        v : array_like
+            A policy parameter vector (not used).
+        """
         return None
 
     def __init__(self, *, state_kernel=None, action_kernel=None, regularization="auto", rank=None,
@@ -187,6 +226,11 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
 
     def fit(self, snapshots):
         """Learn the operator from open-loop snapshots; returns ``self``.
+
+        Parameters
+        ----------
+        snapshots : Snapshots
+            Open-loop snapshots ``(x, a, y)`` (:func:`~kncontrol.sample_open_loop`).
 
         Examples
         --------
@@ -241,6 +285,13 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         """One-step successors ``x_hat+ = F_hat(x, a)`` for paired rows: ``(n, n_states)``.
 
         A single ``a`` is broadcast to every ``x``; a single ``x`` gives a single row.
+
+        Parameters
+        ----------
+        x : array_like, shape (n, n_states) or (n_states,)
+            States.
+        a : array_like, shape (n, n_actions) or (n_actions,)
+            Actions, one per state or one for all.
 
         Examples
         --------
@@ -299,6 +350,11 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
     def lift(self, x) -> np.ndarray:
         """Lifted initial coefficients ``b^0 = k_X(x)``: shape ``(m, n)`` (one column per state).
 
+        Parameters
+        ----------
+        x : array_like, shape (n, n_states)
+            States, one per row.
+
         Examples
         --------
         One step of the lifted model, ``x_hat+ = C (k_A(a) ∘ b^0)``, is :meth:`predict`:
@@ -330,9 +386,11 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         Parameters
         ----------
         x0 : (n, n_states) or (n_states,)
-        actions : (n, steps, n_actions) or (steps, n_actions), shared by all ``x0``
+            Initial states.
+        actions : array_like
+            (n, steps, n_actions) or (steps, n_actions), shared by all ``x0``
             (or one initial state shared by all sequences).
-        steps : int, optional
+        steps : int, default=None
             If given, ``actions`` must hold exactly this many steps.
 
         Returns
@@ -371,6 +429,15 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
 
         Arguments and shape as :meth:`rollout`.
 
+        Parameters
+        ----------
+        x0 : array_like, shape (n, n_states) or (n_states,)
+            Initial states, as :meth:`rollout`.
+        actions : array_like
+            Action sequences, as :meth:`rollout`.
+        steps : int or None, default=None
+            Number of steps, as :meth:`rollout`.
+
         Examples
         --------
         Against :meth:`predict` applied step by step:
@@ -402,6 +469,11 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         Kernel centres and ``C`` are DM constants built once; the kernel
         columns are evaluated with matrix operations (no per-centre graphs).
 
+        Parameters
+        ----------
+        name : str, default="koopman_surrogate"
+            Name of the CasADi Function.
+
         Examples
         --------
         >>> from kncontrol import sample_open_loop
@@ -428,6 +500,11 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         ``b_next = P c``, ``x_next = C c``. ``P`` and ``C`` are DM constants
         stored once inside ``step``; calling ``step`` ``N`` times in an MX graph
         does not copy them.
+
+        Parameters
+        ----------
+        name : str, default="koopman_lifted"
+            Prefix of the two Functions' names (``<name>_lift``, ``<name>_step``).
 
         Examples
         --------
@@ -476,25 +553,31 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         Parameters
         ----------
         cost : QuadraticCost
-        V : (n_policies, n_params) policy parameters (inside the family's box).
-        X0 : (n_x0, n_states) initial states.
-        family : PolicyFamily
+            The accumulated cost to predict.
+        V : array_like, shape (n_policies, n_params)
+            (n_policies, n_params) policy parameters (inside the family's box).
+        X0 : array_like, shape (n_x0, n_states)
+            (n_x0, n_states) initial states.
+        family : PolicyFamily, default=None
             Required (the operator itself knows no policies); ``n_states`` and
             ``n_actions`` must match the model.
-        action_cost : {"plugin", "observable"} or None
+        action_cost : {"plugin", "observable"} or None, default=None
             How ``r(a_t)`` is read for ``t >= 1`` (``None``: ``"plugin"``): ``"plugin"`` uses the action
             fed to the model, ``u(x_hat_t | v)``; ``"observable"`` the operator's
             prediction of the observable ``u(. | v)``,
             ``sum_i alpha^t_i u(y_i | v)``. The action fed to the model is
             ``u(x_hat_t | v)`` in both cases.
-        batch_size : policies per chunk (default ``None``: 64; all of a chunk's policies ×
+        batch_size : int or None, default=None
+            Policies per chunk (default ``None``: 64; all of a chunk's policies ×
             initial states are propagated as one matrix product per step).
-        method : {"auto", "batched", "reference"}
+        progress : bool, default=False
+            Show a progress bar over the batches of policies.
+        method : {"auto", "batched", "reference"}, default="auto"
             ``"batched"`` (= ``"auto"``, alias ``"exact"``) is the batched lifted recursion;
             ``"reference"`` (alias ``"loop"``) the literal per-policy, per-state recursion
             :math:`\alpha^{t+1} = \Theta(k_A(a_t) \circ (G_{XY}\alpha^t))` (a
             reference, slow).
-        formulation : {"auto", "lifted", "relift"}
+        formulation : {"auto", "lifted", "relift"}, default="auto"
             ``"lifted"`` (= ``"auto"``, the default: the paper's composition) propagates the RKHS
             coefficients as above. ``"relift"`` composes the policy with the
             one-step surrogate instead, :math:`\hat x_{t+1} = \hat F(\hat x_t,
@@ -502,6 +585,8 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
             step instead of ``O(m^2)``, and it does not carry the lifted
             recursion's error growth (see the comparison study); only
             ``action_cost="plugin"`` and ``method="auto"`` apply.
+        return_std : bool, default=False
+            Not available for this model: ``True`` raises ``ValueError``.
 
         Notes
         -----

@@ -35,18 +35,43 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
 
     Parameters
     ----------
-    state_kernel : state kernel; default linear–radial Wendland (``k = 2``),
+    state_kernel : RadialKernel or LinearRadialKernel, default=None
+        State kernel; default linear–radial Wendland (``k = 2``),
         which keeps every prediction exactly 0 at ``x = 0``.
-    policy_kernel : kernel on policy parameters; default radial Wendland (``k = 2``).
-    regularization : ``beta`` (the loss is ``1/m``-normalised), or ``"auto"``.
-    rank : ``None`` or ``r``: compress the multi-step propagator
+    policy_kernel : RadialKernel or None, default=None
+        Kernel on policy parameters; default radial Wendland (``k = 2``).
+    regularization : float or "auto", default="auto"
+        ``beta`` (the loss is ``1/m``-normalised), or ``"auto"``.
+    rank : ``None`` or ``r``: compress the multi-step propagator, default=None
         ``P = G_XY Theta`` to rank ``r`` through a pivoted-Cholesky (Nyström)
         factorisation of the state kernel, ``G_XY ~= Phi_X Phi_Y^T``, which makes
         policy evaluation an ``r x r`` recursion per policy.
-    scales : ``"auto"`` (leave-one-out), ``"sparsity"`` (paper) or ``"fixed"``.
-    sparsity_target, scale_factors, regularization_grid, drop_origin,
-    selection_subsample, seed, selection : see :class:`~kncontrol.learning.edmd.KernelEDMD`.
-    solver, n_centers, n_neighbors : ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
+    reduced_rank : bool, default=False
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    scales : {"auto", "sparsity", "fixed"}, default="auto"
+        ``"auto"`` (leave-one-out), ``"sparsity"`` (paper) or ``"fixed"``.
+    sparsity_target : float, default=0.5
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    scale_factors : tuple of float, default=(0.5, 1.0, 2.0, 4.0, 8.0)
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    regularization_grid : tuple of float, default=(1e-10, 1e-07, 0.0001)
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    drop_origin : bool, default=True
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    selection_subsample : int, default=600
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    seed : int, default=0
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    selection : {"auto", "loo"}, default="auto"
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    solver : {"sqp", "ipopt"}, default="dense"
+        ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
+        ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`), or
+        ``"auto"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    n_centers : int or None, default=None
+        See :class:`~kncontrol.learning.edmd.KernelEDMD`.
+    n_neighbors : int, default=64
+        ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
         ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`), or
         ``"auto"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
 
@@ -85,13 +110,13 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         ----------
         snapshots : Snapshots
             Closed-loop data ``(x, v, y)``, e.g. from :func:`~kncontrol.sample_snapshots`.
-        family : PolicyFamily, optional
+        family : PolicyFamily, default=None
             The family the snapshots were sampled with. Default: ``snapshots.family``
             (set by the samplers), so :meth:`evaluate` need not be told again.
-        validation : Snapshots, optional
+        validation : Snapshots, default=None
             Held-out closed-loop orbits (:func:`~kncontrol.sample_trajectories`) for
             multi-step model selection (see ``selection``).
-        dask : str or distributed.Client, optional
+        dask : str or distributed.Client, default=None
             For lazy snapshots (:meth:`~kncontrol.Snapshots.open` of a zarr store, ``solver="nystrom"``):
             run the pass over their chunks on this dask cluster (a scheduler address, or a client).
             Default: the active ``distributed.Client`` if there is one, else in this process, one
@@ -202,6 +227,13 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
 
         A single ``v`` is broadcast to every ``x``.
 
+        Parameters
+        ----------
+        x : array_like, shape (n, n_states) or (n_states,)
+            States.
+        v : array_like, shape (n, n_params) or (n_params,)
+            Policy parameters, one per state or one for all.
+
         Examples
         --------
         The first step of :meth:`rollout`, and close to the true successor:
@@ -234,6 +266,15 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
 
         ``alpha^1 = Theta (k_V(v) ∘ k_X(x0))``, ``alpha^{t+1} = Theta (k_V(v) ∘ (G_XY alpha^t))``,
         ``x_hat_t = Y^T alpha^t``. ``v`` is one policy or one per initial state.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n_x0, n_states) or (n_states,)
+            Initial states.
+        v : array_like, shape (n_x0, n_params) or (n_params,)
+            Policy parameters, one per initial state or one for all.
+        steps : int
+            Number of steps.
 
         Examples
         --------
@@ -280,6 +321,15 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
     def rollout_relift(self, x0, v, steps: int) -> np.ndarray:
         """The re-lifting predictor ``x_hat_{t+1} = F_hat(x_hat_t, v)`` (not the operator recursion).
 
+        Parameters
+        ----------
+        x0 : array_like, shape (n, n_states) or (n_states,)
+            Initial states.
+        v : array_like, shape (n, n_params) or (n_params,)
+            Policy parameters, one per initial state or one for all.
+        steps : int
+            Number of steps.
+
         Examples
         --------
         Against :meth:`predict` applied step by step:
@@ -314,6 +364,17 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         prediction ``sum_i alpha_i g(y_i)``, shape ``(n, p)``. Otherwise the
         operator recursion for ``t = 0..steps``: shape ``(n, steps + 1, p)``
         (``t = 0`` is ``g(x0)`` itself).
+
+        Parameters
+        ----------
+        g : callable or casadi.Function
+            The observable.
+        x0 : array_like, shape (n, n_states) or (n_states,)
+            States.
+        v : array_like, shape (n, n_params) or (n_params,)
+            Policy parameters, one per state or one for all.
+        steps : int or None, default=None
+            Number of steps of the recursion; ``None`` for the one-step prediction.
 
         Examples
         --------

@@ -27,7 +27,13 @@ class PolicyEvaluation:
     formulations = ("lifted", "relift")
 
     def resolve_formulation(self, horizon: int) -> str:
-        """The formulation ``evaluate(formulation="auto")`` runs at this horizon (:meth:`formulation_for`)."""
+        """The formulation ``evaluate(formulation="auto")`` runs at this horizon (:meth:`formulation_for`).
+
+        Parameters
+        ----------
+        horizon : int
+            The cost horizon.
+        """
         return self.formulation_for(horizon)
 
     def support_count(self, v) -> int:
@@ -35,6 +41,11 @@ class PolicyEvaluation:
 
         The Wendland policy kernel has compact support, so a policy far from the sampled ones has no
         data behind its prediction (the count is 0 outside the data's policy box).
+
+        Parameters
+        ----------
+        v : array_like, shape (n_params,)
+            The policy parameters.
         """
         self._check_fitted()
         Vb, _ = as_batch(v, "v", self.n_inputs_, allow_1d_as="point")
@@ -61,27 +72,37 @@ class PolicyEvaluation:
         Parameters
         ----------
         cost : QuadraticCost
-        V : (n_policies, n_params) policy parameters (inside the family's box).
-        X0 : (n_x0, n_states) initial states.
-        family : the policy family (default: the one given to ``fit``).
-        action_cost : how ``r(u(x_t))`` is read for ``t >= 1``:
+            The accumulated cost to predict.
+        V : array_like, shape (n_policies, n_params)
+            (n_policies, n_params) policy parameters (inside the family's box).
+        X0 : array_like, shape (n_x0, n_states)
+            (n_x0, n_states) initial states.
+        family : PolicyFamily, default=None
+            The policy family (default: the one given to ``fit``).
+        action_cost : {"plugin", "observable"} or None, default=None
+            How ``r(u(x_t))`` is read for ``t >= 1``:
             ``"observable"`` predicts the observable ``u(.|v)`` by the operator,
             ``a_t = sum_i alpha^t_i u(y_i | v)`` (the paper's kernel quadratic form);
             ``"plugin"`` uses ``u(x_hat_t | v)``. They agree for laws linear in ``x``.
             ``None`` (default): ``"observable"`` for the lifted formulation, ``"plugin"``
             for relift (which has no lifted coefficients to read an observable from).
-        batch_size : policies per block (default ``None``: 256).
-        method : how the lifted recursion is computed: ``"auto"`` (the rank-``r``
+        batch_size : int or None, default=None
+            Policies per block (default ``None``: 256).
+        progress : bool, default=False
+            Show a progress bar over the batches of policies.
+        method : {"auto", "batched", "reference"}, default="auto"
+            How the lifted recursion is computed: ``"auto"`` (the rank-``r``
             recursion when ``rank`` is set, else the exact reduced recursion),
             ``"batched"`` (alias ``"reduced"``: the exact reduced recursion, batched) or
             ``"reference"`` (alias ``"dense"``: the plain ``m x m`` recursion, one policy at
             a time). The same names as :meth:`InputStateKoopman.evaluate`.
-        formulation : ``"lifted"`` (the operator recursion of the paper's §4.3),
+        formulation : {"auto", "lifted", "relift"}, default="auto"
+            ``"lifted"`` (the operator recursion of the paper's §4.3),
             ``"relift"`` (each predicted state is fed back through the one-step
             predictor, :meth:`rollout_relift`, batched over every policy and state) or
             ``"auto"`` (default): the one :meth:`formulation_for` picks for this model
             and horizon by a measured criterion.
-        return_std : bool, default False
+        return_std : bool, default=False
             Also return the standard deviation of each predicted cost (the scikit-learn
             ``return_std`` convention): ``(J, std)``, both ``(n_policies, n_x0)``. It comes from
             the cross-fitted ensemble of :meth:`cost_ensemble` (built on first use and kept),
@@ -184,6 +205,13 @@ class PolicyEvaluation:
         Built on first use (``N_MEMBERS`` refits on ``(K-1)/K`` of the data with the selected kernels
         and ridge) and kept in ``cost_ensembles_``, keyed by the cost's weights, horizon and the
         formulation; a refit of the model forgets it.
+
+        Parameters
+        ----------
+        cost : QuadraticCost
+            The cost whose prediction the ensemble calibrates.
+        formulation : str, default="auto"
+            ``"auto"``, ``"lifted"`` or ``"relift"``, as in :meth:`evaluate`.
         """
         from kncontrol.learning.uncertainty import fit_cost_ensemble
         from kncontrol.systems.cost import QuadraticCost
@@ -237,6 +265,17 @@ class PolicyEvaluation:
         relift, whose one-step re-projection does not carry the lifted recursion's
         spurious growing modes (algorithms.md §6). The measurement is cached per horizon
         and kept in :attr:`formulation_checks_`.
+
+        Parameters
+        ----------
+        horizon : int
+            The cost horizon.
+        n_policies : int, default=8
+            Number of probe policies.
+        n_states : int, default=16
+            Number of probe states.
+        tolerance : float, default=0.05
+            Relative agreement of the lifted recursion with relift that keeps the lifted recursion.
         """
         self._check_fitted()
         horizon = check_steps(horizon)
@@ -286,6 +325,11 @@ class PolicyEvaluation:
         on the support ``S`` of ``k_V(v)`` (algorithms.md §2, §6); its growth is governed by
         :math:`\rho(P_{SS} \operatorname{diag} k_S)`. A value above 1 for a stabilising law
         means the lifted predictions grow where the plant's do not.
+
+        Parameters
+        ----------
+        v : array_like, shape (n_params,)
+            The policy parameters.
         """
         self._check_fitted()
         Vb, _ = as_batch(v, "v", self.n_inputs_, allow_1d_as="point")

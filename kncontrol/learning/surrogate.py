@@ -87,6 +87,13 @@ class SurrogateModel:
         """One-step prediction ``C (k_X(x) ∘ k_A(a))`` for paired rows (a single ``a`` is broadcast).
 
         ``x`` is ``(n, n_states)`` or ``(n_states,)``; the result has the rank of ``x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n, n_states) or (n_states,)
+            States.
+        a : array_like, shape (n, n_actions) or (n_actions,)
+            Actions, one per state or one for all.
         """
         self._check_fitted()
         X, single = self._state_batch(x)

@@ -185,11 +185,12 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
     values : array_like (n,)
         ``J(u_j)``. NaN and inf values are left out of the solve (counted
         in ``n_nonfinite``); at least ``max(dim + 1, 2)`` must be finite.
-    kernel : None, object with ``gram(X, Y)``, or callable ``k(X, Y) -> (n_X, n_Y)``
+    kernel : object, callable or None, default=None
+        None, object with ``gram(X, Y)``, or callable ``k(X, Y) -> (n_X, n_Y)``
         Default: Wendland :class:`~kncontrol.kernels.RadialKernel` with
         ``k = 2`` (native space :math:`H^{(d+1)/2+2}`, so the theorem's
         :math:`s > d/2 + 2` holds) and support radius given by ``kernel_scale``.
-    kernel_scale : None, "median", "loo" or float
+    kernel_scale : None, "median", "loo" or float, default=None
         Support radius of the default kernel (only with ``kernel=None``).
         ``None``/``"median"``: :func:`default_kernel_scale` (the median
         pairwise distance, the paper's sparsity rule). ``"loo"``: the
@@ -201,14 +202,14 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         (2-D, 256 Sobol points: mean ``z`` error 0.2-0.7% instead of 1.6-2.4%
         of the box width); on strongly oscillating ones the median rule was
         safer. A number is used as the radius.
-    lam : float
+    lam : float, default=0.001
         Trace penalty :math:`\lambda > 0` (typically 1e-3..1e-2); the
         certificate is :math:`O(\lambda)`-accurate. Relative to the value
         range when ``normalize``.
-    eps : float
+    eps : float, default=0.01
         Barrier precision; the barrier weight is ``t = eps / n`` (typically
         1e-3..1e-1; smaller is more precise but needs more Newton steps).
-    nu : None, "auto" or float >= 0
+    nu : None, "auto" or float >= 0, default=None
         Parabola curvature, in the caller's units. ``0`` solves eq. (rudi)
         (no parabola centre). ``None``/``"auto"``: ``nu = estimate_nu(points,
         values)`` (half the secant curvature of the samples around the best
@@ -217,41 +218,36 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         ``NU_RETRIES = 3`` times, then ``nu = 0``. A given ``nu > 0`` is
         checked the same way but never changed: a failure gives
         ``success = False`` and a warning.
-    max_iter : int
+    max_iter : int, default=300
         Maximum Newton steps per solve.
-    tol : float, optional
+    tol : float, default=None
         Stop when the squared Newton decrement :math:`\delta^\top H \delta \le`
         ``tol`` (normalised units). Default ``1e-14 * t``, well inside the
         quadratic-convergence region (the primal residual is then at rounding
         level); with the default the solve also stops, converged, once the
         decrement is below ``1e-6 * t`` and rounding keeps it from falling.
         ``tol = eps`` (i.e. ``t n``) is newton-sos's criterion.
-    bounds : array_like (dim, 2), optional
+    bounds : array_like (dim, 2), default=None
         Box of the parameters (default: bounding box of ``points``); the
         points must lie in it, ``z`` is checked against it and the polish
         stays in it.
-    normalize : bool
+    normalize : bool, default=True
         Solve for ``(values - min) / (max - min)`` of the values kept (finite,
         not above the fence) and map back (reported as ``value_offset``,
         ``value_scale``). With ``False`` they are used as they are, and
         ``lam``, ``eps``, ``tol`` are in their units.
-    outlier_fence : float >= 0 or None
-        Fence multiple ``k``: samples with values above ``Q3 + k * IQR`` of
-        the finite values are left out of the solve (see the module
-        docstring; ``n_outliers``, ``outlier_level``). Default
-        ``OUTLIER_FENCE = 10``. ``None``: no fence.
-    polish : bool
+    polish : bool, default=True
         Also minimise a kernel interpolant of the samples locally (L-BFGS-B
         within ``bounds`` and within 10% of the box width of the start),
         from ``sos_centre`` (or ``dual_mean``) and from the best sample; the
         better of its result and ``sos_centre`` on the interpolant is ``minimizer``.
-    linalg : {"auto", "inverse", "features"}
+    linalg : {"auto", "inverse", "features"}, default="auto"
         Form of the Newton step. ``"auto"``: ``"inverse"`` if ``K`` is
         positive definite with condition number at most 1e10, else
         ``"features"`` (pivoted Cholesky truncated at ``rank_tol``).
-    rank_tol : float
+    rank_tol : float, default=1e-10
         Relative residual (to ``max K_jj``) at which the pivoted Cholesky stops.
-    blas_threads : int or None
+    blas_threads : int or None, default=1
         Limit the BLAS thread pool to this many threads during the call
         (``threadpoolctl``, restored on return; no limit if it is not
         installed). ``None`` keeps the process's setting. The default 1 is a
@@ -260,6 +256,11 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         jobs the 2-thread pool made the solve 3 to 30 times slower (n = 512:
         3.3 s with 1 thread, 8 to 140 s with 2), while an idle machine gains
         at most about 1.6x from the second core.
+    outlier_fence : float >= 0 or None, default=10.0
+        Fence multiple ``k``: samples with values above ``Q3 + k * IQR`` of
+        the finite values are left out of the solve (see the module
+        docstring; ``n_outliers``, ``outlier_level``). Default
+        ``OUTLIER_FENCE = 10``. ``None``: no fence.
 
     Returns
     -------

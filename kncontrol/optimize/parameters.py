@@ -61,10 +61,11 @@ def default_kernel_scale(points, quantile: float = SCALE_QUANTILE,
 
     Parameters
     ----------
-    points : array_like (n, dim)
-    quantile : float
+    points : array_like, shape (n, dim)
+        The sample points.
+    quantile : float, default=0.5
         Quantile level in ``(0, 1]``.
-    min_neighbours : int, optional
+    min_neighbours : int, default=None
         Minimum neighbour count per support (capped at ``n - 1``).
 
     Returns
@@ -123,11 +124,13 @@ def estimate_nu(points, values, fraction: float = NU_FRACTION, radius: float | N
 
     Parameters
     ----------
-    points : array_like (n, dim)
-    values : array_like (n,)
-    fraction : float
+    points : array_like, shape (n, dim)
+        The sample points.
+    values : array_like, shape (n,)
+        The sampled values.
+    fraction : float, default=0.5
         Safety fraction in ``(0, 1]``; default ``NU_FRACTION = 0.5``.
-    radius : float, optional
+    radius : float, default=None
         :math:`\rho`; default ``NU_RADIUS_FACTOR`` times the mean nearest-neighbour distance.
 
     Returns

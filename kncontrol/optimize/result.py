@@ -94,20 +94,21 @@ class KernelSOSResult:
         ``sos_centre``), else ``sos_centre``; ``None`` when neither exists
         (``nu = 0`` and ``polish=False``). Neither is checked against the
         sampled function: the caller should evaluate it.
-    minimizer_source : str or None
-        ``"polish"``, ``"sos_centre"`` or ``None`` (no ``minimizer``).
     sos_centre : ndarray (dim,) or None
         Parabola centre ``z = sum_j alpha_j u_j`` of eq. (rudi.2) (``nu > 0``),
         the point the checks behind ``success`` are about; ``None`` for ``nu = 0``.
-    polished_minimizer, polished_minimum : ndarray (dim,), float, or None
+    polished_minimizer : ndarray (dim,), float, or None
         Local minimum (within ``bounds``) of a kernel interpolant of the
         samples the solver used, started from ``sos_centre`` (or
         ``dual_mean``) and from the best sample, and the interpolant's value
         there (not a value of the sampled function, and not checked against
         it: the caller should evaluate it); ``None`` with ``polish=False``.
-    polish_start : str or None
-        Which start gave ``polished_minimizer``: ``"sos_centre"`` (``z``),
-        ``"dual_mean"`` (``nu = 0``) or ``"best_sample"``.
+    polished_minimum : ndarray (dim,), float, or None
+        Local minimum (within ``bounds``) of a kernel interpolant of the
+        samples the solver used, started from ``sos_centre`` (or
+        ``dual_mean``) and from the best sample, and the interpolant's value
+        there (not a value of the sampled function, and not checked against
+        it: the caller should evaluate it); ``None`` with ``polish=False``.
     nu0_minimum : float
         ``c`` of eq. (rudi) (``nu = 0``), which is always solved first; the
         reference of the ``nu`` checks. Equals ``minimum`` when ``nu = 0``.
@@ -134,20 +135,6 @@ class KernelSOSResult:
     success : bool
         All checks that apply passed (see above); ``failed_checks``
         names the ones that did not.
-    certificate_ok : bool
-        ``primal_residual <= lam * value_scale``.
-    z_in_bounds, basin_ok, z_not_worse : bool or None
-        The checks on ``sos_centre`` (above); ``None`` when there is none
-        (``nu = 0``), and ``z_not_worse`` also when the interpolant could
-        not be factorised.
-    z_interpolant_value : float or None
-        The kernel interpolant at ``z`` (clipped to ``bounds``).
-    z_value_vs_best_sample : float or None
-        ``z_interpolant_value - sample_minimum``; negative: the interpolant
-        puts ``z`` below the best sample.
-    z_tolerance : float or None
-        Threshold of ``z_not_worse``: ``1e-3 * value_spread`` (the range
-        scale if the spread is 0).
     newton_decrement : float
         Final squared Newton decrement :math:`\\delta^\\top H \\delta` (normalised
         value units), the quantity compared with ``tol``.
@@ -156,32 +143,28 @@ class KernelSOSResult:
     primal_residual : float
         :math:`\\max_j |f_j - c - \\tfrac{\\nu}{2}|u_j|^2 + \\nu u_j^\\top z - \\Phi_j^\\top B \\Phi_j|`
         with :math:`B = t M(\\alpha)^{-1}`.
-    lam, eps, tol, t : float
+    lam : float
         Regularisation, barrier precision, stopping tolerance (normalised units)
         and barrier weight ``t = eps / n`` (normalised units).
-    value_offset, value_scale : float
+    eps : float
+        Regularisation, barrier precision, stopping tolerance (normalised units)
+        and barrier weight ``t = eps / n`` (normalised units).
+    tol : float
+        Regularisation, barrier precision, stopping tolerance (normalised units)
+        and barrier weight ``t = eps / n`` (normalised units).
+    t : float
+        Regularisation, barrier precision, stopping tolerance (normalised units)
+        and barrier weight ``t = eps / n`` (normalised units).
+    value_offset : float
         The solver saw ``(values - value_offset) / value_scale``:
         ``value_offset`` is the smallest finite value and ``value_scale`` the
         range of the values the solver used (at most ``outlier_level - min f``),
         both 0 and 1 with ``normalize=False``.
-    n_input : int
-        Rows of ``points`` given.
-    n_nonfinite, nonfinite_index : int, ndarray of int
-        Samples whose value was NaN or inf, left out of the solve (indices
-        into the input rows).
-    outlier_fence : float or None
-        The fence multiple ``k`` used (``None``: no fence).
-    outlier_level : float
-        Samples with values above it were left out (``inf``: no fence).
-        ``Q3 + k * value_spread`` (or ``Q90 + k * value_spread`` with the
-        10-90% rule), quantiles of the finite values.
-    value_spread : float
-        Robust spread of the finite values: the interquartile range, or the
-        10-90% range if the IQR is 0 (``spread_rule`` says which).
-    spread_rule : str
-    n_outliers, outlier_index : int, ndarray of int
-        How many samples were above the fence, and which (indices into the
-        input rows).
+    value_scale : float
+        The solver saw ``(values - value_offset) / value_scale``:
+        ``value_offset`` is the smallest finite value and ``value_scale`` the
+        range of the values the solver used (at most ``outlier_level - min f``),
+        both 0 and 1 with ``normalize=False``.
     kernel : object or callable
         The kernel used (the default :class:`~kncontrol.kernels.RadialKernel` included).
     kernel_scale : float or None
@@ -192,14 +175,72 @@ class KernelSOSResult:
         Number of kernel features (``n`` unless truncated).
     kernel_condition : float
         Estimated 1-norm condition number of ``K`` (``inf`` if it is singular).
-    sample_minimum, sample_minimizer : float, ndarray
+    sample_minimum : float, ndarray
         Best sample (among the finite values), for reference.
-    bounds : ndarray (dim, 2)
+    sample_minimizer : float, ndarray
+        Best sample (among the finite values), for reference.
+    bounds : ndarray, shape (dim, 2)
+        The search box.
     time_s : float
         Wall time of the whole call.
-    points, values : ndarray
+    points : ndarray, default=None
         The samples the solver used: the rows with finite values at or below
         ``outlier_level`` (used by :meth:`certificate`).
+    values : ndarray, default=None
+        The samples the solver used: the rows with finite values at or below
+        ``outlier_level`` (used by :meth:`certificate`).
+    certificate_ok : bool, default=False
+        ``primal_residual <= lam * value_scale``.
+    z_in_bounds : bool or None, default=None
+        The checks on ``sos_centre`` (above); ``None`` when there is none
+        (``nu = 0``), and ``z_not_worse`` also when the interpolant could
+        not be factorised.
+    basin_ok : bool or None, default=None
+        The checks on ``sos_centre`` (above); ``None`` when there is none
+        (``nu = 0``), and ``z_not_worse`` also when the interpolant could
+        not be factorised.
+    z_interpolant_value : float or None, default=None
+        The kernel interpolant at ``z`` (clipped to ``bounds``).
+    z_value_vs_best_sample : float or None, default=None
+        ``z_interpolant_value - sample_minimum``; negative: the interpolant
+        puts ``z`` below the best sample.
+    z_tolerance : float or None, default=None
+        Threshold of ``z_not_worse``: ``1e-3 * value_spread`` (the range
+        scale if the spread is 0).
+    z_not_worse : bool or None, default=None
+        The checks on ``sos_centre`` (above); ``None`` when there is none
+        (``nu = 0``), and ``z_not_worse`` also when the interpolant could
+        not be factorised.
+    polish_start : str or None, default=None
+        Which start gave ``polished_minimizer``: ``"sos_centre"`` (``z``),
+        ``"dual_mean"`` (``nu = 0``) or ``"best_sample"``.
+    minimizer_source : str or None, default=None
+        ``"polish"``, ``"sos_centre"`` or ``None`` (no ``minimizer``).
+    n_input : int, default=0
+        Rows of ``points`` given.
+    n_nonfinite : int, ndarray of int, default=0
+        Samples whose value was NaN or inf, left out of the solve (indices
+        into the input rows).
+    nonfinite_index : int, ndarray of int, default=None
+        Samples whose value was NaN or inf, left out of the solve (indices
+        into the input rows).
+    outlier_fence : float or None, default=None
+        The fence multiple ``k`` used (``None``: no fence).
+    outlier_level : float, default=inf
+        Samples with values above it were left out (``inf``: no fence).
+        ``Q3 + k * value_spread`` (or ``Q90 + k * value_spread`` with the
+        10-90% rule), quantiles of the finite values.
+    value_spread : float, default=nan
+        Robust spread of the finite values: the interquartile range, or the
+        10-90% range if the IQR is 0 (``spread_rule`` says which).
+    spread_rule : str, default=""
+        Which spread ``value_spread`` is: the interquartile range or the 10-90% range.
+    n_outliers : int, ndarray of int, default=0
+        How many samples were above the fence, and which (indices into the
+        input rows).
+    outlier_index : int, ndarray of int, default=None
+        How many samples were above the fence, and which (indices into the
+        input rows).
     """
 
     minimum: float

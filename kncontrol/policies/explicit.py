@@ -66,17 +66,17 @@ class ExplicitController:
     Parameters
     ----------
     family : PolicyFamily
-    params : the fixed parameters ``v`` (inside ``family.bounds``); kept read-only.
-    name : label; defaults to the family's name.
-    metadata : free-form JSON-able dict (source, data hash, ...); the
-        toolbox version and creation time are added.
-    record_times : bool, default False
-        Whether :attr:`stats` keeps each call's wall-clock time (see :class:`LawStats`);
-        by default it counts calls only: timing adds ~20% to a one-state call.
-    evaluator : ``"auto"`` or ``"casadi"``
-        How one state is evaluated: ``"auto"`` uses the law's Python translation when
-        there is one (:attr:`evaluator_used` says which), ``"casadi"`` always the
-        buffered CasADi Function of :meth:`to_casadi`.
+        The policy family ``u(x | v)``.
+    params : array_like, shape (n_params,)
+        The fixed parameters ``v`` (inside ``family.bounds``); kept read-only.
+    name : str, default=None
+        Name of the law (defaults to the family's name).
+    metadata : dict or None, default=None
+        Free-form information kept with the law (and in :meth:`save`'s file).
+    record_times : bool, default=False
+        Keep each call's wall-clock time in :attr:`stats`.
+    evaluator : str, default="auto"
+        How the law is evaluated: ``"auto"``, ``"batched"`` or ``"reference"``.
 
     Attributes
     ----------
@@ -162,6 +162,11 @@ class ExplicitController:
         """Action for one state ``(n_states,)`` -> ``(n_actions,)``, or a batch ``(n, n_states)`` -> ``(n, n_actions)``.
 
         A NaN or inf in ``x``, or a wrong shape, raises ``ValueError`` naming ``x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_states,) or (n, n_states)
+            One state or a batch of states.
         """
         fast = self._fast
         if fast is not None and isinstance(x, np.ndarray) and x.shape == self._shape and x.dtype is _F64:
@@ -213,6 +218,11 @@ class ExplicitController:
     def to_casadi(self, name: str | None = None) -> ca.Function:
         """A CasADi Function ``a = f(x)`` with the parameters baked in as constants.
 
+        Parameters
+        ----------
+        name : str or None, default=None
+            Name of the CasADi Function (defaults to the law's name).
+
         Examples
         --------
         >>> from models import cstr
@@ -263,6 +273,11 @@ class ExplicitController:
         ``path``; if anything fails (a full disk, an interrupt, ``path`` a folder) the
         temporary file is removed and ``path`` is left as it was. An ``OSError`` names ``path``.
 
+        Parameters
+        ----------
+        path : str or path-like
+            The JSON file to write.
+
         Examples
         --------
         >>> import tempfile
@@ -286,6 +301,11 @@ class ExplicitController:
     @classmethod
     def load(cls, path) -> "ExplicitController":
         """Read a controller written by :meth:`save`; a corrupt or foreign file raises ``ValueError``.
+
+        Parameters
+        ----------
+        path : str or path-like
+            The JSON file.
 
         Examples
         --------
@@ -331,6 +351,13 @@ class ExplicitController:
         header also declares a convenience wrapper
         ``void <name>_eval(const double* x, double* a)``.
         Returns a dict with the paths and the function name.
+
+        Parameters
+        ----------
+        directory : str or path-like
+            Folder the ``.c`` and ``.h`` files are written to.
+        name : str or None, default=None
+            Name of the C function and of the files (defaults to the law's name).
 
         Examples
         --------

@@ -22,11 +22,18 @@ class PolicyFamily:
 
     Parameters
     ----------
-    x, v : casadi.SX column vectors of state and parameter symbols.
-    expr : casadi.SX expression of the action (scalar or column).
-    bounds : the parameter box ``V`` as ``(low, high)`` pairs.
-    name : a label used in tables and files.
-    saturation : optional action box; if given, ``u`` is clipped to it
+    x : casadi.SX
+        Casadi.SX column vectors of state and parameter symbols.
+    v : casadi.SX
+        Casadi.SX column vectors of state and parameter symbols.
+    expr : casadi.SX
+        Casadi.SX expression of the action (scalar or column).
+    bounds : array_like (dim, 2)
+        The parameter box ``V`` as ``(low, high)`` pairs.
+    name : str, default="policy"
+        A label used in tables and files.
+    saturation : array_like or None, default=None
+        Optional action box; if given, ``u`` is clipped to it
         (with ``fmin``/``fmax``, which keep CasADi derivatives finite).
 
     Examples
@@ -87,10 +94,15 @@ class PolicyFamily:
         Parameters
         ----------
         n_states : int
-        bounds : the gain box, ``n_actions * n_states`` pairs in the order of ``v``.
-        name : str
-        saturation : optional action box.
-        n_actions : int, default 1
+            Number of states.
+        bounds : array_like (dim, 2)
+            The gain box, ``n_actions * n_states`` pairs in the order of ``v``.
+        name : str, default="linear"
+            Name of the family.
+        saturation : array_like or None, default=None
+            Optional action box.
+        n_actions : int, default=1
+            Number of actions (rows of ``K``).
 
         Examples
         --------
@@ -125,12 +137,16 @@ class PolicyFamily:
 
         Parameters
         ----------
-        K0 : array_like, shape (n_actions, n_states), or (n_states,) for one action
+        K0 : array_like
+            Array_like, shape (n_actions, n_states), or (n_states,) for one action
             The centre gain in the convention ``a = K0 x`` (python-control's
             ``lqr``/``dlqr`` gain *negated*).
         width : float or array_like shaped like ``K0``
             Absolute half-widths (> 0, finite).
-        name, saturation : as for :meth:`linear`.
+        name : str, default="linear-around"
+            As for :meth:`linear`.
+        saturation : array_like or None, default=None
+            As for :meth:`linear`.
 
         Returns
         -------
@@ -185,6 +201,19 @@ class PolicyFamily:
     def dictionary(cls, x, basis_exprs, bounds, name: str = "dictionary", saturation=None) -> "PolicyFamily":
         """``u(x | v) = sum_j v_j psi_j(x)`` for a list of CasADi basis expressions.
 
+        Parameters
+        ----------
+        x : casadi.SX
+            Column vector of the state symbols.
+        basis_exprs : list of casadi.SX
+            The basis expressions ``psi_j(x)``, one per parameter.
+        bounds : array_like, shape (n_params, 2)
+            Parameter box, one ``(low, high)`` row per basis function.
+        name : str, default="dictionary"
+            Name of the family.
+        saturation : array_like or None, default=None
+            Optional action box the law is clipped to.
+
         Examples
         --------
         The CSTR's three-parameter family against its formula:
@@ -216,6 +245,11 @@ class PolicyFamily:
     def with_saturation(self, saturation) -> "PolicyFamily":
         """The same family with actions clipped to ``saturation``.
 
+        Parameters
+        ----------
+        saturation : array_like or None
+            Action box, one ``(low, high)`` row per action (``None``: no clipping).
+
         Examples
         --------
         >>> fam = PolicyFamily.linear(1, bounds=[(-10, 10)])
@@ -231,6 +265,11 @@ class PolicyFamily:
     def with_bounds(self, bounds) -> "PolicyFamily":
         """The same laws over another parameter box (e.g. a trust region of a refinement round).
 
+        Parameters
+        ----------
+        bounds : array_like, shape (n_params, 2)
+            The new parameter box.
+
         Examples
         --------
         >>> fam = PolicyFamily.linear(2, bounds=[(-1, 1), (-1, 1)])
@@ -243,6 +282,15 @@ class PolicyFamily:
     # -------------------------------------------------------------- checking
     def check_params(self, v, name: str = "v", on_violation: str = "error") -> np.ndarray:
         """Validate parameters: shape ``(n, n_params)`` and inside ``bounds``.
+
+        Parameters
+        ----------
+        v : array_like
+            Parameters, ``(n, n_params)`` or ``(n_params,)``.
+        name : str, default="v"
+            Name of the argument in messages.
+        on_violation : str, default="error"
+            What a parameter outside ``bounds`` does: ``"error"``, ``"warn"`` or ``"ignore"``.
 
         Examples
         --------
@@ -272,6 +320,15 @@ class PolicyFamily:
         """Actions for paired batches ``(x_i, v_i)``: shape ``(n, n_actions)``.
 
         A single ``v`` (shape ``(n_params,)``) is broadcast to every ``x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n, n_states) or (n_states,)
+            States.
+        v : array_like, shape (n, n_params) or (n_params,)
+            Parameters, one row per state or one for all.
+        check_bounds : bool, default=True
+            Raise ``ValueError`` for parameters outside ``bounds`` (``False``: evaluate them anyway).
         """
         X, _ = as_batch(x, "x", self.n_states, allow_1d_as="point")
         V = self.check_params(v, on_violation="error" if check_bounds else "ignore")
@@ -283,6 +340,11 @@ class PolicyFamily:
 
     def basis_values(self, X: np.ndarray) -> np.ndarray:
         """``Psi(x)`` for a law ``u = Psi(x) v`` linear in ``v``: shape ``(n, n_actions, n_params)``.
+
+        Parameters
+        ----------
+        X : ndarray
+            States, ``(n, n_states)``.
 
         Examples
         --------
@@ -309,7 +371,15 @@ class PolicyFamily:
         return out.reshape(self.n_actions, n, self.n_params).transpose(1, 0, 2)
 
     def eval_unchecked(self, X: np.ndarray, V: np.ndarray) -> np.ndarray:
-        """Paired evaluation on validated ``(n, n_states)``, ``(n, n_params)`` arrays."""
+        """Paired evaluation on validated ``(n, n_states)``, ``(n, n_params)`` arrays.
+
+        Parameters
+        ----------
+        X : ndarray
+            Validated states, ``(n, n_states)``.
+        V : ndarray
+            Validated parameters, ``(n, n_params)``.
+        """
         if self.linear_in_params:
             return np.einsum("nap,np->na", self.basis_values(X), V)
         out = self._mapped(X.shape[0])(X.T, V.T)
@@ -317,6 +387,13 @@ class PolicyFamily:
 
     def outer(self, x, v) -> np.ndarray:
         """Actions on the outer product: shape ``(n_v, n_x, n_actions)``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_x, n_states)
+            States.
+        v : array_like, shape (n_v, n_params)
+            Parameters.
 
         Examples
         --------
@@ -336,7 +413,15 @@ class PolicyFamily:
         return self.outer_unchecked(X, V)
 
     def outer_unchecked(self, X: np.ndarray, V: np.ndarray) -> np.ndarray:
-        """:meth:`outer` on validated arrays."""
+        """:meth:`outer` on validated arrays.
+
+        Parameters
+        ----------
+        X : ndarray
+            Validated states, ``(n_x, n_states)``.
+        V : ndarray
+            Validated parameters, ``(n_v, n_params)``.
+        """
         nx, nv = X.shape[0], V.shape[0]
         if self.linear_in_params:
             return np.einsum("xap,vp->vxa", self.basis_values(X), V)
@@ -348,6 +433,17 @@ class PolicyFamily:
 
         ``options`` are :class:`~kncontrol.ExplicitController`'s keywords
         ``record_times`` and ``evaluator``.
+
+        Parameters
+        ----------
+        v : array_like, shape (n_params,)
+            The fixed parameters.
+        name : str or None, default=None
+            Name of the law.
+        metadata : dict or None, default=None
+            Free-form information kept with the law.
+        **options
+            ``record_times`` and ``evaluator`` of :class:`~kncontrol.ExplicitController`.
 
         Examples
         --------
@@ -387,6 +483,11 @@ class PolicyFamily:
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyFamily":
         """Rebuild a family from :meth:`to_dict` output; a bad description raises ``ValueError``.
+
+        Parameters
+        ----------
+        d : dict
+            The output of :meth:`to_dict`.
 
         Examples
         --------

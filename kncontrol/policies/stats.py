@@ -35,6 +35,11 @@ class LawStats(ControllerStats):
     the number of states of the call (1 for one state). A record added through
     :meth:`record` is kept whole.
 
+    Parameters
+    ----------
+    record_times : bool, default=False
+        Keep each call's wall-clock seconds.
+
     Examples
     --------
     >>> s = LawStats()
@@ -65,11 +70,25 @@ class LawStats(ControllerStats):
 
     # ----------------------------------------------------------- recording
     def add_time(self, time_s: float) -> None:
-        """Append the time of the call just counted (``record_times=True`` only)."""
+        """Append the time of the call just counted (``record_times=True`` only).
+
+        Parameters
+        ----------
+        time_s : float
+            Wall-clock seconds of the call.
+        """
         self._times.append(time_s)
 
     def count(self, time_s: float = math.nan, rows: int | None = None) -> None:
-        """Count one call; ``rows`` is the batch size of a batch call; ``time_s`` is kept if timing."""
+        """Count one call; ``rows`` is the batch size of a batch call; ``time_s`` is kept if timing.
+
+        Parameters
+        ----------
+        time_s : float, default=nan
+            Wall-clock seconds of the call (kept with ``record_times=True``).
+        rows : int or None, default=None
+            Batch size of a batch call; ``None`` for a call on one state.
+        """
         if rows is not None:
             self._rows[self.calls] = int(rows)
         self.calls += 1
@@ -78,7 +97,23 @@ class LawStats(ControllerStats):
 
     def record(self, *, time_s: float, iterations: int = 0, success: bool = True,
                fallback: str | None = None, status: str = "", **extra) -> dict:
-        """Append a whole record (the protocol's method); kept as given."""
+        """Append a whole record (the protocol's method); kept as given.
+
+        Parameters
+        ----------
+        time_s : float
+            Wall-clock seconds the call took.
+        iterations : int, default=0
+            Solver iterations of the call.
+        success : bool, default=True
+            Whether the call succeeded.
+        fallback : str or None, default=None
+            The fallback used, or ``None``.
+        status : str, default=""
+            Status message.
+        **extra
+            Further items of the record.
+        """
         rec = {"step": self.calls, "success": bool(success), "status": str(status),
                "iterations": int(iterations), "time_s": float(time_s), "fallback": fallback,
                "rows": 1, **extra}

@@ -70,7 +70,11 @@ class FamilyOptimum:
         The local optimiser: ``"L-BFGS-B"`` or ``"Powell"``.
     n_screened : int
         Sobol points screened (besides the box centre and any ``extra_starts``).
-    budget, seed, n_x0 : int
+    budget : int
+        The arguments the search ran with.
+    seed : int
+        The arguments the search ran with.
+    n_x0 : int
         The arguments the search ran with.
     """
 
@@ -288,29 +292,31 @@ def best_in_family(plant, family, cost, x0, *, budget: int = 2000, seed: int = 0
         The accumulated cost; its horizon is the rollout length.
     x0 : array_like (n_x0, n_states)
         Initial states, inside ``plant.x_bounds``.
-    budget : int, default 2000
+    budget : int, default=2000
         Maximum number of closed-loop cost evaluations, each a rollout of the
         whole batch ``x0``; a value with its gradient counts as two. At most half
         of it goes to screening.
-    seed : int, default 0
+    seed : int, default=0
         Seed of the Sobol scrambling: the same seed gives the same answer.
-    n_screen : int, default 256
+    n_screen : int, default=256
         Sobol points screened (a power of two keeps the sequence balanced); 0
         screens only the centre and ``extra_starts``.
-    n_starts : int, default 4
+    n_starts : int, default=4
         Local runs from screened points, besides the centre and ``extra_starts``.
-    method : {"auto", "l-bfgs-b", "powell"}
+    method : {"auto", "l-bfgs-b", "powell"}, default="auto"
         ``"l-bfgs-b"``: scipy L-BFGS-B with the exact CasADi gradient;
         ``"powell"``: scipy's bounded Powell, derivative-free; ``"auto"``:
         L-BFGS-B, or Powell if CasADi cannot differentiate the rollout.
-    gtol : float, default 1e-10
+    gtol : float, default=1e-10
         L-BFGS-B's projected-gradient tolerance on ``log J`` over the unit cube:
         it stops where ``|dJ/dv_i| (high_i - low_i) <= gtol J`` in the interior
         (Powell uses it as its relative ``ftol``).
-    clip : bool, default True
+    clip : bool, default=True
         Saturate actions to ``plant.a_bounds`` before applying them.
-    extra_starts : array_like (k, n_params), optional
+    extra_starts : array_like (k, n_params), default=None
         More starting points (e.g. a synthesised ``v*``), inside the box.
+    **kwargs
+        No keyword is accepted: an unknown one raises ``TypeError``.
 
     Returns
     -------

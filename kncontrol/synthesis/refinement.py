@@ -62,22 +62,34 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
 
     Parameters
     ----------
-    plant : a :class:`~kncontrol.Plant`, or any object with ``step(x, a)`` (batch-major),
+    plant : Plant
+        A :class:`~kncontrol.Plant`, or any object with ``step(x, a)`` (batch-major),
         ``x_bounds``, ``a_bounds``, ``n_states`` and ``n_actions``.
     family : PolicyFamily
-    cost : QuadraticCost (its horizon is the synthesis horizon).
-    x0 : (n_x0, n_states) synthesis states (and the states the incumbent is run from).
-    rounds : refinement rounds after round 0 (``0``: one-shot synthesis). ``None`` (default): 3 without
+        The policy family to search.
+    cost : QuadraticCost
+        QuadraticCost (its horizon is the synthesis horizon).
+    x0 : (n, n_states) or (n_states,)
+        (n_x0, n_states) synthesis states (and the states the incumbent is run from).
+    rounds : int or None, default=None
+        Refinement rounds after round 0 (``0``: one-shot synthesis). ``None`` (default): 3 without
         ``budget``; with it, as many trust-region rounds (0 to 4) as the budget pays for, each a check
         of the whole horizon from the check states and as many local snapshots.
-    m_per_round : snapshots per round.
-    seed : seed of every round's sampler (round ``r`` uses ``seed + r``) and of the synthesis.
-    shrink : factor in ``(0, 1)`` of the trust region.
-    model : an unfitted estimator used as the template of every round (default
+    m_per_round : int, default=1000
+        Snapshots per round.
+    seed : int, default=0
+        Seed of every round's sampler (round ``r`` uses ``seed + r``) and of the synthesis.
+    shrink : float, default=0.5
+        Factor in ``(0, 1)`` of the trust region.
+    model : PredictionModel, default=None
+        An unfitted estimator used as the template of every round (default
         ``KoopmanNemytskii()``); it is cloned, never fitted itself.
-    budget : int, optional — see above; at least a few hundred.
-    progress : bool or None — a progress bar over the rounds (``None``: when stderr is a terminal).
-    **synthesize_options : passed to :func:`~kncontrol.synthesize`.
+    budget : int, default=None
+        See above; at least a few hundred.
+    progress : bool or None, default=None
+        A progress bar over the rounds (``None``: when stderr is a terminal).
+    **synthesize_options
+        Passed to :func:`~kncontrol.synthesize`.
 
     Returns
     -------

@@ -46,24 +46,48 @@ class SynthesisResult:
 
     Attributes
     ----------
-    params : ndarray (n_params,) — the synthesised ``v*`` (after the polish, if any).
-    predicted_cost : float — the model's predicted cost at ``params``.
-    controller : ExplicitController — ``x -> u(x | v*)``.
-    candidates, candidate_costs : the sampled policies and their predicted costs.
-    optimizer_result : the :class:`~kncontrol.optimize.KernelSOSResult` (or ``None``).
-    sos_params : the optimiser's own answer (the parabola centre, or the best sample).
-    stage : which stage produced ``params``: ``"kernel-sos"`` (the parabola centre),
+    params : ndarray (n_params,)
+        The synthesised ``v*`` (after the polish, if any).
+    predicted_cost : float
+        The model's predicted cost at ``params``.
+    controller : ExplicitController
+        ``x -> u(x | v*)``.
+    candidates : sequence of float
+        The sampled policies and their predicted costs.
+    candidate_costs : ndarray
+        The sampled policies and their predicted costs.
+    optimizer_result : object
+        The :class:`~kncontrol.optimize.KernelSOSResult` (or ``None``).
+    sos_params : ndarray
+        The optimiser's own answer (the parabola centre, or the best sample).
+    sos_predicted_cost : float
+        The model's predicted cost at ``sos_params``.
+    polish : str
+        The polish that ran (``"model"`` or ``"none"``).
+    seconds : dict, default=dict()
+        Wall-clock seconds of each stage.
+    rounds : tuple, default=()
+        Tuple of :class:`~kncontrol.synthesis.rounds.RefinementRound`, one per round of
+        :func:`~kncontrol.refine_synthesis` (empty for one shot).
+    stage : str, default="best-sample"
+        Which stage produced ``params``: ``"kernel-sos"`` (the parabola centre),
         ``"sos-interpolant"`` (the optimiser's polish of its interpolant), ``"best-sample"``
         or ``"polish"`` (the local search on the model).
-    stage_costs : the model's predicted cost at each stage's point.
-    diagnostics : :class:`TrustDiagnostics`.
-    objective : ``"upper"`` or ``"mean"``: what chose ``params`` (``"mean"`` also where the model
+    stage_costs : dict, default=dict()
+        The model's predicted cost at each stage's point.
+    diagnostics : TrustDiagnostics or None, default=None
+        :class:`TrustDiagnostics`.
+    objective : str, default="mean"
+        ``"upper"`` or ``"mean"``: what chose ``params`` (``"mean"`` also where the model
         has no cost ensemble).
-    confidence : the upper bound's confidence level (``None`` for ``"mean"``).
-    predicted_std, upper_bound : the calibrated std of the predicted cost (mean over ``x0``) at
+    confidence : float or None, default=None
+        The upper bound's confidence level (``None`` for ``"mean"``).
+    predicted_std : float or None, default=None
+        The calibrated std of the predicted cost (mean over ``x0``) at
         ``params`` and ``predicted_cost + Phi^{-1}(confidence) predicted_std`` (``None`` for ``"mean"``).
-    rounds : tuple of :class:`~kncontrol.synthesis.rounds.RefinementRound`, one per round of
-        :func:`~kncontrol.refine_synthesis` (empty for one shot).
+    upper_bound : float or None, default=None
+        The calibrated std of the predicted cost (mean over ``x0``) at
+        ``params`` and ``predicted_cost + Phi^{-1}(confidence) predicted_std`` (``None`` for ``"mean"``).
     """
 
     params: np.ndarray
@@ -152,57 +176,78 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
 
     Parameters
     ----------
-    model : fitted :class:`~kncontrol.KoopmanNemytskii` (or any fitted model with
+    model : KoopmanNemytskii or InputStateKoopman
+        Fitted :class:`~kncontrol.KoopmanNemytskii` (or any fitted model with
         ``evaluate(cost, V, X0, family=...)``, e.g. an input–state operator).
-    family : the :class:`~kncontrol.PolicyFamily` to search.
-    cost : :class:`~kncontrol.QuadraticCost` (horizon, discount, Q, R, Qf).
-    x0 : (n_x0, n_states) initial states the cost is averaged over (the
+    family : PolicyFamily
+        The :class:`~kncontrol.PolicyFamily` to search.
+    cost : QuadraticCost
+        :class:`~kncontrol.QuadraticCost` (horizon, discount, Q, R, Qf).
+    x0 : array_like, shape (n_x0, n_states)
+        (n_x0, n_states) initial states the cost is averaged over (the
         paper: 50 random states in ``X``).
-    n_candidates : number of candidate policies (scrambled Sobol in the search box; with relift and
+    n_candidates : int or str, default="auto"
+        Number of candidate policies (scrambled Sobol in the search box; with relift and
         more than ``SCREEN_STATES`` initial states their costs are screened on a seeded subsample of
         the states, and the pool of stage points and best candidates is judged on all of them);
         ``"auto"``: 512 with the lifted recursion, 256 with relift (whose cost per policy
         is ``O(m)`` per state and step instead of the reduced recursion's shared ``O(|S|^2)``).
-    optimizer : ``"kernel-sos"`` (Rudi et al., parabola variant) or ``"best-sample"``.
-    seed : seed of the candidate sampler.
-    polish : ``"model"`` (a batched local trust-region search on the model's
+    optimizer : str, default="kernel-sos"
+        ``"kernel-sos"`` (Rudi et al., parabola variant) or ``"best-sample"``.
+    seed : int, default=0
+        Seed of the candidate sampler.
+    polish : bool, default="model"
+        ``"model"`` (a batched local trust-region search on the model's
         predicted cost, started at the optimiser's answer) or ``"none"``.
-    sos_options : keyword arguments for :func:`~kncontrol.kernel_sos_minimize`.
-    polish_evaluations : budget of model evaluations for the polish (``"auto"``: as ``n_candidates``).
-    polish_iterations : trust-region iterations of the polish (the radius halves
+    sos_options : dict or None, default=None
+        Keyword arguments for :func:`~kncontrol.kernel_sos_minimize`.
+    candidates : array_like or None, default=None
+        Optional explicit candidate array (overrides the sampler).
+    progress : bool, default=False
+        Show progress bars.
+    polish_evaluations : int or str, default="auto"
+        Budget of model evaluations for the polish (``"auto"``: as ``n_candidates``).
+    polish_iterations : int, default=8
+        Trust-region iterations of the polish (the radius halves
         each one); each evaluates ``polish_evaluations / polish_iterations``
         points, capped at ``4 n_terms + 8`` for the ``n_terms`` coefficients of a
         quadratic in the parameters and at least ``n_terms + 2``, rounded up to a
         power of two (Sobol balance).
-    candidates : optional explicit candidate array (overrides the sampler).
-    evaluate_options : extra keyword arguments for ``model.evaluate`` (e.g.
+    evaluate_options : dict or None, default=None
+        Extra keyword arguments for ``model.evaluate`` (e.g.
         ``{"formulation": "relift"}``).
-    restrict_to_data : search only the part of the family's box where the snapshots'
+    restrict_to_data : bool, default=True
+        Search only the part of the family's box where the snapshots'
         policies were sampled (a Koopman–Nemytskii model's ``input_box_``): outside it
         the policy kernel vanishes, the predicted successor falls to 0 and every policy
         looks cheap. When the box is cut, the result says so and a
         :class:`~kncontrol.TrustWarning` is raised.
-    objective : ``"upper"`` (default) or ``"mean"``. ``"mean"`` returns the minimiser of the predicted
+    validation : Snapshots or None, default=None
+        Optional held-out trajectory snapshots
+        (:func:`~kncontrol.sample_trajectories`) of this family: the median relative
+        error of the predicted horizon cost on their orbits is reported as
+        ``diagnostics.holdout_cost_error``. Default: the validation orbits given to
+        ``fit``, if any.
+    objective : str, default="upper"
+        ``"upper"`` (default) or ``"mean"``. ``"mean"`` returns the minimiser of the predicted
         cost (the paper's). ``"upper"`` then screens the stage points and the ``n_screen`` best
         candidates by the upper confidence bound ``J_hat + Phi^{-1}(confidence) std`` of their
         predicted cost (:meth:`~kncontrol.KoopmanNemytskii.evaluate` with ``return_std=True``, on the
         mean over ``x0``) and returns the smallest bound: a corner that looks cheap only because
         the data do not cover it loses to a supported policy. Models without a cost ensemble (the
         input–state operator, the sparse solver) use ``"mean"``, and the diagnostics say so.
-    confidence : float in (0.5, 1), default 0.9 — of the upper bound.
-    n_screen : int, default 32 — candidates (best by the mean) screened by the upper bound.
-    plant : optional — the plant (a :class:`~kncontrol.Plant`, or anything with ``step(x, a)``,
+    confidence : float in (0.5, 1), default=0.9
+        Of the upper bound.
+    n_screen : int, default=32
+        Candidates (best by the mean) screened by the upper bound.
+    plant : Plant or None, default=None
+        Optional — the plant (a :class:`~kncontrol.Plant`, or anything with ``step(x, a)``,
         ``x_bounds``, ``a_bounds``, ``n_states`` and ``n_actions``, such as a rig). The answer is then
         checked on it before it is returned: the law runs from every row of ``x0`` over the horizon
         (``n_x0 * horizon`` transitions), ``diagnostics.plant_cost`` and ``plant_cost_error`` record the
         measured cost and the prediction's error, and a :class:`~kncontrol.TrustWarning` fires when the
         error is above ``TRUST_LIMITS["holdout_cost_error"]``. The law itself is not changed
         (:func:`~kncontrol.refine_synthesis` chooses among laws the plant has run).
-    validation : optional held-out trajectory snapshots
-        (:func:`~kncontrol.sample_trajectories`) of this family: the median relative
-        error of the predicted horizon cost on their orbits is reported as
-        ``diagnostics.holdout_cost_error``. Default: the validation orbits given to
-        ``fit``, if any.
 
     Notes
     -----

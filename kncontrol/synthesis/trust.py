@@ -32,32 +32,47 @@ class TrustDiagnostics:
 
     Attributes
     ----------
-    formulation : str — the policy-evaluation formulation used (``"lifted"``, ``"relift"``).
-    relift_gap : float or None — ``|J_lifted(v*) - J_relift(v*)| / J_relift(v*)``: how much the
+    formulation : str
+        The policy-evaluation formulation used (``"lifted"``, ``"relift"``).
+    relift_gap : float or None
+        ``|J_lifted(v*) - J_relift(v*)| / J_relift(v*)``: how much the
         two predictors of the same model disagree at the answer.
-    spectral_radius : float or None — of the lifted closed-loop propagator at ``v*``
+    spectral_radius : float or None
+        Of the lifted closed-loop propagator at ``v*``
         (:meth:`~kncontrol.KoopmanNemytskii.spectral_radius`), where the lifted formulation was used
         (``None`` with relift, which does not run the lifted recursion, and for models without one).
-    in_support : bool — ``v*`` lies in the box the snapshots' policies were sampled in and
+    in_support : bool
+        ``v*`` lies in the box the snapshots' policies were sampled in and
         the policy kernel at ``v*`` sees at least ``n_params + 1`` samples.
-    holdout_cost_error : float or None — median ``|J_hat - J| / J`` of the horizon cost over
+    holdout_cost_error : float or None
+        Median ``|J_hat - J| / J`` of the horizon cost over
         held-out orbits (``validation`` of :func:`synthesize` or of ``fit``); ``None`` without them.
-    n_excluded : int — candidates whose predicted cost was non-finite or absurd.
-    search_box : ndarray (n_params, 2) — the box searched.
-    box_shrunk : bool — the family's box was cut to the data's policy box.
-    sos_failed_checks : tuple of str — the kernel-SoS checks that failed
+    n_excluded : int
+        Candidates whose predicted cost was non-finite or absurd.
+    search_box : ndarray (n_params, 2)
+        The box searched.
+    box_shrunk : bool
+        The family's box was cut to the data's policy box.
+    warnings : tuple of str, default=()
+        The reasons a :class:`~kncontrol.TrustWarning` was raised (empty: none).
+    sos_failed_checks : tuple of str — the kernel-SoS checks that failed, default=()
         (:attr:`~kncontrol.KernelSOSResult.failed_checks`); the parabola centre is then not a stage.
-    n_sos_outliers : int — candidate values kernel SoS left out above its outlier fence.
-    warnings : tuple of str — the reasons a :class:`~kncontrol.TrustWarning` was raised (empty: none).
-    remedies : tuple of str — what would fix each reason: more data where, longer validation
+    n_sos_outliers : int, default=0
+        Candidate values kernel SoS left out above its outlier fence.
+    remedies : tuple of str, default=()
+        What would fix each reason: more data where, longer validation
         orbits, a smaller box (one per distinct remedy).
-    std_calibrated : bool or None — the predicted std was calibrated on held-out orbits
+    std_calibrated : bool or None, default=None
+        The predicted std was calibrated on held-out orbits
         (``None``: no std, objective ``"mean"``).
-    unstable_share : float or None — share of the candidates whose predicted cost was non-finite or
+    unstable_share : float or None, default=None
+        Share of the candidates whose predicted cost was non-finite or
         absurd: the part of the box the model sees as diverging.
-    plant_cost : float or None — with ``synthesize(..., plant=...)``: the law's mean accumulated cost
+    plant_cost : float or None, default=None
+        With ``synthesize(..., plant=...)``: the law's mean accumulated cost
         from ``x0`` measured on the plant (``inf``: an orbit diverged); ``None`` without a plant.
-    plant_cost_error : float or None — ``|J_hat(v*) - plant_cost| / plant_cost``.
+    plant_cost_error : float or None, default=None
+        ``|J_hat(v*) - plant_cost| / plant_cost``.
     """
 
     formulation: str

@@ -46,6 +46,19 @@ class QuadraticCost:
 
     The terminal term is *not* discounted, as in the paper's eq. (cost-to-go).
 
+    Parameters
+    ----------
+    Q : ndarray
+        State weight, ``(n_states, n_states)``.
+    R : ndarray
+        Action weight, ``(n_actions, n_actions)``.
+    Qf : ndarray
+        Terminal state weight, ``(n_states, n_states)``.
+    horizon : int
+        Number of steps ``T``.
+    discount : float, default=1.0
+        Stage discount ``gamma``.
+
     Examples
     --------
     >>> c = QuadraticCost.create(n_states=2, n_actions=1, horizon=25, Qf=3.0)
@@ -63,6 +76,23 @@ class QuadraticCost:
     def create(cls, n_states: int, n_actions: int, Q=1.0, R=1.0, Qf=0.0, horizon: int = 25,
                discount: float = 1.0) -> "QuadraticCost":
         """Build with scalars standing for multiples of the identity; shapes and PSD are checked.
+
+        Parameters
+        ----------
+        n_states : int
+            Number of states.
+        n_actions : int
+            Number of actions.
+        Q : float or array_like, default=1.0
+            State weight (a scalar is that multiple of the identity).
+        R : float or array_like, default=1.0
+            Action weight (a scalar is that multiple of the identity).
+        Qf : float or array_like, default=0.0
+            Terminal weight (a scalar is that multiple of the identity).
+        horizon : int, default=25
+            Number of steps.
+        discount : float, default=1.0
+            Stage discount.
 
         Examples
         --------
@@ -98,6 +128,11 @@ class QuadraticCost:
         (the cost itself when ``steps`` reaches the horizon). What an orbit shorter than the horizon can be
         scored on.
 
+        Parameters
+        ----------
+        steps : int
+            Number of steps to keep.
+
         Examples
         --------
         >>> c = QuadraticCost.create(1, 1, Q=2.0, R=0.5, Qf=3.0, horizon=10)
@@ -119,6 +154,17 @@ class QuadraticCost:
         return self.R.shape[0]
 
     def check_dims(self, n_states: int, n_actions: int, where: str = "cost") -> None:
+        """Raise ``ValueError`` unless the cost is for ``n_states`` states and ``n_actions`` actions.
+
+        Parameters
+        ----------
+        n_states : int
+            Number of states of the model the cost is used with.
+        n_actions : int
+            Number of actions of that model.
+        where : str, default="cost"
+            Name of the cost in the message.
+        """
         if (self.n_states, self.n_actions) != (n_states, n_actions):
             raise ValueError(
                 f"{where}: the cost is for {self.n_states} states and {self.n_actions} actions; "
@@ -138,6 +184,13 @@ class QuadraticCost:
 
     def of_trajectory(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Cost of trajectories ``states (..., horizon+1, n_states)``, ``actions (..., horizon, n_actions)``.
+
+        Parameters
+        ----------
+        states : ndarray
+            States ``(..., horizon + 1, n_states)``.
+        actions : ndarray
+            Actions ``(..., horizon, n_actions)``.
 
         Examples
         --------

@@ -83,6 +83,19 @@ class Linearization:
 
     ``A``, ``B`` are the discrete-time Jacobians of ``F``; ``Ac``, ``Bc`` the
     continuous-time ones (``None`` for a discrete plant).
+
+    Parameters
+    ----------
+    A : ndarray
+        Discrete-time Jacobian ``dF/dx``, shape ``(n_states, n_states)``.
+    B : ndarray
+        Discrete-time Jacobian ``dF/da``, shape ``(n_states, n_actions)``.
+    dt : float
+        Sampling time.
+    Ac : ndarray or None, default=None
+        Continuous-time Jacobian ``d rhs/dx`` (``None`` for a discrete plant).
+    Bc : ndarray or None, default=None
+        Continuous-time Jacobian ``d rhs/da`` (``None`` for a discrete plant).
     """
 
     A: np.ndarray
@@ -109,6 +122,11 @@ class Linearization:
         """Return a python-control ``StateSpace`` with full state output.
 
         ``kind="discrete"`` (sampling time ``dt``) or ``"continuous"``.
+
+        Parameters
+        ----------
+        kind : str, default="discrete"
+            ``"discrete"`` or ``"continuous"``.
 
         Examples
         --------
@@ -147,11 +165,17 @@ class SimulationResult:
     Attributes
     ----------
     states : ndarray, shape (n_orbits, steps + 1, n_states)
+        The states of each orbit.
     actions : ndarray, shape (n_orbits, steps, n_actions)
+        The actions of each orbit.
     compute_times : ndarray, shape (n_orbits, steps)
         Wall time of each controller call, in seconds.
-    failures : int
+    dt : float
+        Sampling time.
+    failures : int, default=0
         Controller calls that raised (only with ``on_error="record"``).
+    messages : list, default=list()
+        The messages of failed controller calls.
     """
 
     states: np.ndarray
@@ -186,6 +210,13 @@ class SimulationResult:
     def stage_costs(self, Q=None, R=None) -> np.ndarray:
         """Stage costs ``x_t'Q x_t + a_t'R a_t`` for ``t = 0..steps-1``; shape (n_orbits, steps).
 
+        Parameters
+        ----------
+        Q : float, array_like or None, default=None
+            State weight (``None``: the identity).
+        R : float, array_like or None, default=None
+            Action weight (``None``: the identity).
+
         Examples
         --------
         >>> rng = np.random.default_rng(0)
@@ -212,6 +243,17 @@ class SimulationResult:
         state part of the stage cost at ``t = steps`` (the paper's table sums
         ``t = 0..50`` with 50 steps; the final action is the controller's
         answer at ``x_T``, added by :func:`comparisons.compare` itself).
+
+        Parameters
+        ----------
+        Q : float, array_like or None, default=None
+            State weight (``None``: the identity).
+        R : float, array_like or None, default=None
+            Action weight (``None``: the identity).
+        Qf : float, array_like or None, default=None
+            Terminal state weight (``None``: no terminal term).
+        include_final_stage : bool, default=False
+            Add the state part of the stage cost at ``t = steps``.
 
         Examples
         --------
@@ -243,6 +285,31 @@ class Plant:
     Build one with :meth:`continuous` or :meth:`discrete`. The equilibrium
     is at the origin: a plant with ``F(0, 0) != 0`` is rejected unless another
     equilibrium is declared, which is then shifted to the origin.
+
+    Parameters
+    ----------
+    F : casadi.Function
+        The discrete-time map ``x+ = F(x, a)``.
+    dt : float
+        Sampling time.
+    x_bounds : array_like, shape (n_states, 2)
+        State box, one ``(low, high)`` row per state.
+    a_bounds : array_like, shape (n_actions, 2)
+        Action box, one ``(low, high)`` row per action.
+    name : str
+        Name of the plant.
+    rhs : casadi.Function or None, default=None
+        The continuous-time vector field, if ``F`` discretises one.
+    integrator : str or None, default=None
+        The integrator of ``F`` (``"rk4"``, ...), if ``F`` discretises ``rhs``.
+    substeps : int, default=1
+        Integrator substeps per sampling interval.
+    equilibrium : tuple or None, default=None
+        ``(x_eq, a_eq)``: the equilibrium that was shifted to the origin, if any.
+    on_out_of_bounds : str, default="warn"
+        What :meth:`step` does with states outside ``x_bounds``: ``"warn"``, ``"error"`` or ``"ignore"``.
+    source : str, default=""
+        Where the model comes from (a reference), for the record.
 
     Examples
     --------
@@ -283,16 +350,34 @@ class Plant:
 
         Parameters
         ----------
-        x, a : casadi.SX column vectors of the state and action symbols.
-        rhs : casadi.SX expression of the vector field, same size as ``x``.
-        dt : sampling time (> 0).
-        x_bounds, a_bounds : sequences of ``(low, high)`` pairs (a single pair for 1-D).
-        integrator : ``"rk4"`` (fixed step, ``substeps`` per ``dt``) or ``"cvodes"``.
-        equilibrium : optional ``(x_eq, a_eq)`` to shift to the origin; the boxes
+        x : casadi.SX, casadi.MX or casadi.DM, shape (dim, 1)
+            Casadi.SX column vectors of the state and action symbols.
+        a : casadi.SX
+            Casadi.SX column vectors of the state and action symbols.
+        rhs : casadi.SX
+            Casadi.SX expression of the vector field, same size as ``x``.
+        dt : float
+            Sampling time (> 0).
+        x_bounds : array_like
+            Sequences of ``(low, high)`` pairs (a single pair for 1-D).
+        a_bounds : array_like
+            Action box, as ``x_bounds``.
+        name : str, default="plant"
+            Name of the plant.
+        integrator : str, default="rk4"
+            ``"rk4"`` (fixed step, ``substeps`` per ``dt``) or ``"cvodes"``.
+        substeps : int, default=1
+            Integrator substeps per sampling interval.
+        equilibrium : tuple or None, default=None
+            Optional ``(x_eq, a_eq)`` to shift to the origin; the boxes
             are given in the original coordinates and shifted with it.
-        tol : largest accepted ``|rhs(x_eq, a_eq)|`` at the equilibrium (a number >= 0).
-        on_out_of_bounds : ``"warn"``, ``"error"`` or ``"ignore"``: what :meth:`step`
+        tol : float, default=1e-09
+            Largest accepted ``|rhs(x_eq, a_eq)|`` at the equilibrium (a number >= 0).
+        on_out_of_bounds : str, default="warn"
+            ``"warn"``, ``"error"`` or ``"ignore"``: what :meth:`step`
             does with a state outside ``x_bounds``.
+        source : str, default=""
+            Where the model comes from (a reference), for the record.
 
         Examples
         --------
@@ -355,6 +440,31 @@ class Plant:
                  equilibrium=None, tol: float = 1e-9, on_out_of_bounds: str = "warn",
                  source: str = "") -> "Plant":
         """A discrete-time plant ``x+ = x_next(x, a)`` from CasADi symbols.
+
+        Parameters
+        ----------
+        x : casadi.SX
+            Column vector of the state symbols.
+        a : casadi.SX
+            Column vector of the action symbols.
+        x_next : casadi.SX
+            Expression of the successor state, same size as ``x``.
+        x_bounds : array_like
+            Sequence of ``(low, high)`` pairs (a single pair for 1-D).
+        a_bounds : array_like
+            Action box, as ``x_bounds``.
+        name : str, default="plant"
+            Name of the plant.
+        dt : float, default=1.0
+            Sampling time.
+        equilibrium : tuple or None, default=None
+            Optional ``(x_eq, a_eq)`` to shift to the origin, as in :meth:`continuous`.
+        tol : float, default=1e-09
+            Largest accepted ``|x_next(x_eq, a_eq) - x_eq|`` at the equilibrium.
+        on_out_of_bounds : str, default="warn"
+            ``"warn"``, ``"error"`` or ``"ignore"``, for states outside ``x_bounds``.
+        source : str, default=""
+            Where the model comes from (a reference), for the record.
 
         Examples
         --------
@@ -434,6 +544,15 @@ class Plant:
     def check_states(self, x: np.ndarray, name: str = "x", on_violation: str | None = None) -> None:
         """Check states against ``x_bounds``, per ``on_out_of_bounds`` (warn/error/ignore).
 
+        Parameters
+        ----------
+        x : ndarray
+            States, one per row.
+        name : str, default="x"
+            Name of the argument in messages.
+        on_violation : str or None, default=None
+            ``"warn"``, ``"error"`` or ``"ignore"``; ``None`` uses ``on_out_of_bounds``.
+
         Examples
         --------
         >>> from models import tank
@@ -453,6 +572,13 @@ class Plant:
         ``x`` has shape ``(n, n_states)`` or ``(n_states,)``; ``a`` has shape
         ``(n, n_actions)``, ``(n,)`` (one action each) or ``(n_actions,)``.
         Returns an array of the same rank as ``x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n, n_states) or (n_states,)
+            States.
+        a : array_like, shape (n, n_actions), (n,) or (n_actions,)
+            Actions.
 
         Examples
         --------
@@ -534,6 +660,11 @@ class Plant:
         ``a`` has shape ``(..., n_actions)`` (or ``(n,)`` or a scalar for one action); a new
         float array of the same shape comes back.
 
+        Parameters
+        ----------
+        a : array_like
+            Actions.
+
         Examples
         --------
         >>> from models import cstr
@@ -557,14 +688,21 @@ class Plant:
 
         Parameters
         ----------
-        x0 : (n_states,) or (n_orbits, n_states)
-        controller : a :class:`~kncontrol.Controller`, or any callable mapping a state
+        x0 : array_like, shape (n_states,) or (n_orbits, n_states)
+            Initial state(s).
+        controller : Callable
+            A :class:`~kncontrol.Controller`, or any callable mapping a state
             ``(n_states,)`` to an action. A Controller whose ``supports_batch`` is True is
             called once per step on the whole batch of orbits; a plain callable once per orbit.
-        steps : number of steps.
-        clip : saturate actions to ``a_bounds`` before applying them.
-        on_error : ``"raise"`` or ``"record"`` (hold the previous action,
+        steps : int
+            Number of steps.
+        clip : bool, default=True
+            Saturate actions to ``a_bounds`` before applying them.
+        on_error : str, default="raise"
+            ``"raise"`` or ``"record"`` (hold the previous action,
             count a failure and go on).
+        batch : bool or None, default=None
+            Call ``controller`` once per step on all orbits (``True``), or once per orbit and step (``False``); ``None`` decides from the controller.
 
         Examples
         --------
@@ -634,7 +772,15 @@ class Plant:
         return SimulationResult(states, actions, times, self.dt, failures, messages)
 
     def step_unchecked(self, X: np.ndarray, A: np.ndarray) -> np.ndarray:
-        """:meth:`step` without input checks, for inner loops on validated arrays."""
+        """:meth:`step` without input checks, for inner loops on validated arrays.
+
+        Parameters
+        ----------
+        X : ndarray
+            Validated states, ``(n, n_states)``.
+        A : ndarray
+            Validated actions, ``(n, n_actions)``.
+        """
         return np.asarray(self._mapped(X.shape[0])(X.T, A.T)).reshape(self.n_states, -1).T
 
     def to_do_mpc(self):
