@@ -19,8 +19,8 @@ For each of them the ``Parameters`` section must
   the default's ``repr`` (``default=inf``) or, for a dataclass field built by a factory, the
   factory's call (``default=dict()``, ``default=list()``).
 
-A dataclass may document its fields in an ``Attributes`` section instead (its fields are its
-constructor's parameters); they are then checked in the same way. A callable without parameters
+A dataclass or a named tuple may document its fields in an ``Attributes`` section instead (its
+fields are its constructor's parameters); they are then checked in the same way. A callable without parameters
 needs no ``Parameters`` section. There is no exemption table.
 """
 from __future__ import annotations
@@ -129,6 +129,12 @@ def _written_name(p: inspect.Parameter) -> str:
     return p.name
 
 
+def _is_record(obj) -> bool:
+    """A dataclass or a named tuple: its fields are its constructor's parameters."""
+    return inspect.isclass(obj) and (dataclasses.is_dataclass(obj) or
+                                     (issubclass(obj, tuple) and hasattr(obj, "_fields")))
+
+
 def _dataclass_factory(obj, name):
     if inspect.isclass(obj) and dataclasses.is_dataclass(obj):
         for f in dataclasses.fields(obj):
@@ -174,8 +180,8 @@ def check(obj) -> list[str]:
         except Exception as err:            # numpydoc raises ValueError or warns on bad sections
             return [f"numpydoc cannot parse the docstring: {err}"]
     section = doc["Parameters"]
-    if not section and inspect.isclass(obj) and dataclasses.is_dataclass(obj):
-        section = doc["Attributes"]           # a dataclass's fields are its constructor's parameters
+    if not section and _is_record(obj):
+        section = doc["Attributes"]           # a record's fields are its constructor's parameters
     entries = []
     for entry in section:
         for name in entry.name.split(","):

@@ -132,23 +132,23 @@ class KoopmanMPC(MPCController):
         InputStateKoopman (fitted)
     cost : QuadraticCost
         Stage ``Q``, ``R`` (positive definite), terminal ``Qf``, discount.
-    horizon : int, default=None
+    horizon : int or None, default=None
         Overrides ``cost.horizon``.
     formulation : {"lifted", "relift"}, default="lifted"
         The prediction model (see the module docstring).
     solver : {"sqp", "ipopt"}, default="sqp"
         ``"sqp"`` (Gauss–Newton SQP with OSQP) or ``"ipopt"``.
-    hessian : {"gauss-newton", "exact"}, default=None
+    hessian : {"gauss-newton", "exact"} or None, default=None
         SQP Hessian model (``"exact"``: lifted formulation only).
-    max_iter : int, default=None
+    max_iter : int or None, default=None
         SQP iterations per warm-started step: default 1 for ``"lifted"`` (a
         real-time iteration: one Gauss–Newton QP per sampling instant, from
         the shifted previous plan) and 50 for ``"relift"``. IPOPT: its
         iteration limit.
-    cold_max_iter : int, default=None
+    cold_max_iter : int or None, default=None
         SQP iterations on a cold start (first call after :meth:`reset`, or
         ``warm_start=False``); default 3 (lifted) or 50 (relift).
-    tol : float, default=None
+    tol : float or None, default=None
         SQP: stop when the QP step ``max |d|`` is below ``tol`` (default
         ``1e-6``); IPOPT: its ``tol`` (default ``1e-10``).
     warm_start : bool, default=True
@@ -157,18 +157,18 @@ class KoopmanMPC(MPCController):
     initial_guess : {"lqr", "zero"}, default="lqr"
         Cold-start actions: the LQR loop of the learned surrogate's
         linearisation at the origin, or zeros.
-    plant : Plant, default=None
+    plant : Plant or None, default=None
         Only its action box and ``dt`` are used; the prediction model is the
         learned one. Default box: the action box of the training data
         (``model.a_bounds``).
-    a_bounds : (n_actions, 2), default=None
+    a_bounds : array_like, shape (n_actions, 2), or None, default=None
         The action box; overrides ``plant``.
     blas_threads : int or None, default=1
         BLAS threads during an SQP solve (``None`` leaves them alone).
     fallback : {"shift", "lqr", "zero"}, default="shift"
         See :class:`MPCController`; the LQR fallback uses the learned
         surrogate's linearisation, not the plant's.
-    name : str, default=None
+    name : str or None, default=None
         Name of the controller.
     propagator : {"full", "reduced"}, default="full"
         ``"reduced"`` (lifted formulation, SQP only): the lifted recursion's empirical balanced

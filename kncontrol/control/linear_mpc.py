@@ -27,22 +27,20 @@ class LinearMPC(MPCController):
         (a learned surrogate's linearisation works too).
     cost : QuadraticCost
         ``Q``, ``R`` (positive definite), ``Qf`` and discount.
-    horizon : int, default=None
+    horizon : int or None, default=None
         Overrides ``cost.horizon``.
     state_constraints : bool, default=False
         Also impose ``plant.x_bounds`` on the predicted ``x_1..x_N`` (hard
         constraints: an infeasible QP is a failed solve).
     eps_abs : float, default=1e-08
-        OSQP tolerances; ``polish=True`` then makes the solution exact on
-        its active set.
+        OSQP's absolute tolerance.
     eps_rel : float, default=1e-08
-        OSQP tolerances; ``polish=True`` then makes the solution exact on
-        its active set.
+        OSQP's relative tolerance.
     polish : bool, default=True
-        OSQP's solution polishing.
+        OSQP's solution polishing, which makes the solution exact on its active set.
     max_iter : int, default=20000
         OSQP iterations.
-    osqp_options : dict, default=None
+    osqp_options : dict or None, default=None
         Further OSQP settings.
     fallback : {"shift", "lqr", "zero"}, default="shift"
         See :class:`MPCController`.

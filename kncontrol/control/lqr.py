@@ -81,13 +81,13 @@ def lqr(plant, Q=1.0, R=1.0, kind: str = "continuous", *, name: str | None = Non
     plant : Plant
         The plant, linearised at the origin.
     Q : array_like or float, default=1.0
-        Weights, see :func:`lqr_gain`.
+        State weight, see :func:`lqr_gain`.
     R : array_like or float, default=1.0
-        Weights, see :func:`lqr_gain`.
+        Action weight, see :func:`lqr_gain`.
     kind : {"continuous", "discrete"}, default="continuous"
         Continuous-time Riccati on ``(Ac, Bc)`` (the paper's LQR) or the
         discrete-time one on ``(A, B)``.
-    name : str, default=None
+    name : str or None, default=None
         Defaults to ``"lqr"`` (continuous) or ``"lqr-discrete"``.
 
     Returns

@@ -85,7 +85,7 @@ class MPCController:
     cost : QuadraticCost
         Stage weights ``Q``, ``R`` (``R`` positive definite), terminal ``Qf``
         and discount.
-    horizon : int, default=None
+    horizon : int or None, default=None
         Overrides ``cost.horizon``.
     fallback : {"shift", "lqr", "zero"}, default="shift"
         Action used when a solve fails. ``"shift"`` takes the next action of
@@ -95,7 +95,7 @@ class MPCController:
         takes the LQR action; ``"zero"`` the zero action.
     name : str, default="mpc"
         Name of the controller.
-    a_bounds : (n_actions, 2), default=None
+    a_bounds : array_like, shape (n_actions, 2), or None, default=None
         The action box; default ``model.a_bounds``.
 
     Attributes

@@ -78,11 +78,11 @@ class NonlinearMPC(MPCController):
     cost : QuadraticCost
         Stage ``Q``, ``R`` (``R`` positive definite), terminal ``Qf``,
         discount (the do-mpc backend needs ``discount = 1``).
-    horizon : int, default=None
+    horizon : int or None, default=None
         Overrides ``cost.horizon``.
     backend : {"casadi", "do-mpc"}, default="casadi"
         ``"casadi"`` (multiple shooting, SQP or IPOPT) or ``"do-mpc"`` (see the module docstring).
-    solver : {"sqp", "ipopt"}, default=None
+    solver : {"sqp", "ipopt"} or None, default=None
         CasADi backend only.
     state_constraints : bool, default=False
         Impose ``plant.x_bounds`` on the predicted states ``x_1..x_N`` (hard;
@@ -96,11 +96,11 @@ class NonlinearMPC(MPCController):
         depend on the start).
     tol : float, default=1e-08
         SQP: bound on the last step ``max |dz|``; IPOPT: its ``tol``.
-    max_iter : int, default=None
+    max_iter : int or None, default=None
         SQP iterations (default 50) or IPOPT iterations (IPOPT's default 3000).
     fallback : {"shift", "lqr", "zero"}, default="shift"
         Action when a solve fails (see :class:`MPCController`).
-    name : str, default=None
+    name : str or None, default=None
         Defaults to ``"nmpc-casadi"``, ``"nmpc-casadi-ipopt"`` or ``"nmpc-do-mpc"``.
     **options
         Backend options; anything else is a ``TypeError``.

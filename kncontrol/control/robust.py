@@ -384,17 +384,16 @@ def robustness(controller, plant_factory, nominal, cost, x0, *, perturb: float =
     Parameters
     ----------
     controller : callable
-        Callable ``controller(x) -> a`` (a :class:`~kncontrol.Controller`, an explicit law, an MPC)
-        Designed on the nominal plant; it is not changed.
-    plant_factory : callable ``plant_factory(theta) -> kncontrol.Plant``
-        The plant for a parameter vector (in the nominal plant's coordinates: its origin need not be an
+        ``controller(x) -> a`` (a :class:`~kncontrol.Controller`, an explicit law, an MPC),
+        designed on the nominal plant; it is not changed.
+    plant_factory : callable
+        ``plant_factory(theta) -> kncontrol.Plant``: the plant for a parameter vector (in the nominal plant's coordinates: its origin need not be an
         equilibrium of a perturbed plant).
-    nominal : array_like (n_params,)
+    nominal : array_like, shape (n_params,)
         The nominal parameters (finite).
     cost : QuadraticCost
-        Kncontrol.QuadraticCost
         Its ``Q`` and ``R`` weigh the orbits: ``sum_{t=0}^{steps} x_t'Q x_t + a_t'R a_t``.
-    x0 : array_like (n_orbits, n_states)
+    x0 : array_like, shape (n_orbits, n_states)
         The initial states (each plant runs every one).
     perturb : float in [0, 1), default=0.1
         Every parameter is scaled by its own factor uniform in ``[1 - perturb, 1 + perturb]``
@@ -403,7 +402,7 @@ def robustness(controller, plant_factory, nominal, cost, x0, *, perturb: float =
         Plants drawn.
     seed : int >= 0, default=0
         Seed of the parameter factors.
-    steps : int, default=None
+    steps : int or None, default=None
         Closed-loop steps per orbit (default: the cost's horizon).
     skew : float in [-1, 1], default=0.0
         The disk margin's skew (0: balanced).

@@ -35,7 +35,7 @@ class Orbit(NamedTuple):
     and ``index`` (the orbit number). :meth:`Snapshots.orbit_batch` stacks orbits
     along a new first axis.
 
-    Parameters
+    Attributes
     ----------
     x0 : ndarray
         Initial state(s), ``(n_states,)`` or ``(k, n_states)``.
@@ -64,17 +64,18 @@ class Snapshots:
     ----------
     x : ndarray, shape (n, n_states)
         States.
-    v : ndarray or None
-        (n, n_params) policy parameters, or ``None`` for open-loop data
-    a : ndarray
-        (n, n_actions) applied actions ``u(x | v)`` (or the sampled actions)
+    v : ndarray, shape (n, n_params), or None
+        Policy parameters, or ``None`` for open-loop data.
+    a : ndarray, shape (n, n_actions)
+        Applied actions ``u(x | v)`` (or the sampled actions).
     y : ndarray, shape (n, n_states)
         Successors.
-    kind : {"continuous", "discrete"}, default="closed-loop"
-        ``"closed-loop"`` or ``"open-loop"``
+    kind : {"closed-loop", "open-loop"}, default="closed-loop"
+        What the rows are: closed-loop snapshots ``(x, v, y)`` or open-loop ``(x, a, y)``.
     meta : dict, default=dict()
-        Provenance (plant, family, method, seed, integrator, clipping)
-    orbit : (n,) integer orbit index of each row, or ``None``. Set by, default=None
+        Provenance (plant, family, method, seed, integrator, clipping).
+    orbit : ndarray, shape (n,), or None, default=None
+        Integer orbit index of each row, or ``None``. Set by
         :func:`sample_trajectories`: the rows of one orbit are contiguous
         and consecutive in time (``y`` of a row is ``x`` of the next).
     family : PolicyFamily or None, default=None
@@ -466,13 +467,13 @@ class LazySnapshots(Snapshots):
         Actions.
     y : ndarray
         Successors.
-    kind : str, default="closed-loop"
-        ``"closed-loop"``, ``"open-loop"`` or ``"trajectories"``.
+    kind : {"closed-loop", "open-loop"}, default="closed-loop"
+        As :class:`Snapshots`.
     meta : dict, default=dict()
         How the data were drawn.
     orbit : ndarray or None, default=None
         Orbit number of each row, for trajectory data.
-    family : Any, default=None
+    family : PolicyFamily or None, default=None
         The policy family of closed-loop data.
     stored_hash : str, default=""
         The data hash stored with the data.
@@ -612,23 +613,23 @@ def sample_snapshots(plant, family, n: int, method: str = "uniform", seed: int |
     plant : Plant
         The plant.
     family : PolicyFamily
-        PolicyFamily (its ``n_states`` must match the plant's).
-    n : int >= 1
-        Number of snapshots.
-    method : {"auto", "batched", "reference"}, default="uniform"
-        ``"uniform"``, ``"sobol"``, ``"halton"`` or ``"grid"`` (``scipy.stats.qmc``).
-    seed : int, default=0
+        The policy family (its ``n_states`` must match the plant's).
+    n : int
+        Number of snapshots (>= 1).
+    method : {"uniform", "sobol", "halton", "grid"}, default="uniform"
+        How ``(x, v)`` is drawn (the quasi-random ones from ``scipy.stats.qmc``).
+    seed : int or None, default=0
         The same seed gives the same arrays.
     x_bounds : array_like or None, default=None
-        Optional sub-boxes; default the plant's and family's.
+        Sub-box of the states to sample (``None``: the plant's ``x_bounds``).
     v_bounds : array_like or None, default=None
-        Optional sub-boxes; default the plant's and family's.
+        Sub-box of the parameters to sample (``None``: the family's ``bounds``).
     clip : bool, default=True
         Saturate the actions to ``plant.a_bounds`` with :meth:`~kncontrol.Plant.clip_actions`
         before applying them, as :meth:`~kncontrol.Plant.simulate` does. ``Snapshots.a``
         holds the applied actions; ``meta`` records ``clip``, ``a_bounds`` and
         ``clipped`` (the number of rows whose action was changed).
-    out : path, default=None
+    out : path or None, default=None
         Write the snapshots to a zarr store there (:meth:`Snapshots.save` with ``format="zarr"``),
         ``chunk`` rows at a time, and return it opened (:class:`~kncontrol.data.snapshots.LazySnapshots`):
         no more than one chunk is held in memory. The rows are those of the in-memory call with the
@@ -728,9 +729,9 @@ def sample_trajectories(plant, family, n_orbits: int, steps: int, *, seed: int |
         Number of orbits (> 0).
     steps : int
         Steps per orbit (> 0).
-    seed : int, default=0
+    seed : int or None, default=0
         As for :func:`sample_snapshots` (the draw of ``(x0, v)``).
-    method : {"auto", "batched", "reference"}, default="uniform"
+    method : {"uniform", "sobol", "halton", "grid"}, default="uniform"
         As for :func:`sample_snapshots` (the draw of ``(x0, v)``).
     x_bounds : array_like or None, default=None
         Box of initial states (inside ``plant.x_bounds``; default that box).

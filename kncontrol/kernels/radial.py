@@ -212,7 +212,7 @@ class RadialKernel(KernelBase):
         ----------
         X : array_like, shape (n_X, dim)
             Points; shape ``(n,)`` is read as ``n`` points when ``dim`` is 1.
-        Y : array_like, shape (n_Y, dim), default=None
+        Y : array_like, shape (n_Y, dim) or None, default=None
             Second point set; defaults to ``X`` (the result is then exactly
             symmetric).
         sparse : bool or "auto", default=False
@@ -289,7 +289,7 @@ class RadialKernel(KernelBase):
         ----------
         x : casadi.SX, casadi.MX or casadi.DM, shape (dim, 1)
             The point (a row of length ``dim`` is accepted too).
-        centres : ndarray (n, dim) or CasADi matrix (n, dim)
+        centres : ndarray, shape (n, dim) or CasADi matrix (n, dim)
             A numpy array is embedded once as a DM constant; a symbolic matrix
             keeps the centres as an input of the expression.
 
@@ -323,7 +323,7 @@ class LinearRadialKernel(KernelBase):
 
     Parameters
     ----------
-    radial : RadialKernel, default=None
+    radial : RadialKernel or None, default=None
         The radial factor. Give either this or the keyword arguments.
     **radial_kwargs
         ``dim``, ``k``, ``scale`` for a new :class:`RadialKernel`.

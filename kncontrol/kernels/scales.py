@@ -88,7 +88,7 @@ def pairwise_distance_quantile(X, q: float, scale_weights=None, max_pairs: int =
         Points (``n >= 2``); shape ``(n,)`` is read as ``n`` scalars.
     q : float
         Quantile level in ``[0, 1]`` (``numpy.quantile``, linear interpolation).
-    scale_weights : float or array_like (dim,), default=None
+    scale_weights : float or array_like, shape (dim,) or None, default=None
         Relative per-coordinate length scales ``w``: coordinate ``c`` is divided
         by ``w[c]``. The result :math:`s` then makes ``RadialKernel(scale=s * w)``
         cut off at this quantile.

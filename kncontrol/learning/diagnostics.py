@@ -252,7 +252,7 @@ def lifted_spectral_radius(model, action=None) -> float:
     ----------
     model : PredictionModel
         Fitted InputStateKoopman
-    action : (n_actions,), default=None
+    action : array_like, shape (n_actions,), or None, default=None
         The constant action (default: zero).
 
     Examples

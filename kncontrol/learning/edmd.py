@@ -210,7 +210,7 @@ class KernelEDMD(ParamsMixin):
 
     Parameters
     ----------
-    state_kernel : RadialKernel or LinearRadialKernel, default=None
+    state_kernel : RadialKernel or LinearRadialKernel or None, default=None
         Kernel on states (default: linear–radial Wendland, ``k = 2``).
     input_kernel : RadialKernel or None, default=None
         Kernel on the second variable (default: radial Wendland, ``k = 2``).
@@ -218,7 +218,7 @@ class KernelEDMD(ParamsMixin):
         ``beta`` in :math:`\\Theta = (G + m \\beta I)^{-1}`, or ``"auto"``
         (chosen with the scales by leave-one-out error, relative to the mean
         Gram diagonal).
-    rank : None, default=None
+    rank : int or None, default=None
         ``None`` for the full estimate, or ``r``: a rank-``r`` compression of
         the multi-step propagator :math:`P = G_{XY}\\Theta`, from a rank-``r``
         pivoted-Cholesky (Nyström) factorisation of the state kernel on the
@@ -245,11 +245,13 @@ class KernelEDMD(ParamsMixin):
         Leave out snapshots at the origin (their successor is 0 under any policy).
     selection_subsample : int, default=600
         Rows the selection scores on (a seeded subsample).
-    seed : int, default=0
-        Seed of the subsample and of every random choice of the fit.
-    selection : str, default="auto"
-        The selection criterion (``"auto"``, ``"loo"``, ...).
-    solver : {"sqp", "ipopt"}, default="dense"
+    seed : int or None, default=0
+        Seed of the selection subsample.
+    selection : {"auto", "loo", "multistep"}, default="auto"
+        How scales and ridge are chosen: ``"loo"`` (leave-one-out one-step error),
+        ``"multistep"`` (multi-step error on the validation orbits given to ``fit``, which it
+        needs) or ``"auto"`` (multi-step when validation orbits are given, else leave-one-out).
+    solver : {"dense", "nystrom", "sparse", "auto"}, default="dense"
         ``"dense"`` (default: the ``m x m`` estimate above), ``"nystrom"``
         (:mod:`kncontrol.learning.nystrom`: ``n_centers`` centres chosen among the data by
         greedy pivoted Cholesky; ``O(m M^2)`` time, ``O(M^2)`` memory) or ``"auto"``

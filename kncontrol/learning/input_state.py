@@ -48,10 +48,10 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
 
     Parameters
     ----------
-    state_kernel : RadialKernel or LinearRadialKernel, default=None
-        Default: linear–radial Wendland (``k = 2``), whose predictions are
+    state_kernel : RadialKernel or LinearRadialKernel or None, default=None
+        Kernel on states; ``None``: linear–radial Wendland (``k = 2``), whose predictions are
         exactly 0 at ``x = 0`` for every action.
-    action_kernel : RadialKernel, default=None
+    action_kernel : RadialKernel or None, default=None
         Kernel on actions; default radial Wendland (``k = 2``).
     regularization : float or "auto", default="auto"
         ``beta`` in :math:`\Theta = (G + m\beta I)^{-1}`, or chosen by
@@ -73,7 +73,7 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
     selection_subsample : int, default=600
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
-    seed : int, default=0
+    seed : int or None, default=0
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
     selection : {"auto", "loo"}, default="auto"
         Leave-one-out one-step selection (open-loop data has no validation orbits).
@@ -84,17 +84,15 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         linear–radial one, for which it would be a zero row of the Gram
         matrix (``kappa(0, .) = 0``); ``True`` with a linear–radial kernel is
         an error.
-    solver : {"sqp", "ipopt"}, default="dense"
-        ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
+    solver : {"dense", "nystrom", "sparse", "auto"}, default="dense"
+        ``"dense"``, ``"nystrom"`` with ``n_centers`` centres,
         ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`; no
         ``P_`` or ``Theta_``, so no :meth:`to_casadi_lifted`), or ``"auto"``; see
         :class:`~kncontrol.learning.edmd.KernelEDMD`.
     n_centers : int or None, default=None
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
     n_neighbors : int, default=64
-        ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
-        ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`; no
-        ``P_`` or ``Theta_``, so no :meth:`to_casadi_lifted`), or ``"auto"``; see
+        Neighbours inside the kernels' support with ``solver="sparse"``; see
         :class:`~kncontrol.learning.edmd.KernelEDMD`.
 
     Attributes
@@ -385,12 +383,12 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
 
         Parameters
         ----------
-        x0 : (n, n_states) or (n_states,)
+        x0 : array_like, shape (n, n_states) or (n_states,)
             Initial states.
         actions : array_like
             (n, steps, n_actions) or (steps, n_actions), shared by all ``x0``
             (or one initial state shared by all sequences).
-        steps : int, default=None
+        steps : int or None, default=None
             If given, ``actions`` must hold exactly this many steps.
 
         Returns
@@ -555,10 +553,10 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         cost : QuadraticCost
             The accumulated cost to predict.
         V : array_like, shape (n_policies, n_params)
-            (n_policies, n_params) policy parameters (inside the family's box).
+            Policy parameters (inside the family's box).
         X0 : array_like, shape (n_x0, n_states)
-            (n_x0, n_states) initial states.
-        family : PolicyFamily, default=None
+            Initial states.
+        family : PolicyFamily or None, default=None
             Required (the operator itself knows no policies); ``n_states`` and
             ``n_actions`` must match the model.
         action_cost : {"plugin", "observable"} or None, default=None

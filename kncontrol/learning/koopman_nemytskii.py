@@ -35,14 +35,15 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
 
     Parameters
     ----------
-    state_kernel : RadialKernel or LinearRadialKernel, default=None
+    state_kernel : RadialKernel or LinearRadialKernel or None, default=None
         State kernel; default linear–radial Wendland (``k = 2``),
         which keeps every prediction exactly 0 at ``x = 0``.
     policy_kernel : RadialKernel or None, default=None
         Kernel on policy parameters; default radial Wendland (``k = 2``).
     regularization : float or "auto", default="auto"
         ``beta`` (the loss is ``1/m``-normalised), or ``"auto"``.
-    rank : ``None`` or ``r``: compress the multi-step propagator, default=None
+    rank : int or None, default=None
+        ``None`` (the full estimate) or ``r``: compress the multi-step propagator
         ``P = G_XY Theta`` to rank ``r`` through a pivoted-Cholesky (Nyström)
         factorisation of the state kernel, ``G_XY ~= Phi_X Phi_Y^T``, which makes
         policy evaluation an ``r x r`` recursion per policy.
@@ -60,20 +61,19 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
     selection_subsample : int, default=600
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
-    seed : int, default=0
+    seed : int or None, default=0
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
-    selection : {"auto", "loo"}, default="auto"
+    selection : {"auto", "loo", "multistep"}, default="auto"
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
-    solver : {"sqp", "ipopt"}, default="dense"
-        ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
+    solver : {"dense", "nystrom", "sparse", "auto"}, default="dense"
+        ``"dense"``, ``"nystrom"`` with ``n_centers`` centres,
         ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`), or
         ``"auto"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
     n_centers : int or None, default=None
         See :class:`~kncontrol.learning.edmd.KernelEDMD`.
     n_neighbors : int, default=64
-        ``"dense"`` (default), ``"nystrom"`` with ``n_centers`` centres,
-        ``"sparse"`` with radii for ``n_neighbors`` neighbours (:mod:`kncontrol.learning.sparse`), or
-        ``"auto"``; see :class:`~kncontrol.learning.edmd.KernelEDMD`.
+        Neighbours inside the kernels' support with ``solver="sparse"``; see
+        :class:`~kncontrol.learning.edmd.KernelEDMD`.
 
     Examples
     --------
@@ -110,13 +110,13 @@ class KoopmanNemytskii(PolicyEvaluation, KernelEDMD):
         ----------
         snapshots : Snapshots
             Closed-loop data ``(x, v, y)``, e.g. from :func:`~kncontrol.sample_snapshots`.
-        family : PolicyFamily, default=None
+        family : PolicyFamily or None, default=None
             The family the snapshots were sampled with. Default: ``snapshots.family``
             (set by the samplers), so :meth:`evaluate` need not be told again.
-        validation : Snapshots, default=None
+        validation : Snapshots or None, default=None
             Held-out closed-loop orbits (:func:`~kncontrol.sample_trajectories`) for
             multi-step model selection (see ``selection``).
-        dask : str or distributed.Client, default=None
+        dask : str or distributed.Client or None, default=None
             For lazy snapshots (:meth:`~kncontrol.Snapshots.open` of a zarr store, ``solver="nystrom"``):
             run the pass over their chunks on this dask cluster (a scheduler address, or a client).
             Default: the active ``distributed.Client`` if there is one, else in this process, one

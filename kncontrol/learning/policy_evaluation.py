@@ -74,10 +74,10 @@ class PolicyEvaluation:
         cost : QuadraticCost
             The accumulated cost to predict.
         V : array_like, shape (n_policies, n_params)
-            (n_policies, n_params) policy parameters (inside the family's box).
+            Policy parameters (inside the family's box).
         X0 : array_like, shape (n_x0, n_states)
-            (n_x0, n_states) initial states.
-        family : PolicyFamily, default=None
+            Initial states.
+        family : PolicyFamily or None, default=None
             The policy family (default: the one given to ``fit``).
         action_cost : {"plugin", "observable"} or None, default=None
             How ``r(u(x_t))`` is read for ``t >= 1``:

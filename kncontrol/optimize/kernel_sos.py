@@ -179,10 +179,10 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
 
     Parameters
     ----------
-    points : array_like (n, dim)
+    points : array_like, shape (n, dim)
         Sample locations ``u_j`` (shape ``(n,)`` for ``dim = 1``); distinct,
         ``n >= dim + 1``.
-    values : array_like (n,)
+    values : array_like, shape (n,)
         ``J(u_j)``. NaN and inf values are left out of the solve (counted
         in ``n_nonfinite``); at least ``max(dim + 1, 2)`` must be finite.
     kernel : object, callable or None, default=None
@@ -220,14 +220,14 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         ``success = False`` and a warning.
     max_iter : int, default=300
         Maximum Newton steps per solve.
-    tol : float, default=None
+    tol : float or None, default=None
         Stop when the squared Newton decrement :math:`\delta^\top H \delta \le`
         ``tol`` (normalised units). Default ``1e-14 * t``, well inside the
         quadratic-convergence region (the primal residual is then at rounding
         level); with the default the solve also stops, converged, once the
         decrement is below ``1e-6 * t`` and rounding keeps it from falling.
         ``tol = eps`` (i.e. ``t n``) is newton-sos's criterion.
-    bounds : array_like (dim, 2), default=None
+    bounds : array_like, shape (dim, 2) or None, default=None
         Box of the parameters (default: bounding box of ``points``); the
         points must lie in it, ``z`` is checked against it and the polish
         stays in it.

@@ -65,7 +65,7 @@ def default_kernel_scale(points, quantile: float = SCALE_QUANTILE,
         The sample points.
     quantile : float, default=0.5
         Quantile level in ``(0, 1]``.
-    min_neighbours : int, default=None
+    min_neighbours : int or None, default=None
         Minimum neighbour count per support (capped at ``n - 1``).
 
     Returns
@@ -130,7 +130,7 @@ def estimate_nu(points, values, fraction: float = NU_FRACTION, radius: float | N
         The sampled values.
     fraction : float, default=0.5
         Safety fraction in ``(0, 1]``; default ``NU_FRACTION = 0.5``.
-    radius : float, default=None
+    radius : float or None, default=None
         :math:`\rho`; default ``NU_RADIUS_FACTOR`` times the mean nearest-neighbour distance.
 
     Returns

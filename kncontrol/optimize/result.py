@@ -87,35 +87,32 @@ class KernelSOSResult:
         the origin of the coordinates; the bound on the samples is
         ``minimum``. Samples left out (non-finite, above the fence) are
         bounded by nothing.
-    minimizer : ndarray (dim,) or None
+    minimizer : ndarray, shape (dim,), or None
         The best estimate of the minimiser (``minimizer_source`` says which):
         ``polished_minimizer`` when the polish ran and its interpolant value
         is at most the interpolant's value at ``sos_centre`` (or there is no
         ``sos_centre``), else ``sos_centre``; ``None`` when neither exists
         (``nu = 0`` and ``polish=False``). Neither is checked against the
         sampled function: the caller should evaluate it.
-    sos_centre : ndarray (dim,) or None
+    sos_centre : ndarray, shape (dim,), or None
         Parabola centre ``z = sum_j alpha_j u_j`` of eq. (rudi.2) (``nu > 0``),
         the point the checks behind ``success`` are about; ``None`` for ``nu = 0``.
-    polished_minimizer : ndarray (dim,), float, or None
+    polished_minimizer : ndarray, shape (dim,), or None
         Local minimum (within ``bounds``) of a kernel interpolant of the
         samples the solver used, started from ``sos_centre`` (or
         ``dual_mean``) and from the best sample, and the interpolant's value
         there (not a value of the sampled function, and not checked against
         it: the caller should evaluate it); ``None`` with ``polish=False``.
-    polished_minimum : ndarray (dim,), float, or None
-        Local minimum (within ``bounds``) of a kernel interpolant of the
-        samples the solver used, started from ``sos_centre`` (or
-        ``dual_mean``) and from the best sample, and the interpolant's value
-        there (not a value of the sampled function, and not checked against
-        it: the caller should evaluate it); ``None`` with ``polish=False``.
+    polished_minimum : float or None
+        The interpolant's value at ``polished_minimizer`` (not a value of the sampled
+        function); ``None`` with ``polish=False``.
     nu0_minimum : float
         ``c`` of eq. (rudi) (``nu = 0``), which is always solved first; the
         reference of the ``nu`` checks. Equals ``minimum`` when ``nu = 0``.
-    alpha : ndarray (n,)
+    alpha : ndarray, shape (n,)
         Dual solution of the final solve (sums to 1, not sign constrained),
         one weight per row of ``points`` (the samples with finite values).
-    dual_mean : ndarray (dim,)
+    dual_mean : ndarray, shape (dim,)
         ``sum_j alpha_j u_j`` for every ``nu`` (equals ``sos_centre`` when ``nu > 0``).
     nu : float
         Curvature used (caller's units: value per squared point unit).
@@ -144,27 +141,20 @@ class KernelSOSResult:
         :math:`\\max_j |f_j - c - \\tfrac{\\nu}{2}|u_j|^2 + \\nu u_j^\\top z - \\Phi_j^\\top B \\Phi_j|`
         with :math:`B = t M(\\alpha)^{-1}`.
     lam : float
-        Regularisation, barrier precision, stopping tolerance (normalised units)
-        and barrier weight ``t = eps / n`` (normalised units).
+        Regularisation ``lambda``.
     eps : float
-        Regularisation, barrier precision, stopping tolerance (normalised units)
-        and barrier weight ``t = eps / n`` (normalised units).
+        Barrier precision.
     tol : float
-        Regularisation, barrier precision, stopping tolerance (normalised units)
-        and barrier weight ``t = eps / n`` (normalised units).
+        Stopping tolerance on the squared Newton decrement (normalised units).
     t : float
-        Regularisation, barrier precision, stopping tolerance (normalised units)
-        and barrier weight ``t = eps / n`` (normalised units).
+        Barrier weight ``t = eps / n`` (normalised units).
     value_offset : float
         The solver saw ``(values - value_offset) / value_scale``:
         ``value_offset`` is the smallest finite value and ``value_scale`` the
         range of the values the solver used (at most ``outlier_level - min f``),
         both 0 and 1 with ``normalize=False``.
     value_scale : float
-        The solver saw ``(values - value_offset) / value_scale``:
-        ``value_offset`` is the smallest finite value and ``value_scale`` the
-        range of the values the solver used (at most ``outlier_level - min f``),
-        both 0 and 1 with ``normalize=False``.
+        See ``value_offset``.
     kernel : object or callable
         The kernel used (the default :class:`~kncontrol.kernels.RadialKernel` included).
     kernel_scale : float or None
@@ -175,30 +165,27 @@ class KernelSOSResult:
         Number of kernel features (``n`` unless truncated).
     kernel_condition : float
         Estimated 1-norm condition number of ``K`` (``inf`` if it is singular).
-    sample_minimum : float, ndarray
-        Best sample (among the finite values), for reference.
-    sample_minimizer : float, ndarray
-        Best sample (among the finite values), for reference.
+    sample_minimum : float
+        Best sampled value (among the finite values), for reference.
+    sample_minimizer : ndarray, shape (dim,)
+        The point of ``sample_minimum``.
     bounds : ndarray, shape (dim, 2)
         The search box.
     time_s : float
         Wall time of the whole call.
-    points : ndarray, default=None
+    points : ndarray or None, default=None
         The samples the solver used: the rows with finite values at or below
         ``outlier_level`` (used by :meth:`certificate`).
-    values : ndarray, default=None
-        The samples the solver used: the rows with finite values at or below
-        ``outlier_level`` (used by :meth:`certificate`).
+    values : ndarray or None, default=None
+        Their values.
     certificate_ok : bool, default=False
         ``primal_residual <= lam * value_scale``.
     z_in_bounds : bool or None, default=None
-        The checks on ``sos_centre`` (above); ``None`` when there is none
-        (``nu = 0``), and ``z_not_worse`` also when the interpolant could
-        not be factorised.
+        Check on ``sos_centre`` (above): ``z`` lies in ``bounds``; ``None`` when there is no
+        ``sos_centre`` (``nu = 0``).
     basin_ok : bool or None, default=None
-        The checks on ``sos_centre`` (above); ``None`` when there is none
-        (``nu = 0``), and ``z_not_worse`` also when the interpolant could
-        not be factorised.
+        Check on ``sos_centre`` (above): the ``nu`` checks passed; ``None`` when there is no
+        ``sos_centre``.
     z_interpolant_value : float or None, default=None
         The kernel interpolant at ``z`` (clipped to ``bounds``).
     z_value_vs_best_sample : float or None, default=None
@@ -208,9 +195,9 @@ class KernelSOSResult:
         Threshold of ``z_not_worse``: ``1e-3 * value_spread`` (the range
         scale if the spread is 0).
     z_not_worse : bool or None, default=None
-        The checks on ``sos_centre`` (above); ``None`` when there is none
-        (``nu = 0``), and ``z_not_worse`` also when the interpolant could
-        not be factorised.
+        Check on ``sos_centre`` (above): the interpolant at ``z`` is at most ``z_tolerance``
+        above the best sample value; ``None``
+        when there is no ``sos_centre``, or when the interpolant could not be factorised.
     polish_start : str or None, default=None
         Which start gave ``polished_minimizer``: ``"sos_centre"`` (``z``),
         ``"dual_mean"`` (``nu = 0``) or ``"best_sample"``.
@@ -218,12 +205,10 @@ class KernelSOSResult:
         ``"polish"``, ``"sos_centre"`` or ``None`` (no ``minimizer``).
     n_input : int, default=0
         Rows of ``points`` given.
-    n_nonfinite : int, ndarray of int, default=0
-        Samples whose value was NaN or inf, left out of the solve (indices
-        into the input rows).
-    nonfinite_index : int, ndarray of int, default=None
-        Samples whose value was NaN or inf, left out of the solve (indices
-        into the input rows).
+    n_nonfinite : int, default=0
+        How many samples had a NaN or inf value (left out of the solve).
+    nonfinite_index : ndarray of int or None, default=None
+        Which (indices into the input rows).
     outlier_fence : float or None, default=None
         The fence multiple ``k`` used (``None``: no fence).
     outlier_level : float, default=inf
@@ -235,12 +220,10 @@ class KernelSOSResult:
         10-90% range if the IQR is 0 (``spread_rule`` says which).
     spread_rule : str, default=""
         Which spread ``value_spread`` is: the interquartile range or the 10-90% range.
-    n_outliers : int, ndarray of int, default=0
-        How many samples were above the fence, and which (indices into the
-        input rows).
-    outlier_index : int, ndarray of int, default=None
-        How many samples were above the fence, and which (indices into the
-        input rows).
+    n_outliers : int, default=0
+        How many samples were above the fence.
+    outlier_index : ndarray of int or None, default=None
+        Which (indices into the input rows).
     """
 
     minimum: float
@@ -408,9 +391,9 @@ class KernelSOSResult:
 
         Returns
         -------
-        Phi : ndarray (r, n)
-        B : ndarray (r, r)
-        residual : ndarray (n,)
+        Phi : ndarray, shape (r, n)
+        B : ndarray, shape (r, r)
+        residual : ndarray, shape (n,)
             ``values - lower_bound - nu/2 |u|^2 + nu u^T z - diag(Phi^T B Phi)``
             (caller's units; ``z = 0`` terms vanish for ``nu = 0``).
 

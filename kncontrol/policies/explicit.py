@@ -69,7 +69,7 @@ class ExplicitController:
         The policy family ``u(x | v)``.
     params : array_like, shape (n_params,)
         The fixed parameters ``v`` (inside ``family.bounds``); kept read-only.
-    name : str, default=None
+    name : str or None, default=None
         Name of the law (defaults to the family's name).
     metadata : dict or None, default=None
         Free-form information kept with the law (and in :meth:`save`'s file).

@@ -23,17 +23,17 @@ class PolicyFamily:
     Parameters
     ----------
     x : casadi.SX
-        Casadi.SX column vectors of state and parameter symbols.
+        Column vector of the state symbols.
     v : casadi.SX
-        Casadi.SX column vectors of state and parameter symbols.
+        Column vector of the parameter symbols.
     expr : casadi.SX
-        Casadi.SX expression of the action (scalar or column).
-    bounds : array_like (dim, 2)
+        Expression of the action (scalar or column).
+    bounds : array_like, shape (n_params, 2)
         The parameter box ``V`` as ``(low, high)`` pairs.
     name : str, default="policy"
         A label used in tables and files.
     saturation : array_like or None, default=None
-        Optional action box; if given, ``u`` is clipped to it
+        Action box; if given, ``u`` is clipped to it
         (with ``fmin``/``fmax``, which keep CasADi derivatives finite).
 
     Examples
@@ -95,12 +95,12 @@ class PolicyFamily:
         ----------
         n_states : int
             Number of states.
-        bounds : array_like (dim, 2)
+        bounds : array_like, shape (n_actions * n_states, 2)
             The gain box, ``n_actions * n_states`` pairs in the order of ``v``.
         name : str, default="linear"
             Name of the family.
         saturation : array_like or None, default=None
-            Optional action box.
+            Action box the law is clipped to (``None``: no clipping).
         n_actions : int, default=1
             Number of actions (rows of ``K``).
 
@@ -137,8 +137,7 @@ class PolicyFamily:
 
         Parameters
         ----------
-        K0 : array_like
-            Array_like, shape (n_actions, n_states), or (n_states,) for one action
+        K0 : array_like, shape (n_actions, n_states), or (n_states,) for one action
             The centre gain in the convention ``a = K0 x`` (python-control's
             ``lqr``/``dlqr`` gain *negated*).
         width : float or array_like shaped like ``K0``
@@ -212,7 +211,7 @@ class PolicyFamily:
         name : str, default="dictionary"
             Name of the family.
         saturation : array_like or None, default=None
-            Optional action box the law is clipped to.
+            Action box the law is clipped to (``None``: no clipping).
 
         Examples
         --------

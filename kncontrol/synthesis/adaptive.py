@@ -65,7 +65,7 @@ def check_states(X0, n):
     Returns
     -------
     rows : ndarray of int (n,)
-    weights : ndarray (n,) — the share of ``X0``'s rows nearest each (sums to 1).
+    weights : ndarray, shape (n,) — the share of ``X0``'s rows nearest each (sums to 1).
 
     Examples
     --------

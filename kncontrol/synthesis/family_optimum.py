@@ -47,7 +47,7 @@ class FamilyOptimum:
 
     Attributes
     ----------
-    params : ndarray (n_params,)
+    params : ndarray, shape (n_params,)
         The best parameters found, inside the family's box.
     cost : float
         ``J(params)``: the mean true closed-loop cost over the initial states.
@@ -56,9 +56,9 @@ class FamilyOptimum:
         initial states); a value with its gradient counts as two.
     n_rollouts : int
         ``n_evaluations * n_x0``: single-orbit rollouts of the horizon.
-    starts : ndarray (n_starts, n_params)
+    starts : ndarray, shape (n_starts, n_params)
         The starting points of the local runs, in the order they ran.
-    start_costs : ndarray (n_starts,)
+    start_costs : ndarray, shape (n_starts,)
         The best cost each local run reached (``inf`` if it never ran).
     success : bool
         The local run that gave ``params`` stopped on its convergence test.
@@ -71,11 +71,11 @@ class FamilyOptimum:
     n_screened : int
         Sobol points screened (besides the box centre and any ``extra_starts``).
     budget : int
-        The arguments the search ran with.
+        The ``budget`` the search ran with.
     seed : int
-        The arguments the search ran with.
+        The ``seed`` the search ran with.
     n_x0 : int
-        The arguments the search ran with.
+        Number of initial states the cost was averaged over.
     """
 
     params: np.ndarray
@@ -290,7 +290,7 @@ def best_in_family(plant, family, cost, x0, *, budget: int = 2000, seed: int = 0
         The policies ``u(x | v)``, ``v`` in ``family.bounds``.
     cost : QuadraticCost
         The accumulated cost; its horizon is the rollout length.
-    x0 : array_like (n_x0, n_states)
+    x0 : array_like, shape (n_x0, n_states)
         Initial states, inside ``plant.x_bounds``.
     budget : int, default=2000
         Maximum number of closed-loop cost evaluations, each a rollout of the
@@ -313,7 +313,7 @@ def best_in_family(plant, family, cost, x0, *, budget: int = 2000, seed: int = 0
         (Powell uses it as its relative ``ftol``).
     clip : bool, default=True
         Saturate actions to ``plant.a_bounds`` before applying them.
-    extra_starts : array_like (k, n_params), default=None
+    extra_starts : array_like, shape (k, n_params) or None, default=None
         More starting points (e.g. a synthesised ``v*``), inside the box.
     **kwargs
         No keyword is accepted: an unknown one raises ``TypeError``.

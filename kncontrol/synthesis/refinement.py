@@ -68,9 +68,9 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
     family : PolicyFamily
         The policy family to search.
     cost : QuadraticCost
-        QuadraticCost (its horizon is the synthesis horizon).
-    x0 : (n, n_states) or (n_states,)
-        (n_x0, n_states) synthesis states (and the states the incumbent is run from).
+        The cost (its horizon is the synthesis horizon).
+    x0 : array_like, shape (n_x0, n_states)
+        Synthesis states (and the states the incumbent is run from).
     rounds : int or None, default=None
         Refinement rounds after round 0 (``0``: one-shot synthesis). ``None`` (default): 3 without
         ``budget``; with it, as many trust-region rounds (0 to 4) as the budget pays for, each a check
@@ -81,10 +81,10 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
         Seed of every round's sampler (round ``r`` uses ``seed + r``) and of the synthesis.
     shrink : float, default=0.5
         Factor in ``(0, 1)`` of the trust region.
-    model : PredictionModel, default=None
+    model : KoopmanNemytskii or None, default=None
         An unfitted estimator used as the template of every round (default
         ``KoopmanNemytskii()``); it is cloned, never fitted itself.
-    budget : int, default=None
+    budget : int or None, default=None
         See above; at least a few hundred.
     progress : bool or None, default=None
         A progress bar over the rounds (``None``: when stderr is a terminal).

@@ -35,7 +35,7 @@ class CheckedLaw(_FieldDict):
 
     Attributes
     ----------
-    params : ndarray (n_params,)
+    params : ndarray, shape (n_params,)
     label : str — ``"centre"`` (the family box's centre) or ``"round r"`` (that round's answer).
     measured_cost : float — its accumulated cost on the plant from the check states, weighted by the share of
         ``x0`` each stands for (``inf``: diverged).
@@ -62,18 +62,18 @@ class RefinementRound(_FieldDict):
     Attributes
     ----------
     round : int — 0 for the space-filling round.
-    params : ndarray (n_params,) — the round's synthesised law.
+    params : ndarray, shape (n_params,) — the round's synthesised law.
     predicted_cost : float — its predicted cost.
     true_cost : float or None — its cost measured on the plant (``None``: a budgeted round whose answer
         repeated a checked law, or that the budget could not pay to check).
     n_snapshots : int — plant transitions spent so far (with ``budget``: every transition; else the snapshots).
-    box : ndarray (n_params, 2) — the policy box the round searched.
+    box : ndarray, shape (n_params, 2) — the policy box the round searched.
     stage : str — the synthesis stage that won (:attr:`~kncontrol.SynthesisResult.stage`).
     upper_bound, predicted_std : float or None — of the round's synthesis.
     trust_warnings : tuple of str — the round's synthesis warnings.
     checked : tuple of :class:`CheckedLaw` — on the last round of a budgeted refinement: every law the plant ran.
-    check_states : ndarray (n_check, n_states) or None — the states the checks ran from (last budgeted round).
-    check_weights : ndarray (n_check,) or None — the share of ``x0`` each check state stands for: a check's
+    check_states : ndarray, shape (n_check, n_states) or None — the states the checks ran from (last budgeted round).
+    check_weights : ndarray, shape (n_check,) or None — the share of ``x0`` each check state stands for: a check's
         measured cost is the weighted sum of its costs from the check states.
     chosen_by : str or None — ``"corrected"`` or ``"measured"``: what ranked the checked laws (last budgeted round).
     """

@@ -46,16 +46,16 @@ class SynthesisResult:
 
     Attributes
     ----------
-    params : ndarray (n_params,)
+    params : ndarray, shape (n_params,)
         The synthesised ``v*`` (after the polish, if any).
     predicted_cost : float
         The model's predicted cost at ``params``.
     controller : ExplicitController
         ``x -> u(x | v*)``.
-    candidates : sequence of float
-        The sampled policies and their predicted costs.
-    candidate_costs : ndarray
-        The sampled policies and their predicted costs.
+    candidates : ndarray, shape (n_candidates, n_params)
+        The sampled policies.
+    candidate_costs : ndarray, shape (n_candidates,)
+        Their predicted costs.
     optimizer_result : object
         The :class:`~kncontrol.optimize.KernelSOSResult` (or ``None``).
     sos_params : ndarray
@@ -65,9 +65,9 @@ class SynthesisResult:
     polish : str
         The polish that ran (``"model"`` or ``"none"``).
     seconds : dict, default=dict()
-        Wall-clock seconds of each stage.
+        Wall-clock seconds of the steps of the synthesis, by name (``"total"`` included).
     rounds : tuple, default=()
-        Tuple of :class:`~kncontrol.synthesis.rounds.RefinementRound`, one per round of
+        The :class:`~kncontrol.synthesis.rounds.RefinementRound`, one per round of
         :func:`~kncontrol.refine_synthesis` (empty for one shot).
     stage : str, default="best-sample"
         Which stage produced ``params``: ``"kernel-sos"`` (the parabola centre),
@@ -77,17 +77,16 @@ class SynthesisResult:
         The model's predicted cost at each stage's point.
     diagnostics : TrustDiagnostics or None, default=None
         :class:`TrustDiagnostics`.
-    objective : str, default="mean"
-        ``"upper"`` or ``"mean"``: what chose ``params`` (``"mean"`` also where the model
+    objective : {"upper", "mean"}, default="mean"
+        What chose ``params`` (``"mean"`` also where the model
         has no cost ensemble).
     confidence : float or None, default=None
         The upper bound's confidence level (``None`` for ``"mean"``).
     predicted_std : float or None, default=None
-        The calibrated std of the predicted cost (mean over ``x0``) at
-        ``params`` and ``predicted_cost + Phi^{-1}(confidence) predicted_std`` (``None`` for ``"mean"``).
+        The calibrated std of the predicted cost (mean over ``x0``) at ``params``
+        (``None`` for ``"mean"``).
     upper_bound : float or None, default=None
-        The calibrated std of the predicted cost (mean over ``x0``) at
-        ``params`` and ``predicted_cost + Phi^{-1}(confidence) predicted_std`` (``None`` for ``"mean"``).
+        ``predicted_cost + Phi^{-1}(confidence) predicted_std`` (``None`` for ``"mean"``).
     """
 
     params: np.ndarray
@@ -177,14 +176,14 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     Parameters
     ----------
     model : KoopmanNemytskii or InputStateKoopman
-        Fitted :class:`~kncontrol.KoopmanNemytskii` (or any fitted model with
+        A fitted :class:`~kncontrol.KoopmanNemytskii` (or any fitted model with
         ``evaluate(cost, V, X0, family=...)``, e.g. an input–state operator).
     family : PolicyFamily
-        The :class:`~kncontrol.PolicyFamily` to search.
+        The policy family to search.
     cost : QuadraticCost
-        :class:`~kncontrol.QuadraticCost` (horizon, discount, Q, R, Qf).
+        The cost (horizon, discount, Q, R, Qf).
     x0 : array_like, shape (n_x0, n_states)
-        (n_x0, n_states) initial states the cost is averaged over (the
+        Initial states the cost is averaged over (the
         paper: 50 random states in ``X``).
     n_candidates : int or str, default="auto"
         Number of candidate policies (scrambled Sobol in the search box; with relift and
@@ -192,17 +191,17 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
         the states, and the pool of stage points and best candidates is judged on all of them);
         ``"auto"``: 512 with the lifted recursion, 256 with relift (whose cost per policy
         is ``O(m)`` per state and step instead of the reduced recursion's shared ``O(|S|^2)``).
-    optimizer : str, default="kernel-sos"
+    optimizer : {"kernel-sos", "best-sample"}, default="kernel-sos"
         ``"kernel-sos"`` (Rudi et al., parabola variant) or ``"best-sample"``.
-    seed : int, default=0
+    seed : int or None, default=0
         Seed of the candidate sampler.
-    polish : bool, default="model"
+    polish : {"model", "none"}, default="model"
         ``"model"`` (a batched local trust-region search on the model's
         predicted cost, started at the optimiser's answer) or ``"none"``.
     sos_options : dict or None, default=None
         Keyword arguments for :func:`~kncontrol.kernel_sos_minimize`.
     candidates : array_like or None, default=None
-        Optional explicit candidate array (overrides the sampler).
+        Explicit candidates ``(n, n_params)``, which replace the sampler's.
     progress : bool, default=False
         Show progress bars.
     polish_evaluations : int or str, default="auto"
@@ -223,25 +222,25 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
         looks cheap. When the box is cut, the result says so and a
         :class:`~kncontrol.TrustWarning` is raised.
     validation : Snapshots or None, default=None
-        Optional held-out trajectory snapshots
+        Held-out trajectory snapshots
         (:func:`~kncontrol.sample_trajectories`) of this family: the median relative
         error of the predicted horizon cost on their orbits is reported as
         ``diagnostics.holdout_cost_error``. Default: the validation orbits given to
         ``fit``, if any.
-    objective : str, default="upper"
-        ``"upper"`` (default) or ``"mean"``. ``"mean"`` returns the minimiser of the predicted
+    objective : {"upper", "mean"}, default="upper"
+        ``"mean"`` returns the minimiser of the predicted
         cost (the paper's). ``"upper"`` then screens the stage points and the ``n_screen`` best
         candidates by the upper confidence bound ``J_hat + Phi^{-1}(confidence) std`` of their
         predicted cost (:meth:`~kncontrol.KoopmanNemytskii.evaluate` with ``return_std=True``, on the
         mean over ``x0``) and returns the smallest bound: a corner that looks cheap only because
         the data do not cover it loses to a supported policy. Models without a cost ensemble (the
         input–state operator, the sparse solver) use ``"mean"``, and the diagnostics say so.
-    confidence : float in (0.5, 1), default=0.9
-        Of the upper bound.
+    confidence : float, default=0.9
+        Confidence level of the upper bound, in ``(0.5, 1)``.
     n_screen : int, default=32
         Candidates (best by the mean) screened by the upper bound.
     plant : Plant or None, default=None
-        Optional — the plant (a :class:`~kncontrol.Plant`, or anything with ``step(x, a)``,
+        The plant (a :class:`~kncontrol.Plant`, or anything with ``step(x, a)``,
         ``x_bounds``, ``a_bounds``, ``n_states`` and ``n_actions``, such as a rig). The answer is then
         checked on it before it is returned: the law runs from every row of ``x0`` over the horizon
         (``n_x0 * horizon`` transitions), ``diagnostics.plant_cost`` and ``plant_cost_error`` record the

@@ -49,7 +49,7 @@ class TrustDiagnostics:
         held-out orbits (``validation`` of :func:`synthesize` or of ``fit``); ``None`` without them.
     n_excluded : int
         Candidates whose predicted cost was non-finite or absurd.
-    search_box : ndarray (n_params, 2)
+    search_box : ndarray, shape (n_params, 2)
         The box searched.
     box_shrunk : bool
         The family's box was cut to the data's policy box.

@@ -350,16 +350,16 @@ class Plant:
 
         Parameters
         ----------
-        x : casadi.SX, casadi.MX or casadi.DM, shape (dim, 1)
-            Casadi.SX column vectors of the state and action symbols.
+        x : casadi.SX
+            Column vector of the state symbols.
         a : casadi.SX
-            Casadi.SX column vectors of the state and action symbols.
+            Column vector of the action symbols.
         rhs : casadi.SX
-            Casadi.SX expression of the vector field, same size as ``x``.
+            Expression of the vector field, same size as ``x``.
         dt : float
             Sampling time (> 0).
         x_bounds : array_like
-            Sequences of ``(low, high)`` pairs (a single pair for 1-D).
+            State box: a sequence of ``(low, high)`` pairs (a single pair for 1-D).
         a_bounds : array_like
             Action box, as ``x_bounds``.
         name : str, default="plant"
@@ -369,7 +369,7 @@ class Plant:
         substeps : int, default=1
             Integrator substeps per sampling interval.
         equilibrium : tuple or None, default=None
-            Optional ``(x_eq, a_eq)`` to shift to the origin; the boxes
+            ``(x_eq, a_eq)`` to shift to the origin; the boxes
             are given in the original coordinates and shifted with it.
         tol : float, default=1e-09
             Largest accepted ``|rhs(x_eq, a_eq)|`` at the equilibrium (a number >= 0).
@@ -458,7 +458,7 @@ class Plant:
         dt : float, default=1.0
             Sampling time.
         equilibrium : tuple or None, default=None
-            Optional ``(x_eq, a_eq)`` to shift to the origin, as in :meth:`continuous`.
+            ``(x_eq, a_eq)`` to shift to the origin, as in :meth:`continuous`.
         tol : float, default=1e-09
             Largest accepted ``|x_next(x_eq, a_eq) - x_eq|`` at the equilibrium.
         on_out_of_bounds : str, default="warn"
@@ -690,7 +690,7 @@ class Plant:
         ----------
         x0 : array_like, shape (n_states,) or (n_orbits, n_states)
             Initial state(s).
-        controller : Callable
+        controller : callable
             A :class:`~kncontrol.Controller`, or any callable mapping a state
             ``(n_states,)`` to an action. A Controller whose ``supports_batch`` is True is
             called once per step on the whole batch of orbits; a plain callable once per orbit.
