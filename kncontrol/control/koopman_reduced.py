@@ -6,8 +6,8 @@ The lifted recursion of :class:`~kncontrol.InputStateKoopman` is a bilinear syst
 .. math:: b_{t+1} = P\,(k_A(a_t) \circ b_t), \qquad x_{t+1} = C\,(k_A(a_t) \circ b_t),
    \qquad b_0 = k_X(x),
 
-and every step of the full model multiplies the dense ``m x m`` propagator ``P`` (84% of a
-solve's time at ``m = 1000``). Its coefficients after the first step lie in the range of ``P``,
+and every step of the full model multiplies the dense ``m x m`` propagator ``P``, which takes most
+of a solve's time (docs/performance.md, "Koopman MPC"). Its coefficients after the first step lie in the range of ``P``,
 and only the part of them that the predicted states can see matters. Balanced truncation keeps
 exactly the directions that are both reached and seen:
 

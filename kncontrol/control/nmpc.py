@@ -170,7 +170,7 @@ class NonlinearMPC(MPCController):
         #: the solver back end; ``engine.solve(x, warm_start)`` returns a SolveOutcome
         self.engine = _ENGINES[key](self, **options)
         # the LQR gain of cold starts and plan padding, solved now: otherwise the first control
-        # call pays for importing python-control and the Riccati solve (about 2 s); if the
+        # call pays for importing python-control and the Riccati solve; if the
         # linearisation has none, lqr_action falls back to zeros (lqr_note says why)
         try:
             self.lqr_gain

@@ -28,10 +28,10 @@ from kncontrol.kernels.wendland import Wendland, wendland_profile
 __all__ = ["RadialKernel", "LinearRadialKernel"]
 
 # Dense Gram matrices are built in row blocks of at most this many entries. Small
-# blocks keep the temporaries (512 KiB each) in cache and on the heap: blocks of 4M
-# entries went through fresh mmap'd pages every time, and their page faults made a
-# 6400 x 2000 Gram 8x slower (2.8 s against 0.33 s on this project's 2-core machines).
-# Every entry is computed by the same operations whatever the block size.
+# blocks keep the temporaries (512 KiB each) in cache and on the heap: large blocks go
+# through fresh mmap'd pages every time, and their page faults slow the Gram down several
+# times (docs/performance.md, "Policy evaluation"). Every entry is computed by the same
+# operations whatever the block size.
 _BLOCK_ELEMENTS = 1 << 16
 
 

@@ -263,7 +263,7 @@ class KernelEDMD(ParamsMixin):
         over ``scale_factors`` extended by 2x and 4x its largest factor: the leave-one-out
         optimum often lies beyond it (wide, low-rank kernels), where the ``m x m`` Gram is too
         ill-conditioned for a stable lifted recursion but the pivoted-Cholesky centres keep the
-        Nyström system well posed (CSTR: factor 32, and 10x lower cost errors at ``M = 1000``).
+        Nyström system well posed (the CSTR's figures: ``docs/performance.md``, "Large m").
         ``"sparse"`` (:mod:`kncontrol.learning.sparse`): compactly supported kernels with radii for
         ``n_neighbors``, a sparse Gram and a sparse Cholesky (CHOLMOD, from the ``sparse`` extra) or
         conjugate gradients; the ridge by a 10% hold-out; relift is its evaluation path.

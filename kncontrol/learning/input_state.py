@@ -134,8 +134,8 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         "action_kernel": [None, RadialKernel],
         "add_equilibrium": [None, "boolean"],
         # No rank-r option: the composed recursion of evaluate() cannot share a
-        # per-policy matrix, and a compressed P is amplified by |C| (measured
-        # 10-30 % cost errors on the CSTR at r = 100-300), so only the full model is offered.
+        # per-policy matrix, and a compressed P is amplified by |C| (the cost errors
+        # this gave: docs/concepts/kernel-edmd.md, "Rank"), so only the full model is offered.
         "rank": [None],
         # no validation orbits for open-loop data, so no multi-step selection
         "selection": [Options(("auto", "loo"))],

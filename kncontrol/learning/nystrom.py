@@ -65,14 +65,13 @@ CANDIDATES_PER_CENTER = 10
 #: the ``solver`` options of the kernel-EDMD estimators
 SOLVERS = ("dense", "nystrom", "sparse", "auto")
 #: solver="auto" uses the Nyström estimate above this many samples (the dense fit is O(m^3) time and
-#: O(m^2) memory: 29 s and 1.9 GB at m = 5000; see comparisons/benchmarks/scale.py)
+#: O(m^2) memory; timings: docs/performance.md, "Large m", and comparisons/benchmarks/scale.py)
 AUTO_NYSTROM_ABOVE = 5000
 #: centres when n_centers is None (fit O(m M^2), evaluation O(M^2) per policy and step)
 DEFAULT_N_CENTERS = 1000
-#: solver="nystrom" also searches 2x, 4x, 8x and 16x the largest scale factor (see KernelEDMD, ``solver``).
-#: Quadruple tank (8 gains), m = 10^4: with 2 doublings the policy radius stopped at 21.4 and the
-#: cost error was 1.95e-3 (dense: 1.2e-3); with 4 the search reaches 85.7 and the error is 1.09e-3
-#: (m = 10^5: 1.26e-3 -> 8.3e-4). The CSTR's choice is inside the old range and does not move.
+#: solver="nystrom" also searches 2x, 4x, 8x and 16x the largest scale factor (see KernelEDMD, ``solver``):
+#: the leave-one-out optimum of a wide, low-rank kernel can lie beyond two doublings (the quadruple
+#: tank's figures before and after: docs/performance.md, "Large m").
 NYSTROM_EXTRA_DOUBLINGS = 4
 
 
@@ -238,9 +237,8 @@ def select_centers(X, W, kx, kw, n_centers: int, method: str = "greedy", n_candi
     n_candidates : int, optional
         Size of the seeded candidate subsample the factorisation runs on (default
         ``min(m, max(CANDIDATES_PER_CENTER M, 4000))``); the cost is ``O(n_candidates M^2)``.
-        Greedy pivots from a pool of ``4 M`` gave 3x larger lifted cost errors than from ``10 M``
-        on the CSTR (``m = 10^5``, ``M = 1000``: ``3.8e-5`` against ``1.2e-5``; ``20 M`` and ``40 M``
-        gave ``1.2e-5`` too).
+        A smaller pool gives worse centres and larger lifted cost errors, a larger one no better
+        (the pool sizes compared: ``docs/performance.md``, "Large m").
     seed : int
         Seeds the candidate subsample and the random pivots.
 

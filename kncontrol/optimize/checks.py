@@ -12,8 +12,8 @@ from scipy.spatial import cKDTree
 __all__ = ["BASIN_TOL", "GAP_TOL", "Z_TOL", "descend", "in_box", "nu_check"]
 
 #: nu check: the parabola's vertex value may lie at most this share of the value
-#: range below the nu = 0 bound (compliant nu gave < 0.003 on the test functions,
-#: twice the curvature bound typically 0.02-0.2).
+#: range below the nu = 0 bound (between what a compliant nu and twice the curvature
+#: bound gave on the test functions: docs/concepts/kernel-sos.md).
 GAP_TOL = 0.01
 #: nu check: end of the nearest-neighbour descent from z may exceed the best
 #: sample value by this share of the value range and still count as its basin.

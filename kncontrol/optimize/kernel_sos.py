@@ -51,8 +51,8 @@ The step is the damped Newton step :math:`1 / (1 + \sqrt{\delta^\top H
 
 Order of solves: eq. (rudi) (``nu = 0``) first, from :math:`\alpha = 1/n`;
 its bound :math:`c_0` is the reference of the checks below and its
-:math:`\alpha` the warm start of eq. (rudi.2) (5-20 extra steps, instead of
-2-3 times as many from scratch).
+:math:`\alpha` the warm start of eq. (rudi.2), which then needs fewer Newton steps than from
+scratch.
 
 Choice of ``nu`` (``nu=None``): eq. (rudi.2) needs
 :math:`J(u) - J^\star \ge \tfrac{\nu}{2}|u - u^\star|^2` on the whole box;
@@ -62,11 +62,9 @@ takes half of it. After the solve, three checks decide whether ``z`` is in
 the basin of the best sample: ``z`` inside ``bounds``; the vertex value
 :math:`m` at most 1% of the value range below :math:`c_0`; and descent on
 the nearest-neighbour graph of the samples from ``z`` ending at the best
-sample. If a check fails, ``nu`` is divided by 4 (up to 3 times, then 0).
-On the test functions of tests/test_kernel_sos.py the secant estimate was
-within 0.5-1.1x of the true bound, ``z`` was accurate up to about the
-bound and degraded quickly beyond it (twice the bound: errors of 10-20% of
-the box width), which the checks flag. After the final solve one more
+sample. If a check fails, ``nu`` is divided by 4 (up to 3 times, then 0):
+``z`` is accurate up to about the true curvature bound and degrades quickly
+beyond it, which the checks flag. After the final solve one more
 check compares ``z`` with the best sample on a kernel interpolant of the
 samples (``z_not_worse``); it is reported, and enters ``success``, but does
 not change ``nu``. What ``success`` claims is spelled out in
@@ -81,18 +79,11 @@ Values (robust handling, before the solve):
    IQR) are left out too (``n_outliers``, ``outlier_level``). A value that
    far out (an unstable candidate policy, say) carries no information on
    where the minimum is, but scaled by the raw range it flattens every
-   other value: one value of 1e4 among values of order 1 made ``lam``
-   effectively 1e4 times larger and, with ``success=True``, moved the
-   polished minimiser of a 2-D quadratic 45% of the box width away. Only the
+   other value (in effect it raises ``lam`` by the same factor). Only the
    upper tail is cut: low values are candidate minima. Why leave them out
    rather than clip them to the fence: a lone sample set to the fence is a
    spike that the certificate must reproduce exactly (the constraints are
-   equalities), and its trace cost pulls ``c`` down. For the tilted double
-   well of the Examples (81 points, true minimum -0.305), one sample of 1e4
-   clipped to the fence gave ``c`` between -17 and -25 and a Newton solve
-   that needed 370-500 steps; left out, ``c = -0.3067`` in 20-30 steps. On
-   the CSTR candidate costs (12-17% unstable candidates, contiguous) both
-   gave parabola centres of about the same regret;
+   equalities), and its trace cost pulls ``c`` down;
 3. with ``normalize=True`` (the default) the remaining values are mapped to
    :math:`(f - \min f) / (\max f - \min f)`, so that ``lam``, ``eps`` and
    ``tol`` are relative to their range (at most :math:`Q_3 - \min f +
@@ -104,16 +95,15 @@ At least ``max(dim + 1, 2)`` samples must remain, else a ``ValueError``
 naming ``values``.
 
 Why ``k = 10`` and not Tukey's 3: the fence is there to stop far-out values
-from flattening the others, not to trim legitimate tails. Smooth test
-functions have long ones ((max - Q3)/IQR: 8.4 for the Forrester function on
-128 points, 2-3.3 for the other test functions and for quadratics and
-quartics in 2-4 dimensions), and with ``k = 10`` none of them loses a sample,
-so results on such data are those of the plain range scaling; candidate
-costs of unstable CSTR policies lie up to 1e6 IQR out. ``k = 3`` left 2-13
-samples out of three of the test functions and 50 of 512 CSTR 2-parameter
-candidates; it did no harm there (the parabola centre's regret on the CSTR
-candidates was 1.5-5x smaller than with ``k = 10``), so it is a reasonable
-choice too, but it changes the answer on ordinary data.
+from flattening the others, not to trim legitimate tails. Smooth functions
+have long upper tails, which ``k = 10`` leaves whole, so that results on such
+data are those of the plain range scaling, while the costs of unstable
+policies lie orders of magnitude further out; ``k = 3`` is a reasonable choice
+too, but it changes the answer on ordinary data.
+
+The measurements behind these rules (the warm start, the secant estimate of
+``nu``, the outlier fence and its ``k``) are on the docs page
+``docs/concepts/kernel-sos.md`` ("What the defaults rest on").
 
 Points are centred internally (the problem is translation invariant).
 
@@ -198,10 +188,9 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         distance, capped at the diameter of the points, with the smallest
         leave-one-out error of a kernel interpolant of the values
         (:func:`kncontrol.kernels.scales.loo_scale_search`, ridge ``1e-8``). On
-        smooth objectives it picks wider supports and a more accurate ``z``
-        (2-D, 256 Sobol points: mean ``z`` error 0.2-0.7% instead of 1.6-2.4%
-        of the box width); on strongly oscillating ones the median rule was
-        safer. A number is used as the radius.
+        smooth objectives it picks wider supports and a more accurate ``z``; on
+        strongly oscillating ones the median rule is safer (figures:
+        ``docs/concepts/kernel-sos.md``). A number is used as the radius.
     lam : float, default=0.001
         Trace penalty :math:`\lambda > 0` (typically 1e-3..1e-2); the
         certificate is :math:`O(\lambda)`-accurate. Relative to the value
@@ -250,12 +239,11 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
     blas_threads : int or None, default=1
         Limit the BLAS thread pool to this many threads during the call
         (``threadpoolctl``, restored on return; no limit if it is not
-        installed). ``None`` keeps the process's setting. The default 1 is a
-        measured choice: every Newton step is a handful of mid-size BLAS and
-        LAPACK calls, and on the 2-core development machine shared with other
-        jobs the 2-thread pool made the solve 3 to 30 times slower (n = 512:
-        3.3 s with 1 thread, 8 to 140 s with 2), while an idle machine gains
-        at most about 1.6x from the second core.
+        installed). ``None`` keeps the process's setting. Why 1: every Newton
+        step is a handful of mid-size BLAS and LAPACK calls, which a
+        multi-threaded pool slows down a great deal on a machine shared with
+        other jobs and speeds up little on an idle one (timings:
+        ``docs/performance.md``, "Kernel sum-of-squares").
     outlier_fence : float >= 0 or None, default=10.0
         Fence multiple ``k``: samples with values above ``Q3 + k * IQR`` of
         the finite values are left out of the solve (see the module

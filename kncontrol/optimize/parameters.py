@@ -51,11 +51,9 @@ def default_kernel_scale(points, quantile: float = SCALE_QUANTILE,
     :math:`J - c = \langle \varphi, A \varphi \rangle` couples only samples
     within a support radius, and on multimodal test functions in 1–3
     dimensions (tests/test_kernel_sos.py) the parabola centre and the
-    polished minimiser got steadily more accurate as the support grew from
-    a few nearest-neighbour distances to this width (e.g. for a 2-D bowl
-    with 300 Sobol points the minimiser error fell from 1.4% to 0.2% of the
-    box width between the 0.1- and the 0.5-quantile), while the Newton
-    iteration count did not grow. Wider supports make ``K`` more
+    polished minimiser get steadily more accurate as the support grows from
+    a few nearest-neighbour distances to this width, while the Newton
+    iteration count does not grow (figures: ``docs/concepts/kernel-sos.md``). Wider supports make ``K`` more
     ill-conditioned; ``linalg="auto"`` then switches to pivoted-Cholesky
     features.
 

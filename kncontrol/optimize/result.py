@@ -47,10 +47,9 @@ class KernelSOSResult:
     Nothing more. ``success`` does not certify that ``z`` or ``minimum`` are
     close to the minimiser or the minimum of the function that was sampled:
     all checks use the samples and models of them. ``z_not_worse`` is only
-    as good as the interpolant: on the 4-D test function of
-    tests/test_kernel_sos.py (512 Sobol points, seed 2, default kernel
-    scale) it passed a ``z`` whose true value was 20% above the best
-    sample's, the interpolant putting it 0.007 below (tolerance 0.001).
+    as good as the interpolant: where the interpolant is wrong at ``z`` it
+    can pass a ``z`` whose true value is well above the best sample's (an
+    example is on the docs page ``docs/concepts/kernel-sos.md``).
     A minimum on the boundary of the box (outside the theorem's
     assumptions) is not detected either. With ``nu = 0`` there is no
     parabola centre, and ``success`` only means ``converged`` and

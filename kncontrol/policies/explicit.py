@@ -41,7 +41,7 @@ FORMAT = "kncontrol.explicit-controller/1"
 
 _F64 = np.dtype(np.float64)
 _EVALUATORS = ("auto", "casadi")
-# one Python translation per family, made on its first fixed() (~0.2 ms), weakly held: it goes with the family
+# one Python translation per family, made on its first fixed(), weakly held: it goes with the family
 _TRANSLATIONS = weakref.WeakKeyDictionary()
 
 
@@ -200,7 +200,7 @@ class ExplicitController:
         """One finite float64 state ``(n_states,)`` through a zero-copy buffered call of :meth:`to_casadi`."""
         if self._buffered is None:
             # the Function's argument and result live in two numpy arrays (Function.buffer):
-            # no DM conversion, about 8x faster than a DM call
+            # no DM conversion, which a DM call pays on every call
             xs = ca.SX.sym("x", self.n_states)
             dense = ca.Function("dense", [xs], [ca.densify(self.to_casadi()(xs))])
             buf, run = dense.buffer()

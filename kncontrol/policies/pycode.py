@@ -33,10 +33,9 @@ import numpy as np
 
 __all__ = ["MAX_INSTRUCTIONS", "SUPPORTED_OPS", "PythonLaw", "python_law"]
 
-#: Laws with more CasADi instructions than this are evaluated by CasADi. An instruction
-#: costs ~15-25 ns in Python; a buffered CasADi call costs a few µs almost regardless of
-#: size: on linear laws the two meet near 300 instructions (4 µs at 150, 6.7 µs at 300,
-#: one-state calls, one BLAS thread, a loaded 2-core machine), so this keeps a margin.
+#: Laws with more CasADi instructions than this are evaluated by CasADi. The Python translation's
+#: time grows with the number of instructions, a buffered CasADi call's hardly at all; the limit
+#: sits below where the two meet, with a margin (timings: docs/performance.md, "Controller evaluation").
 MAX_INSTRUCTIONS = 200
 
 

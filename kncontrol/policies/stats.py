@@ -24,9 +24,9 @@ class LawStats(ControllerStats):
     protocol are built when they are read.
 
     Why counters: a record dict per call (:meth:`ControllerStats.record`) costs
-    1–1.5 µs, more than the law itself on one state (its Python translation, about
-    1 µs); a counter costs ~0.1 µs, and timing adds two ``perf_counter`` calls and an
-    append (~20% of the one-state call). Callers that need times measure them around
+    more than the law itself on one state, a counter a small fraction of it, and
+    timing adds two ``perf_counter`` calls and an append (timings:
+    ``docs/performance.md``, "Controller evaluation"). Callers that need times measure them around
     the call anyway (:meth:`kncontrol.Plant.simulate` does), hence the default
     ``record_times=False``: then ``time_s`` is ``nan`` and :attr:`median_time_s` is ``nan``.
 
