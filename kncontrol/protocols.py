@@ -202,6 +202,7 @@ class Controller(Protocol):
         x : array_like, shape (n_states,)
             The state (a controller with ``supports_batch`` also takes ``(n, n_states)``).
         """
+        ...
 
     def reset(self) -> None: ...
 
@@ -242,6 +243,7 @@ class PredictionModel(Protocol):
         a : array_like, shape (n_actions,) or (n, n_actions)
             Action(s), one per state.
         """
+        ...
 
     def linearize(self): ...
 
@@ -340,6 +342,7 @@ class CostModel(Protocol):
         **options
             The model's further keywords (``formulation``, ``batch_size``, ...).
         """
+        ...
 
     def resolve_formulation(self, horizon: int) -> str:
         """The formulation ``evaluate(formulation="auto")`` runs at that horizon.
@@ -349,6 +352,7 @@ class CostModel(Protocol):
         horizon : int
             The cost horizon.
         """
+        ...
 
     def support_count(self, v):
         """How many snapshots the policy kernel sees at ``v`` (``None``: no policy kernel).
@@ -358,6 +362,7 @@ class CostModel(Protocol):
         v : array_like, shape (n_params,)
             Policy parameters.
         """
+        ...
 
     def spectral_radius(self, v):
         """The lifted propagator's spectral radius for ``v`` (``None``: not defined for the model).
@@ -367,6 +372,7 @@ class CostModel(Protocol):
         v : array_like, shape (n_params,)
             Policy parameters.
         """
+        ...
 
 
 #: The members of :class:`CostModel`, for a check on the class (``isinstance`` on a runtime protocol reads

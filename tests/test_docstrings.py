@@ -17,11 +17,12 @@ For each of them the ``Parameters`` section must
   the signature's default (``default=0``, ``default="auto"``, ``default=None``,
   ``default=(0.5, 1.0)``), or, for a default that has no literal (``inf``, a dataclass factory),
   the default's ``repr`` (``default=inf``) or, for a dataclass field built by a factory, the
-  factory's call (``default=dict()``, ``default=list()``).
+  factory's call (``default=dict()``, ``default=list()``);
+* when the type lists the choices (``{"auto", "dense"}``), include the default among them.
 
 A dataclass or a named tuple may document its fields in an ``Attributes`` section instead (its
-fields are its constructor's parameters); they are then checked in the same way. A callable without parameters
-needs no ``Parameters`` section. There is no exemption table.
+fields are its constructor's parameters); they are then checked in the same way. A callable
+without parameters needs no ``Parameters`` section. There is no exemption table.
 """
 from __future__ import annotations
 
@@ -208,7 +209,22 @@ def check(obj) -> list[str]:
             problems.append(f"{name}: default {p.default!r} is not written (`{name} : type, default=...`)")
         elif not default_matches(m["value"], p.default, _dataclass_factory(obj, p.name)):
             problems.append(f"{name}: docstring says default={m['value']}, the signature has {p.default!r}")
+        choices = _choices(base)
+        if choices is not None and p.default is not p.empty and p.default is not None \
+                and p.default not in choices:
+            problems.append(f"{name}: the default {p.default!r} is not among the choices {base}")
     return problems
+
+
+def _choices(typ: str):
+    """The literals of a ``{"a", "b"}`` type (``None`` if the type does not start with one)."""
+    m = re.match(r"^\{(.*?)\}", typ)
+    if m is None:
+        return None
+    try:
+        return ast.literal_eval(f"[{m[1]}]")
+    except (ValueError, SyntaxError):
+        return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,6 +297,7 @@ def test_planted_good_docstring_passes():
     ("out : str or None, default=None", "out : str or None", "default None is not written"),
     ("x : ndarray", "x : ndarray, default=None", "x: has no default"),
     ("x : ndarray", "x :", "x: no type"),
+    ('{"auto", "dense"}, default="auto"', '{"dense", "sparse"}, default="auto"', "not among the choices"),
     ("    y : int, default=0\n        B.\n", "", "Parameters lists ['x', 'mode'"),
     ("    **options\n        G.\n", "", "the signature has ['x', 'y', 'mode', 'tol', 'box', 'out', '**options']"),
 ])

@@ -139,7 +139,7 @@ class KoopmanMPC(MPCController):
     solver : {"sqp", "ipopt"}, default="sqp"
         ``"sqp"`` (Gauss–Newton SQP with OSQP) or ``"ipopt"``.
     hessian : {"gauss-newton", "exact"} or None, default=None
-        SQP Hessian model (``"exact"``: lifted formulation only).
+        SQP Hessian model (``"exact"``: lifted formulation only); ``None`` means ``"gauss-newton"``.
     max_iter : int or None, default=None
         SQP iterations per warm-started step: default 1 for ``"lifted"`` (a
         real-time iteration: one Gauss–Newton QP per sampling instant, from

@@ -83,7 +83,7 @@ class NonlinearMPC(MPCController):
     backend : {"casadi", "do-mpc"}, default="casadi"
         ``"casadi"`` (multiple shooting, SQP or IPOPT) or ``"do-mpc"`` (see the module docstring).
     solver : {"sqp", "ipopt"} or None, default=None
-        CasADi backend only.
+        CasADi backend only; ``None`` means ``"sqp"``.
     state_constraints : bool, default=False
         Impose ``plant.x_bounds`` on the predicted states ``x_1..x_N`` (hard;
         do-mpc also bounds the collocation points inside each interval). The
@@ -235,8 +235,8 @@ class NonlinearMPC(MPCController):
         x : array_like, shape (n_states,)
             The initial state.
         guess : tuple or None, default=None
-            (states (N + 1, n_states), actions (N, n_actions)), optional
-            Initial guess; by default the cold-start guess (``initial_guess``).
+            Initial guess ``(states (N + 1, n_states), actions (N, n_actions))``; ``None``: the
+            cold-start guess (``initial_guess``).
 
         Returns
         -------

@@ -70,13 +70,17 @@ class ExplicitController:
     params : array_like, shape (n_params,)
         The fixed parameters ``v`` (inside ``family.bounds``); kept read-only.
     name : str or None, default=None
-        Name of the law (defaults to the family's name).
+        Label; defaults to the family's name.
     metadata : dict or None, default=None
-        Free-form information kept with the law (and in :meth:`save`'s file).
+        Free-form JSON-able dict (source, data hash, ...); the toolbox version and
+        creation time are added.
     record_times : bool, default=False
-        Keep each call's wall-clock time in :attr:`stats`.
-    evaluator : str, default="auto"
-        How the law is evaluated: ``"auto"``, ``"batched"`` or ``"reference"``.
+        Whether :attr:`stats` keeps each call's wall-clock time (see :class:`LawStats`);
+        by default it counts calls only, as timing adds to a one-state call's time.
+    evaluator : {"auto", "casadi"}, default="auto"
+        How one state is evaluated: ``"auto"`` uses the law's Python translation when
+        there is one (:attr:`evaluator_used` says which), ``"casadi"`` always the
+        buffered CasADi Function of :meth:`to_casadi`.
 
     Attributes
     ----------
