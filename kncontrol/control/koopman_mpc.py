@@ -128,8 +128,8 @@ class KoopmanMPC(MPCController):
 
     Parameters
     ----------
-    model : PredictionModel
-        InputStateKoopman (fitted)
+    model : InputStateKoopman
+        The fitted input–state model.
     cost : QuadraticCost
         Stage ``Q``, ``R`` (positive definite), terminal ``Qf``, discount.
     horizon : int or None, default=None
@@ -169,7 +169,7 @@ class KoopmanMPC(MPCController):
         See :class:`MPCController`; the LQR fallback uses the learned
         surrogate's linearisation, not the plant's.
     name : str or None, default=None
-        Name of the controller.
+        Name of the controller (``None``: ``"koopman-mpc-<formulation>"``, with ``"-ipopt"`` for IPOPT).
     propagator : {"full", "reduced"}, default="full"
         ``"reduced"`` (lifted formulation, SQP only): the lifted recursion's empirical balanced
         truncation (:mod:`~kncontrol.control.koopman_reduced`), with its order ``r`` chosen by

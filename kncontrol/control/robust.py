@@ -63,8 +63,8 @@ class DiskMargin:
         Frequency at which the margin is attained (rad/s).
     channels : int, default=1
         Number of inputs (loops) of the plant.
-    method : str, default="siso"
-        How the margin was found: ``"siso"`` for one loop, else the loop-at-a-time rule.
+    method : {"siso", "loop-at-a-time"}, default="siso"
+        How the margin was found: ``"siso"`` for one loop, ``"loop-at-a-time"`` for several.
     """
 
     alpha: float
@@ -232,7 +232,7 @@ class RobustnessResult:
     Parameters
     ----------
     perturb : float
-        Relative spread of the parameter factors.
+        Half-width of the factors' range ``[1 - perturb, 1 + perturb]``.
     n : int
         Number of perturbed plants.
     seed : int
@@ -244,13 +244,13 @@ class RobustnessResult:
     factors : ndarray
         Factors ``(n, n_parameters)`` of the perturbed plants.
     costs : ndarray
-        Cost on each plant, ``(n,)``.
+        Cost on each plant, ``(n,)`` (see above).
     unstable : ndarray
-        Whether each plant's loop was unstable, ``(n,)``.
+        ``(n,)`` booleans: an orbit diverged or ended outside the state box (see above).
     left_box : ndarray
-        Whether an orbit left the state box on each plant, ``(n,)``.
+        ``(n,)`` booleans: an orbit was outside the box at some step.
     failed_solves : ndarray or None
-        Failed solves on each plant, ``(n,)``, or ``None``.
+        Failed solves the controller recorded on each plant, ``(n,)``, or ``None``.
     nominal_cost : float
         Cost on the nominal plant.
     cost_median : float

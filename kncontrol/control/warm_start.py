@@ -23,17 +23,16 @@ class WarmStart:
 
     Attributes
     ----------
-    states : ndarray ``(N + 1, n_states)`` or None, default=None
+    states : ndarray, shape (N + 1, n_states), or None, default=None
         Predicted states of the last successful plan (``None`` if the solver
         gave none, or before the first success).
-    actions : ndarray ``(N, n_actions)`` or None, default=None
+    actions : ndarray, shape (N, n_actions), or None, default=None
         Its actions.
     age : int, default=0
         Calls since it was computed: 0 right after a successful solve, one
         more after each failed one.
     override : tuple or None, default=None
-        (states, actions) or None
-        A guess that replaces the plan for the next solve.
+        ``(states, actions)``: a guess that replaces the plan for the next solve.
 
     Examples
     --------

@@ -22,8 +22,8 @@ def sample_box(box: np.ndarray, n: int, method: str = "uniform", seed: int | Non
         The box, one ``(low, high)`` row per coordinate.
     n : int
         Number of points.
-    method : str, default="uniform"
-        ``"uniform"``, ``"sobol"``, ``"halton"`` or ``"grid"``.
+    method : {"uniform", "sobol", "halton", "grid"}, default="uniform"
+        How the points are drawn.
     seed : int or None, default=0
         Seed of the draw.
 

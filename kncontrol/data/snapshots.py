@@ -219,8 +219,8 @@ class Snapshots:
         ----------
         path : str or path-like
             Target file or store.
-        format : str, default="npz"
-            ``"npz"`` or ``"zarr"``.
+        format : {"npz", "zarr"}, default="npz"
+            The file format (see above).
         chunk : int or None, default=None
             Rows per zarr chunk (``None``: 100 000).
 
@@ -459,13 +459,13 @@ class LazySnapshots(Snapshots):
 
     Parameters
     ----------
-    x : ndarray
-        States (a dask array).
-    v : ndarray or None
+    x : dask.array.Array
+        States.
+    v : dask.array.Array or None
         Policy parameters, or ``None`` for open-loop data.
-    a : ndarray
+    a : dask.array.Array
         Actions.
-    y : ndarray
+    y : dask.array.Array
         Successors.
     kind : {"closed-loop", "open-loop"}, default="closed-loop"
         As :class:`Snapshots`.
@@ -826,8 +826,8 @@ def sample_open_loop(plant, n: int, method: str = "uniform", seed: int | None = 
         The plant.
     n : int
         Number of snapshots.
-    method : str, default="uniform"
-        ``"uniform"``, ``"sobol"``, ``"halton"`` or ``"grid"``.
+    method : {"uniform", "sobol", "halton", "grid"}, default="uniform"
+        How ``(x, a)`` is drawn.
     seed : int or None, default=0
         Seed of the draw.
     x_bounds : array_like or None, default=None

@@ -47,14 +47,13 @@ def kernel_derivatives(kernel, centres: np.ndarray, A: np.ndarray, order: int = 
     Parameters
     ----------
     kernel : RadialKernel or LinearRadialKernel
-        RadialKernel or LinearRadialKernel (Wendland ``k >= 1``, so that
-        the kernel is differentiable at its centres).
+        The kernel (Wendland ``k >= 1``, so that it is differentiable at its centres).
     centres : ndarray, shape (m, d)
         The centres ``c_j``.
-    A : ndarray
-        (n, d) array of evaluation points.
-    order : int, default=1
-        1 or 2
+    A : ndarray, shape (n, d)
+        The evaluation points.
+    order : {1, 2}, default=1
+        1: values and gradients; 2: Hessians too.
 
     Returns
     -------

@@ -250,8 +250,8 @@ def lifted_spectral_radius(model, action=None) -> float:
 
     Parameters
     ----------
-    model : PredictionModel
-        Fitted InputStateKoopman
+    model : InputStateKoopman
+        A fitted input–state model.
     action : array_like, shape (n_actions,), or None, default=None
         The constant action (default: zero).
 

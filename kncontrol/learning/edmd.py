@@ -70,17 +70,18 @@ class FitInfo:
     gram_sparsity : float
         Share of exact zeros in the Gram matrix.
     selection : list
-        The candidates the selection scored.
+        One row (a dict) per candidate the selection scored.
     seconds : float
         Wall-clock seconds of the fit.
     criterion : str, default="loo"
-        The selection criterion (``"loo"``, ``"multistep"``, ...).
+        The selection criterion that chose: ``"loo"``, ``"multistep"`` or ``"holdout"``.
     multistep_error : float or None, default=None
-        Multi-step error of the selection, if used.
+        The selected fit's multi-step error (``criterion="multistep"``).
     holdout_rmse : float or None, default=None
-        RMSE on held-out data, if any.
+        The selected fit's hold-out RMSE (``criterion="holdout"``).
     grid_edges : list, default=list()
-        Selection-grid parameters that ended at an edge of the grid.
+        One row per end of a selection grid that was reached
+        (:mod:`kncontrol.learning.selection_edges`).
     """
 
     state_scale: float

@@ -176,8 +176,8 @@ def kernel_sos_minimize(points, values, kernel=None, *, kernel_scale=None,
         ``J(u_j)``. NaN and inf values are left out of the solve (counted
         in ``n_nonfinite``); at least ``max(dim + 1, 2)`` must be finite.
     kernel : object, callable or None, default=None
-        None, object with ``gram(X, Y)``, or callable ``k(X, Y) -> (n_X, n_Y)``
-        Default: Wendland :class:`~kncontrol.kernels.RadialKernel` with
+        An object with ``gram(X, Y)``, or a callable ``k(X, Y) -> (n_X, n_Y)``.
+        ``None``: Wendland :class:`~kncontrol.kernels.RadialKernel` with
         ``k = 2`` (native space :math:`H^{(d+1)/2+2}`, so the theorem's
         :math:`s > d/2 + 2` holds) and support radius given by ``kernel_scale``.
     kernel_scale : None, "median", "loo" or float, default=None
