@@ -41,7 +41,7 @@ FORMAT = "kncontrol.explicit-controller/1"
 
 _F64 = np.dtype(np.float64)
 _EVALUATORS = ("auto", "casadi")
-# one Python translation per family, made on its first fixed() (~0.2 ms), weakly held: it goes with the family
+# one Python translation per family, made on its first fixed(), weakly held: it goes with the family
 _TRANSLATIONS = weakref.WeakKeyDictionary()
 
 
@@ -66,14 +66,18 @@ class ExplicitController:
     Parameters
     ----------
     family : PolicyFamily
-    params : the fixed parameters ``v`` (inside ``family.bounds``); kept read-only.
-    name : label; defaults to the family's name.
-    metadata : free-form JSON-able dict (source, data hash, ...); the
-        toolbox version and creation time are added.
-    record_times : bool, default False
+        The policy family ``u(x | v)``.
+    params : array_like, shape (n_params,)
+        The fixed parameters ``v`` (inside ``family.bounds``); kept read-only.
+    name : str or None, default=None
+        Label; defaults to the family's name.
+    metadata : dict or None, default=None
+        Free-form JSON-able dict (source, data hash, ...); the toolbox version and
+        creation time are added.
+    record_times : bool, default=False
         Whether :attr:`stats` keeps each call's wall-clock time (see :class:`LawStats`);
-        by default it counts calls only: timing adds ~20% to a one-state call.
-    evaluator : ``"auto"`` or ``"casadi"``
+        by default it counts calls only, as timing adds to a one-state call's time.
+    evaluator : {"auto", "casadi"}, default="auto"
         How one state is evaluated: ``"auto"`` uses the law's Python translation when
         there is one (:attr:`evaluator_used` says which), ``"casadi"`` always the
         buffered CasADi Function of :meth:`to_casadi`.
@@ -162,6 +166,11 @@ class ExplicitController:
         """Action for one state ``(n_states,)`` -> ``(n_actions,)``, or a batch ``(n, n_states)`` -> ``(n, n_actions)``.
 
         A NaN or inf in ``x``, or a wrong shape, raises ``ValueError`` naming ``x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_states,) or (n, n_states)
+            One state or a batch of states.
         """
         fast = self._fast
         if fast is not None and isinstance(x, np.ndarray) and x.shape == self._shape and x.dtype is _F64:
@@ -195,7 +204,7 @@ class ExplicitController:
         """One finite float64 state ``(n_states,)`` through a zero-copy buffered call of :meth:`to_casadi`."""
         if self._buffered is None:
             # the Function's argument and result live in two numpy arrays (Function.buffer):
-            # no DM conversion, about 8x faster than a DM call
+            # no DM conversion, which a DM call pays on every call
             xs = ca.SX.sym("x", self.n_states)
             dense = ca.Function("dense", [xs], [ca.densify(self.to_casadi()(xs))])
             buf, run = dense.buffer()
@@ -212,6 +221,11 @@ class ExplicitController:
 
     def to_casadi(self, name: str | None = None) -> ca.Function:
         """A CasADi Function ``a = f(x)`` with the parameters baked in as constants.
+
+        Parameters
+        ----------
+        name : str or None, default=None
+            Name of the CasADi Function (defaults to the law's name).
 
         Examples
         --------
@@ -263,6 +277,11 @@ class ExplicitController:
         ``path``; if anything fails (a full disk, an interrupt, ``path`` a folder) the
         temporary file is removed and ``path`` is left as it was. An ``OSError`` names ``path``.
 
+        Parameters
+        ----------
+        path : str or path-like
+            The JSON file to write.
+
         Examples
         --------
         >>> import tempfile
@@ -286,6 +305,11 @@ class ExplicitController:
     @classmethod
     def load(cls, path) -> "ExplicitController":
         """Read a controller written by :meth:`save`; a corrupt or foreign file raises ``ValueError``.
+
+        Parameters
+        ----------
+        path : str or path-like
+            The JSON file.
 
         Examples
         --------
@@ -331,6 +355,13 @@ class ExplicitController:
         header also declares a convenience wrapper
         ``void <name>_eval(const double* x, double* a)``.
         Returns a dict with the paths and the function name.
+
+        Parameters
+        ----------
+        directory : str or path-like
+            Folder the ``.c`` and ``.h`` files are written to.
+        name : str or None, default=None
+            Name of the C function and of the files (defaults to the law's name).
 
         Examples
         --------

@@ -40,6 +40,11 @@ def _fallback_counts(records) -> dict:
 class SolveStats(Result):
     """The :class:`~kncontrol.protocols.ControllerStats` of a controller that solves: a record dict per call.
 
+    Parameters
+    ----------
+    records : list[dict], default=list()
+        The per-call records, oldest first (one dict per call of :meth:`record`).
+
     Examples
     --------
     >>> s = SolveStats()
@@ -59,7 +64,23 @@ class SolveStats(Result):
 
     def record(self, *, time_s: float, iterations: int = 0, success: bool = True,
                fallback: str | None = None, status: str = "", **extra: Any) -> dict:
-        """Append the record of one call and return it."""
+        """Append the record of one call and return it.
+
+        Parameters
+        ----------
+        time_s : float
+            Wall-clock seconds the call took.
+        iterations : int, default=0
+            Solver iterations of the call.
+        success : bool, default=True
+            Whether the call's solve succeeded.
+        fallback : str or None, default=None
+            The fallback used after a failed solve (``"shift"``, ``"lqr"``, ``"zero"``), or ``None``.
+        status : str, default=""
+            The solver's status message.
+        **extra
+            Further items stored in the record as given.
+        """
         rec = _new_record(len(self.records), time_s, iterations, success, fallback, status, extra)
         self.records.append(rec)
         return rec
@@ -147,9 +168,9 @@ class LawStats(Result):
     protocol are built when they are read.
 
     Why counters: a record dict per call (:meth:`ControllerStats.record`) costs
-    1–1.5 µs, more than the law itself on one state (its Python translation, about
-    1 µs); a counter costs ~0.1 µs, and timing adds two ``perf_counter`` calls and an
-    append (~20% of the one-state call). Callers that need times measure them around
+    more than the law itself on one state, a counter a small fraction of it, and
+    timing adds two ``perf_counter`` calls and an append (timings:
+    ``docs/performance.md``, "Controller evaluation"). Callers that need times measure them around
     the call anyway (:meth:`kncontrol.Plant.simulate` does), hence the default
     ``record_times=False``: then ``time_s`` is ``nan`` and :attr:`median_time_s` is ``nan``.
 
@@ -157,6 +178,11 @@ class LawStats(Result):
     (``""``), ``iterations`` (0), ``time_s``, ``fallback`` (None), and ``rows``:
     the number of states of the call (1 for one state). A record added through
     :meth:`record` is kept whole.
+
+    Parameters
+    ----------
+    record_times : bool, default=False
+        Keep each call's wall-clock seconds.
 
     Examples
     --------
@@ -192,11 +218,25 @@ class LawStats(Result):
 
     # ----------------------------------------------------------- recording
     def add_time(self, time_s: float) -> None:
-        """Append the time of the call just counted (``record_times=True`` only)."""
+        """Append the time of the call just counted (``record_times=True`` only).
+
+        Parameters
+        ----------
+        time_s : float
+            Wall-clock seconds of the call.
+        """
         self._times.append(time_s)
 
     def count(self, time_s: float = math.nan, rows: int | None = None) -> None:
-        """Count one call; ``rows`` is the batch size of a batch call; ``time_s`` is kept if timing."""
+        """Count one call; ``rows`` is the batch size of a batch call; ``time_s`` is kept if timing.
+
+        Parameters
+        ----------
+        time_s : float, default=nan
+            Wall-clock seconds of the call (kept with ``record_times=True``).
+        rows : int or None, default=None
+            Batch size of a batch call; ``None`` for a call on one state.
+        """
         if rows is not None:
             self._rows[self.calls] = int(rows)
         self.calls += 1
@@ -205,7 +245,23 @@ class LawStats(Result):
 
     def record(self, *, time_s: float, iterations: int = 0, success: bool = True,
                fallback: str | None = None, status: str = "", **extra) -> dict:
-        """Append a whole record (the protocol's method); kept as given."""
+        """Append a whole record (the protocol's method); kept as given.
+
+        Parameters
+        ----------
+        time_s : float
+            Wall-clock seconds the call took.
+        iterations : int, default=0
+            Solver iterations of the call.
+        success : bool, default=True
+            Whether the call succeeded.
+        fallback : str or None, default=None
+            The fallback used, or ``None``.
+        status : str, default=""
+            Status message.
+        **extra
+            Further items of the record.
+        """
         rec = _new_record(self.calls, time_s, iterations, success, fallback, status, {"rows": 1, **extra})
         self._custom[self.calls] = rec
         self.count(float(time_s))
