@@ -17,7 +17,7 @@ from scipy.linalg import solve_discrete_are
 from scipy.optimize import fsolve, minimize
 
 from kncontrol import Plant, QuadraticCost
-from kncontrol.baselines import LinearMPC, NonlinearMPC, lqr, lqr_gain
+from kncontrol.control import LinearMPC, NonlinearMPC, lqr, lqr_gain
 from models import cstr
 
 A_LIN = np.array([[1.05, 0.2], [-0.1, 0.9]])  # open-loop unstable
@@ -403,7 +403,7 @@ def test_bad_input_is_reported(cstr_plant):
 
 
 def test_import_is_lazy_and_silent():
-    code = ("import sys, kncontrol.baselines as b; "
+    code = ("import sys, kncontrol.control as b; "
             "assert not {'do_mpc', 'osqp', 'control'} & set(sys.modules), sorted(sys.modules); "
             "assert b.__all__; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -306,7 +306,7 @@ class Context:
         self.law_file = self.law.save(tmp / "law.json")
         self.a_file = tmp / "a-regular-file"
         self.a_file.write_text("not a folder")
-        from kncontrol.baselines import KoopmanMPC, LinearMPC, NonlinearMPC
+        from kncontrol.control import KoopmanMPC, LinearMPC, NonlinearMPC
 
         self.nmpc = NonlinearMPC(self.plant, self.cost)
         self.lmpc = LinearMPC(self.plant, self.cost)
@@ -875,13 +875,13 @@ CASES += [
 
 # ------------------------------------------------------------------ baselines
 def _lqr(ctx, **kw):
-    from kncontrol.baselines import lqr
+    from kncontrol.control import lqr
 
     return lqr(**kw)
 
 
 def _lqr_gain(ctx, **kw):
-    from kncontrol.baselines import lqr_gain
+    from kncontrol.control import lqr_gain
 
     return lqr_gain(**kw)
 
@@ -895,19 +895,19 @@ def WEIGHT_BAD(name, n):
 
 
 def _nmpc(ctx, **kw):
-    from kncontrol.baselines import NonlinearMPC
+    from kncontrol.control import NonlinearMPC
 
     return NonlinearMPC(**kw)
 
 
 def _lmpc(ctx, **kw):
-    from kncontrol.baselines import LinearMPC
+    from kncontrol.control import LinearMPC
 
     return LinearMPC(**kw)
 
 
 def _kmpc(ctx, **kw):
-    from kncontrol.baselines import KoopmanMPC
+    from kncontrol.control import KoopmanMPC
 
     return KoopmanMPC(**kw)
 

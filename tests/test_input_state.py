@@ -193,7 +193,7 @@ def test_evaluate_agrees_with_the_literal_per_policy_loop(model, n_params, monke
     cost = QuadraticCost.create(2, 1, Q=1.0, R=0.5, Qf=3.0, horizon=8, discount=0.95)
     for reading in ("plugin", "observable"):
         J = model.evaluate(cost, V, X0, family=fam, action_cost=reading, batch_size=2)  # chunks 2, 2, 1
-        J_loop = model.evaluate(cost, V, X0, family=fam, action_cost=reading, method="loop")
+        J_loop = model.evaluate(cost, V, X0, family=fam, action_cost=reading, method="reference")
         np.testing.assert_allclose(J, J_loop, rtol=1e-9, atol=0)
     # the plug-in reading is the cost of the composed rollout a_t = u(x_hat_t | v)
     v, x0 = V[0], X0[1]

@@ -110,7 +110,7 @@ def test_reduced_recursion_agrees_with_dense_recursion(monkeypatch):
     V, X0 = rng.uniform(-1, 1, (24, 2)), rng.uniform(-0.25, 0.25, (9, 2))
     for reading in ("observable", "plugin"):
         J_red = m.evaluate(cost, V, X0, action_cost=reading, formulation="lifted")
-        J_dense = m.evaluate(cost, V, X0, action_cost=reading, method="dense")
+        J_dense = m.evaluate(cost, V, X0, action_cost=reading, method="reference")
         np.testing.assert_allclose(J_red, J_dense, rtol=1e-10, atol=0)
     # a linear law: the two action readings coincide
     np.testing.assert_allclose(m.evaluate(cost, V, X0, formulation="lifted"),
@@ -126,8 +126,8 @@ def test_nonlinear_family_readings_differ_and_both_match_dense():
     V, X0 = np.array([[-0.9, 0.5], [-0.4, -0.2]]), np.array([[0.25, 0.2], [-0.2, 0.1]])
     Jo = m.evaluate(cost, V, X0, formulation="lifted")
     Jp = m.evaluate(cost, V, X0, action_cost="plugin", formulation="lifted")
-    np.testing.assert_allclose(Jo, m.evaluate(cost, V, X0, method="dense"), rtol=1e-10)
-    np.testing.assert_allclose(Jp, m.evaluate(cost, V, X0, method="dense", action_cost="plugin"), rtol=1e-10)
+    np.testing.assert_allclose(Jo, m.evaluate(cost, V, X0, method="reference"), rtol=1e-10)
+    np.testing.assert_allclose(Jp, m.evaluate(cost, V, X0, method="reference", action_cost="plugin"), rtol=1e-10)
     assert np.max(np.abs(Jo - Jp)) > 1e-8
 
 

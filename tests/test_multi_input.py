@@ -161,7 +161,7 @@ def qt():
 def test_lqr_two_actions_equals_python_control(qt):
     import control
 
-    from kncontrol.baselines import lqr, lqr_gain
+    from kncontrol.control import lqr, lqr_gain
 
     p, c = qt
     lin = p.linearize()
@@ -183,7 +183,7 @@ def test_linear_mpc_two_actions_is_the_lqr_law(qt):
     """With the Riccati terminal weight and inactive bounds, linear MPC's first action is -K x exactly."""
     import control
 
-    from kncontrol.baselines import LinearMPC
+    from kncontrol.control import LinearMPC
 
     p, c = qt
     lin = p.linearize()
@@ -201,7 +201,7 @@ def test_nmpc_two_actions_agrees_with_lqr_to_second_order(qt, backend, solver):
     """NMPC on the true plant (with the LQR's terminal weight) differs from -K x by O(|x|^2)."""
     import control
 
-    from kncontrol.baselines import NonlinearMPC
+    from kncontrol.control import NonlinearMPC
 
     p, c = qt
     lin = p.linearize()
@@ -225,7 +225,7 @@ def test_nmpc_two_actions_agrees_with_lqr_to_second_order(qt, backend, solver):
 
 def test_nmpc_backends_agree_on_two_actions(qt):
     """The native SQP and IPOPT solve the same problem: equal actions; do-mpc's collocation is close."""
-    from kncontrol.baselines import NonlinearMPC
+    from kncontrol.control import NonlinearMPC
 
     p, c = qt
     x = np.array([1.0, -0.5, 0.2, -0.1])

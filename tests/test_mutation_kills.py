@@ -635,7 +635,7 @@ def test_observable_readout_cache_follows_the_family():
     V, X0 = np.array([[-0.5, 0.2], [-0.2, -0.4]]), np.array([[0.2, 0.1], [-0.1, 0.2]])
     for fam in (f, g, f):
         J = m.evaluate(cost, V, X0, family=fam, action_cost="observable", formulation="lifted")
-        np.testing.assert_allclose(J, m.evaluate(cost, V, X0, family=fam, method="dense"), rtol=1e-10, atol=0)
+        np.testing.assert_allclose(J, m.evaluate(cost, V, X0, family=fam, method="reference"), rtol=1e-10, atol=0)
 
 
 def test_relift_evaluation_shows_no_progress_bar_unless_asked(tank_data, monkeypatch, capfd):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kncontrol import Plant, PolicyFamily, QuadraticCost, best_in_family, sample_open_loop
-from kncontrol.baselines import LinearMPC, NonlinearMPC, lqr_gain
+from kncontrol.control import LinearMPC, NonlinearMPC, lqr_gain
 from comparisons.peers import (PEERS, PeerInputError, build_direct_search, build_edmdc_lqr, build_edmdc_mpc,
                                build_sindy_lqr, build_sindy_nmpc, build_sindy_tuned, fit_edmdc, fit_sindy)
 

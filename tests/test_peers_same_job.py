@@ -12,7 +12,7 @@ import pytest
 from scipy.optimize import minimize_scalar
 
 from kncontrol import Plant, PolicyFamily, QuadraticCost, best_in_family, sample_open_loop
-from kncontrol.baselines import LinearMPC
+from kncontrol.control import LinearMPC
 from comparisons.peers import (PEERS, PeerInputError, build_deepc, build_direct_search, build_gp_tuned, fit_gp,
                                sample_trajectories_open_loop)
 from comparisons.peers.deepc import mosaic_hankel

@@ -15,7 +15,7 @@ recursion on RKHS coefficients).
 
 Two controllers solve the same problem on the same model:
 
-- ours: :class:`~kncontrol.baselines.KoopmanMPC` defaults (real-time
+- ours: :class:`~kncontrol.control.KoopmanMPC` defaults (real-time
   Gauss–Newton SQP, condensed, exact derivatives of the recursion);
 - reference: ``solver="ipopt"``, single shooting in CasADi, exact Hessian by
   AD, ``tol = 1e-8`` (the objective itself is only accurate to about 1e-11),

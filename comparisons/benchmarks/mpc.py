@@ -31,7 +31,7 @@ except ImportError:  # run from a checkout without installation
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from kncontrol import QuadraticCost  # noqa: E402
-from kncontrol.baselines import LinearMPC, MPCController, NonlinearMPC, lqr, lqr_gain  # noqa: E402
+from kncontrol.control import LinearMPC, MPCController, NonlinearMPC, lqr, lqr_gain  # noqa: E402
 from models import cstr  # noqa: E402
 from comparisons.engine.registry import BENCHMARKS  # noqa: E402
 

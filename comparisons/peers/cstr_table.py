@@ -26,7 +26,7 @@ from dataclasses import replace
 import numpy as np
 
 from kncontrol import QuadraticCost, best_in_family, regret, sample_snapshots
-from kncontrol.baselines import NonlinearMPC, lqr
+from kncontrol.control import NonlinearMPC, lqr
 from models import cstr
 
 from . import PEERS, fit_edmdc, fit_sindy

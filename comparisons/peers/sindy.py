@@ -22,7 +22,7 @@ Koopman–Nemytskii method learns from:
    boxes.
 3. control it: (a) :func:`build_sindy_lqr`, the discrete LQR on its
    linearisation; (b) :func:`build_sindy_nmpc`, the native CasADi NMPC
-   (:class:`kncontrol.baselines.NonlinearMPC`, Gauss–Newton SQP on OSQP) with
+   (:class:`kncontrol.control.NonlinearMPC`, Gauss–Newton SQP on OSQP) with
    the identified model as prediction model; (c) :func:`build_sindy_tuned`,
    the family's parameters tuned by :func:`kncontrol.best_in_family` on the
    identified model (its true cost is whatever the true plant then gives).
@@ -260,7 +260,7 @@ def build_sindy_lqr(plant, cost, family=None, snapshots=None, *, seed: int = 0, 
     info : dict
         ``data``, ``learn_s``, ``model``, ``threshold``, ``n_terms``, ``degree``, ``K``.
     """
-    from kncontrol.baselines import lqr
+    from kncontrol.control import lqr
 
     where = "build_sindy_lqr"
     t0 = time.perf_counter()
@@ -277,7 +277,7 @@ def build_sindy_lqr(plant, cost, family=None, snapshots=None, *, seed: int = 0, 
 
 def build_sindy_nmpc(plant, cost, family=None, snapshots=None, *, seed: int = 0, budget=None, model=None,
                      horizon=None, solver: str = "sqp", mpc_options: dict | None = None, **fit_options):
-    """Native CasADi NMPC (:class:`kncontrol.baselines.NonlinearMPC`) on the identified SINDy model.
+    """Native CasADi NMPC (:class:`kncontrol.control.NonlinearMPC`) on the identified SINDy model.
 
     Parameters are those of :func:`build_sindy_lqr`, and
 
@@ -296,7 +296,7 @@ def build_sindy_nmpc(plant, cost, family=None, snapshots=None, *, seed: int = 0,
     info : dict
         ``data``, ``learn_s`` (model and solver set-up), ``model``, ``threshold``, ``n_terms``, ``degree``.
     """
-    from kncontrol.baselines import NonlinearMPC
+    from kncontrol.control import NonlinearMPC
 
     where = "build_sindy_nmpc"
     t0 = time.perf_counter()

@@ -77,7 +77,7 @@ def check_evaluate_args(model, cost, V, X0, family, action_cost, batch_size, met
     >>> model = KoopmanNemytskii(scales="sparsity", regularization=1e-8).fit(sample_snapshots(p, f, 60, seed=0),
     ...                                                                    family=f)
     >>> a = check_evaluate_args(model, QuadraticCost.create(1, 1, horizon=5), [[0.1]], [1.0], None, None, None,
-    ...                         "reduced", "auto")
+    ...                         "batched", "auto")
     >>> a.V.shape, a.X0.shape, a.method, a.batch_size, a.family is f
     ((1, 1), (1, 1), 'batched', 256, True)
     >>> check_evaluate_args(model, QuadraticCost.create(1, 1, horizon=5), [[0.1]], [1.0], None, "exact", None,

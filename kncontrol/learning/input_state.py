@@ -613,7 +613,7 @@ class InputStateKoopman(SurrogateModel, KernelEDMD):
         >>> J = model.evaluate(cost, V, X0, family=cstr.policy_family(2))
         >>> J.shape
         (2, 3)
-        >>> bool(np.allclose(J, model.evaluate(cost, V, X0, family=cstr.policy_family(2), method="loop")))
+        >>> bool(np.allclose(J, model.evaluate(cost, V, X0, family=cstr.policy_family(2), method="reference")))
         True
         """
         return open_loop_evaluation.evaluate(self, cost, V, X0, family, action_cost, batch_size, progress, method,

@@ -176,7 +176,7 @@ class PolicyEvaluation:
         >>> J.shape, bool(np.allclose(J, hand))
         ((2, 2), True)
         >>> bool(np.allclose(model.evaluate(cost, V, X0, formulation="lifted"),
-        ...                  model.evaluate(cost, V, X0, method="dense")))
+        ...                  model.evaluate(cost, V, X0, method="reference")))
         True
 
         ``formulation="relift"`` is the same sum along :meth:`rollout_relift`, and
