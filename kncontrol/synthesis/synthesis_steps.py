@@ -36,7 +36,9 @@ SYNTHESIZE_CONSTRAINTS = {
 
 
 def check_options(model, family, cost, x0, plant, polish_iterations, confidence, n_screen, evaluate_options):
-    """Check :func:`~kncontrol.synthesize`'s arguments (the model and family are checked before).
+    """Check :func:`~kncontrol.synthesize`'s array and plant arguments: the plant against the family, the
+    cost's dimensions, ``x0``'s shape and box (the model and family are checked before, the scalars by the
+    declared table ``SYNTHESIZE_CONSTRAINTS`` on the decorator).
 
     Returns ``(X0, polish_iterations, confidence, n_screen, eval_kw)``, the last a copy of
     ``evaluate_options``.
