@@ -91,11 +91,7 @@ class PolicyEvaluation:
         v : array_like, shape (n_params,)
             The policy parameters.
         """
-        self._check_fitted()
-        Vb, _ = as_batch(v, "v", self.n_inputs_, allow_1d_as="point")
-        if Vb.shape[0] != 1:
-            raise ValueError(f"v must be one policy parameter vector of length {self.n_inputs_}; got {Vb.shape[0]} rows")
-        return int(np.count_nonzero(self.input_kernel_.gram(Vb, self.W_)[0]))
+        return int(np.count_nonzero(self.input_kernel_.gram(self._one_policy(v)[None, :], self.W_)[0]))
 
     @property
     def predicts_cost_std(self) -> bool:
@@ -374,11 +370,15 @@ class PolicyEvaluation:
         v : array_like, shape (n_params,)
             The policy parameters.
         """
+        return self.estimate_.spectral_radius(self._one_policy(v))
+
+    def _one_policy(self, v) -> np.ndarray:
+        """``v`` checked as one policy parameter vector of a fitted model: ``(n_params,)``."""
         self._check_fitted()
         Vb, _ = as_batch(v, "v", self.n_inputs_, allow_1d_as="point")
         if Vb.shape[0] != 1:
             raise ValueError(f"v must be one policy parameter vector of length {self.n_inputs_}; got {Vb.shape[0]} rows")
-        return self.estimate_.spectral_radius(Vb[0])
+        return Vb[0]
 
     def _action_readouts(self, family, Vc):
         """``Theta @ u(Y | v)`` for every policy: ``(n_p, rows, n_a)`` (the estimate's readout of the actions)."""
