@@ -5,6 +5,7 @@ ensemble built through the public API and a hand-written Gaussian-process poster
 calibration factor against the conformal quantile computed by hand, the budget against a plant
 that counts every transition it is asked for.
 """
+import re
 import warnings
 
 import numpy as np
@@ -118,6 +119,14 @@ def test_upper_bound_moves_off_an_unsupported_corner(tank_pf):
     assert mean.predicted_cost < t_mean - 5.0           # the mean was fooled by the gap
     assert upper.objective == "upper" and mean.objective == "mean" and mean.upper_bound is None
     assert upper.upper_bound == pytest.approx(upper.predicted_cost + 1.2815515655446004 * upper.predicted_std)
+    # what the bound gave up is stated: the law it chose is predicted to cost more than the cheapest it
+    # screened, which is at most the mean's answer (one of the screened laws)
+    said = [w for w in upper.diagnostics.warnings if w.startswith("the upper bound chose")]
+    assert len(said) == 1 and not any(w.startswith("the upper bound chose") for w in mean.diagnostics.warnings)
+    chosen, cheapest = (float(x) for x in re.search(r"\(([\d.e+-]+) against ([\d.e+-]+);", said[0]).groups())
+    assert chosen == pytest.approx(upper.predicted_cost, rel=5e-4)                # printed to 4 digits
+    assert cheapest <= mean.predicted_cost * (1 + 5e-4) and chosen > 1.05 * cheapest
+    assert any("about the cheaper law" in r for r in upper.diagnostics.remedies)
 
 
 def test_a_law_that_is_not_vouched_for_names_a_remedy(tank_pf):
@@ -150,8 +159,8 @@ def test_refine_synthesis_respects_its_budget_exactly(tank_pf, budget):
 
     p, f = tank_pf
     rig = CountingPlant(p)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         res = refine_synthesis(rig, f, COST, X0, budget=budget, rounds=2, n_candidates=32, progress=False)
     n_val, L_val, n_c, steps, m0, rounds, _ = _plan(budget, COST.horizon, X0.shape[0], f.n_params, 2)
     assert rig.rows <= budget
@@ -159,6 +168,10 @@ def test_refine_synthesis_respects_its_budget_exactly(tank_pf, budget):
     # nothing is left but the price of a check skipped as a repeat of one already run
     assert rig.rows >= budget - n_c * steps
     assert len(res.rounds) == 3 and res.rounds[0].n_snapshots < res.rounds[1].n_snapshots
+    # round 0 minimises the upper bound over the whole box; the trust-region rounds, whose answers the plant
+    # checks, minimise the mean and fit no cost ensemble
+    assert res.rounds[0].predicted_std is not None and res.rounds[0].upper_bound is not None
+    assert all(r.predicted_std is None and r.upper_bound is None for r in res.rounds[1:])
     checked = res.rounds[-1].checked
     assert checked[0].label == "centre" and np.array_equal(checked[0].params, f.bounds.mean(axis=1))
     # every check ran the whole horizon from the same check states: its measured cost is the true
@@ -171,12 +184,16 @@ def test_refine_synthesis_respects_its_budget_exactly(tank_pf, budget):
         ref = true_costs(p, f, COST, c.params[None], Xc)[0] @ w      # the shares of x0 the states stand for
         assert c.measured_cost == pytest.approx(ref, rel=1e-12)
         assert c.corrected_cost == pytest.approx(c.predicted_cost + c.measured_error, rel=1e-12)
-    # the answer is one of the checked policies: the smallest corrected cost where the model is within
-    # 20% of every check, else the smallest measured cost
-    within = all(abs(c.predicted_cost_check_states - c.measured_cost) <= 0.2 * c.measured_cost
+    # the answer is one of the checked policies: the smallest corrected cost where the model predicted
+    # every check within 20% before that check's orbits joined its data, else the smallest measured cost
+    within = all(abs(c.predicted_cost_before_check - c.measured_cost) <= 0.2 * c.measured_cost
                  for c in checked)
     key = "corrected_cost" if within else "measured_cost"
     assert res.rounds[-1].chosen_by == key.split("_")[0]
+    # a TrustWarning comes from the refinement itself exactly when the measured costs ranked the laws
+    ours = [w for w in caught if issubclass(w.category, TrustWarning) and str(w.message).startswith("refine_")]
+    assert len(ours) == (0 if within else 1)
+    assert not [w for w in caught if issubclass(w.category, TrustWarning) and str(w.message).startswith("synth")]
     np.testing.assert_array_equal(res.params, min(checked, key=lambda c: getattr(c, key)).params)
 
 
@@ -192,6 +209,47 @@ def test_refine_synthesis_warns_when_its_checks_contradict_the_model(tank_pf):
     # a model that far off does not rank the checks: their measured costs do
     assert res.rounds[-1].chosen_by == "measured"
     assert chosen.measured_cost == min(c.measured_cost for c in checked)
+
+
+def _check(measured, before, params=0.0):
+    from kncontrol.synthesis.adaptive import _Check
+
+    return _Check(np.array([params]), np.array([measured]), 10, "round", np.array([1.0]), before)
+
+
+def test_checks_are_ranked_by_the_model_only_where_it_predicted_them_out_of_sample():
+    """The final model has been fitted on the check orbits, so it matches them in sample (rows[2] equals the
+    measurement below) while its corrected costs put the worse law first; only the predictions made before
+    each check may let it rank them."""
+    from kncontrol.synthesis.adaptive import _ranking
+
+    rows = [(5.0, 5.0, 10.0), (9.0, 9.0, 8.0)]          # (corrected, over x0, on the check states), final model
+    fooled = [_check(10.0, 10.5, 0.0), _check(8.0, 2.0, 1.0)]    # the second was predicted 75% off beforehand
+    key, by = _ranking(rows, fooled, 0.2)
+    assert by == "measured" and key.tolist() == [10.0, 8.0] and int(np.argmin(key)) == 1
+    vouched = [_check(10.0, 10.5, 0.0), _check(8.0, 8.9, 1.0)]   # 5% and 11.25% off: within 20%
+    key, by = _ranking(rows, vouched, 0.2)
+    assert by == "corrected" and key.tolist() == [5.0, 9.0]
+    diverged = [_check(np.inf, 3.0, 0.0), _check(8.0, 8.0, 1.0)]
+    key, by = _ranking(rows, diverged, 0.2)
+    assert by == "measured" and key.tolist() == [np.inf, 8.0]
+
+
+def test_mean_without_confidence_fits_no_ensemble_and_keeps_the_law(tank_pf):
+    p, f = tank_pf
+    data = sample_snapshots(p, f, 300, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrustWarning)
+        bare = KoopmanNemytskii().fit(data, family=f)
+        res = synthesize(bare, f, COST, X0, objective="mean", confidence=None, n_candidates=64)
+        assert not bare.__dict__.get("cost_ensembles_")                   # no member was fitted
+        stated = synthesize(KoopmanNemytskii().fit(data, family=f), f, COST, X0, objective="mean",
+                            n_candidates=64)
+    np.testing.assert_array_equal(res.params, stated.params)
+    assert res.predicted_cost == stated.predicted_cost
+    assert res.predicted_std is None and stated.predicted_std is not None and res.confidence is None
+    with pytest.raises(ValueError, match="confidence=None states no uncertainty.*got objective='upper'"):
+        synthesize(bare, f, COST, X0, confidence=None, n_candidates=64)
 
 
 def test_refine_synthesis_refuses_a_budget_too_small(tank_pf):

@@ -276,23 +276,25 @@ def to_markdown(rows, command: str) -> str:
     lines = [f"Printed by `{command}`.", "",
              "| plant | n_x, n_a, n_v | m | regret | adaptive regret, same total (snapshots) | SINDy-tuned regret | "
              "floor | LQR regret | box-centre regret | predicted vs true | std at v* | TrustWarning (one-shot, "
-             "adaptive) | formulation, stage | fit + synth (s) | adaptive (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "adaptive) | formulation, stage | fit + synth (s) | adaptive (s) | larger budgets: regret (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['name']} | failed: {r['error']} ||||||||||||||")
+            lines.append(f"| {r['name']} | failed: {r['error']} |||||||||||||||")
             continue
         ref = "n/a" if r["adaptive_regret"] is None else f"{pct(r['adaptive_regret'])} ({r['adaptive_snapshots']})"
         yn = lambda b: "n/a" if b is None else ("yes" if b else "no")  # noqa: E731
         std = "n/a" if r["std_at_v"] is None else f"{r['std_at_v'] / abs(r['predicted_cost']):.2%}"
         ad_s = "n/a" if r["adaptive_s"] is None else f"{r['adaptive_s']:.0f}"
+        larger = "; ".join(f"{b}: {pct(d['regret'])} ({d['seconds']:.0f})" for b, d in r.get("budgets", {}).items()
+                           if int(b) != r["budget"]) or "n/a"
         lines.append(f"| {r['name']} | {r['n_states']}, {r['n_actions']}, {r['n_params']} | {r['m']} | "
                      f"{pct(r['regret'])} | {ref} | {pct(r['sindy_tuned_regret'])} | "
                      f"{pct(r.get('state_sampling_floor'))} | {pct(r['lqr_regret'])} | "
                      f"{pct(r['box_centre_regret'])} | {r['prediction_error']:+.1%} | {std} | "
                      f"{yn(r['trust_warning'])}, {yn(r['adaptive_trust_warning'])} | "
                      f"{r['formulation']}, {r['stage']} | {r['fit_s'] + r['synth_s']:.0f} | "
-                     f"{ad_s} |")
+                     f"{ad_s} | {larger} |")
     return "\n".join(lines) + "\n"
 
 

@@ -18,16 +18,25 @@ proposes and the plant decides:
    round samples Sobol snapshots in a box about the incumbent (the checked policy with the smallest
    corrected cost, below), refits on all data (the check orbits included), synthesises inside that
    box and checks the answer. The box keeps its size when the answer beat the incumbent and halves
-   when it did not.
+   when it did not. Round 0 minimises the upper confidence bound over the whole box (where unsupported
+   corners are the danger); the trust-region rounds minimise the model's mean and state no std
+   (``objective="mean", confidence=None``): the plant's check of each answer is what rejects an
+   unsupported one, and leaving out the cross-fitted ensemble saves its refits in every round
+   (``docs/trust.md`` has the measurements).
 
 The *corrected cost* of a checked policy is the model's predicted cost averaged over all of ``x0``
 plus its measured error on the check states (a control variate: it is the measured cost when the
 model is wrong by a constant, and the model's when the model is right). Checked policies are ranked
-by their corrected costs under the current model when its prediction is within
-``TRUST_LIMITS["holdout_cost_error"]`` of every check, and by their measured costs otherwise (a model
-far off makes the correction noise). The answer is the first of that ranking under the final model,
-so a law is never returned that the plant has not run. When the model's prediction at the answer is off by more than
-``TRUST_LIMITS["holdout_cost_error"]`` on the check states, a :class:`~kncontrol.TrustWarning` says so.
+by their corrected costs under the current model when the model predicted every check within
+``TRUST_LIMITS["holdout_cost_error"]`` *before* that check's orbits joined its data, and by their
+measured costs otherwise (a model far off makes the correction noise). The test is out of sample: the
+final model is fitted on every check's orbits, so its own prediction on the check states matches the
+measurement even where it is far off over the rest of ``x0``. The answer is the first of that ranking under the final model,
+so a law is never returned that the plant has not run. When the checked laws are ranked by their measured costs (the model, before the plant ran them, was
+off by more than ``TRUST_LIMITS["holdout_cost_error"]`` on the check orbits of at least one), a
+:class:`~kncontrol.TrustWarning` says so: the law is the plant's choice, not one the model vouches for.
+The rounds' own synthesis warnings are not raised again: each round records them
+(``RefinementRound.trust_warnings``), and the checks judge the law returned.
 """
 from __future__ import annotations
 
@@ -163,6 +172,7 @@ class _Check:
     steps: int
     label: str                   # "centre", "round r"
     weights: np.ndarray          # (n_check_states,) the share of x0 each check state stands for
+    before: float                # predicted on the check states by the model fitted before this check (out of sample)
 
     @property
     def measured(self) -> float:
@@ -170,14 +180,28 @@ class _Check:
         return float(self.costs @ self.weights) if np.all(np.isfinite(self.costs)) else float("inf")
 
 
-def _measure(plant, family, cost, v, Xc, wc, steps, label):
-    """A check of ``v``: its measured costs from the check states, its in-box snapshots, the transitions."""
+def _on_check_states(model, family, cost, v, Xc, wc, steps):
+    """``model``'s predicted cost of ``v`` over the first ``steps`` steps from the check states, weighted by ``wc``."""
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        J = model.evaluate(cost.first_steps(steps), np.asarray(v, float)[None], Xc, family=family,
+                           formulation=model.resolve_formulation(steps))[0]
+    j = float(J @ wc)
+    return j if np.isfinite(j) else np.inf
+
+
+def _measure(plant, family, cost, v, Xc, wc, steps, label, before):
+    """A check of ``v``: its measured costs from the check states, its in-box snapshots, the transitions.
+
+    ``before`` is the prediction on the check states of the model fitted before the check's orbits join the
+    data: an out-of-sample test of the model (the final model has been fitted on every check's orbits).
+    """
     snaps, S, A, spent = _orbits(plant, family, np.repeat(v[None], Xc.shape[0], axis=0), Xc, steps)
     c = cost.first_steps(steps)
     with np.errstate(all="ignore"):
         J = c.of_trajectory(np.nan_to_num(S, nan=np.inf), np.nan_to_num(A, nan=0.0))
     J = np.where(np.all(np.isfinite(S[:, -1]), axis=1) & np.isfinite(J), J, np.inf)
-    return _Check(np.asarray(v, float).copy(), J, int(steps), label, wc), snaps, spent
+    return _Check(np.asarray(v, float).copy(), J, int(steps), label, wc, float(before)), snaps, spent
 
 
 def _corrected(model, family, cost, X0, Xc, checks):
@@ -189,9 +213,7 @@ def _corrected(model, family, cost, X0, Xc, checks):
         warnings.simplefilter("ignore", RuntimeWarning)
         J_all = model.evaluate(cost, V, X0, family=family, formulation=form).mean(axis=1)
         for c, j in zip(checks, J_all):
-            cc = cost.first_steps(c.steps)
-            f = model.resolve_formulation(c.steps)
-            j_rows = float(model.evaluate(cc, c.params[None], Xc, family=family, formulation=f)[0] @ c.weights)
+            j_rows = _on_check_states(model, family, cost, c.params, Xc, c.weights, c.steps)
             measured = c.measured
             corr = float(j + (measured - j_rows)) if np.isfinite(measured) else np.inf
             rows.append((corr if np.isfinite(corr) else np.inf, float(j), j_rows))
@@ -217,17 +239,27 @@ def _region_candidates(formulation, volume_share):
     return int(min(whole, 2 ** int(np.ceil(np.log2(n)))))
 
 
+def _model_off(checks, limit):
+    """Per check: whether the model, before the plant ran it, missed its measured cost by more than ``limit``
+    (relative; a diverged check or a non-finite prediction is a miss)."""
+    measured = np.array([c.measured for c in checks])
+    before = np.array([c.before for c in checks])
+    with np.errstate(all="ignore"):
+        return ~(np.isfinite(measured) & (np.abs(before - measured) <= limit * np.abs(measured)))
+
+
 def _ranking(rows, checks, limit):
-    """What ranks the checked policies: their corrected costs where the model is within ``limit`` of every
-    check's measured cost, else the measured costs themselves (a model far off makes the correction noise).
+    """What ranks the checked policies: their corrected costs where the model predicted every check's
+    measured cost within ``limit`` *before* that check's orbits joined its data, else the measured costs
+    themselves (a model far off makes the correction noise).
+
+    The test is out of sample: the final model has been fitted on every check's orbits, so its own
+    prediction on the check states agrees with the measurement whatever it predicts elsewhere.
 
     Returns the key per check and ``"corrected"`` or ``"measured"``.
     """
     measured = np.array([c.measured for c in checks])
-    on_rows = np.array([r[2] for r in rows])
-    with np.errstate(all="ignore"):
-        ok = np.all(np.isfinite(measured)) and np.all(np.abs(on_rows - measured) <= limit * np.abs(measured))
-    if ok:
+    if not np.any(_model_off(checks, limit)):
         return np.array([r[0] for r in rows]), "corrected"
     return np.where(np.isfinite(measured), measured, np.inf), "measured"
 
@@ -278,7 +310,7 @@ def _last_round(last, checks, rows, Xc, used, limit):
     total spent."""
     from kncontrol.synthesis.rounds import CheckedLaw
 
-    checked = tuple(CheckedLaw(c.params.copy(), c.label, c.measured, a, b, d, c.measured - d)
+    checked = tuple(CheckedLaw(c.params.copy(), c.label, c.measured, a, b, d, c.measured - d, c.before)
                     for c, (a, b, d) in zip(checks, rows))
     return dataclasses.replace(last, n_snapshots=int(used), checked=checked, check_states=Xc.copy(),
                                check_weights=checks[0].weights.copy() if checks else None,
@@ -300,6 +332,9 @@ def _fit_and_synthesize(model, data, val, family, box, cost, X0, seed, synthesiz
         n = _region_candidates(est.resolve_formulation(cost.horizon), share)
         opts.setdefault("n_candidates", max(n, family.n_params + 2))
         opts.setdefault("polish_evaluations", n)
+        opts.setdefault("objective", "mean")        # the plant checks the answer: see the module docstring
+        if opts["objective"] == "mean":
+            opts.setdefault("confidence", None)
     return est, synthesize(est, fam, cost, X0, seed=seed, **opts)
 
 
@@ -313,21 +348,25 @@ def _returned_law(res, chk, predicted, family):
                                stage="refinement-check", predicted_std=None, upper_bound=None)
 
 
-def _warn_if_off(chk, predicted_on_checks, n_check_states, n_checks, B, limit):
-    """A :class:`~kncontrol.TrustWarning` when the model's cost at the returned law is off by more than ``limit``
-    on the plant's check orbits."""
+def _warn_if_off(checks, chk, n_check_states, B, limit):
+    """A :class:`~kncontrol.TrustWarning` when the checked laws were ranked by their measured costs: the model,
+    before the plant ran them, was off by more than ``limit`` on the check orbits of at least one."""
     from kncontrol._validation import TrustWarning, find_stack_level
 
-    measured = chk.measured
-    err = (abs(predicted_on_checks - measured) / abs(measured) if np.isfinite(measured) and measured != 0
-           else np.inf)
-    if err > limit:
-        warnings.warn(f"refine_synthesis: the model's cost at the returned law is off by {err:.0%} on the plant's "
-                      f"check orbits ({predicted_on_checks:.4g} predicted, {measured:.4g} measured from "
-                      f"{n_check_states} check states); the law is the best of {n_checks} policies the plant ran "
-                      f"({chk.label}), chosen by their measured costs, and its regret to the family's optimum is not "
-                      f"vouched for. remedy: a larger budget (budget={2 * B}), or a family box about a better "
-                      f"nominal design", TrustWarning, stacklevel=find_stack_level())
+    def off(c):
+        m = c.measured
+        return abs(c.before - m) / abs(m) if np.isfinite(m) and m != 0 and np.isfinite(c.before) else np.inf
+
+    n_off = int(np.count_nonzero(_model_off(checks, limit)))
+    if n_off == 0:
+        return
+    warnings.warn(f"refine_synthesis: the model was off by more than {limit:.0%} on the plant's check orbits for "
+                  f"{n_off} of the {len(checks)} laws the plant ran, each predicted before it ran (the returned "
+                  f"law: off by {off(chk):.0%}, {chk.before:.4g} predicted, {chk.measured:.4g} measured from "
+                  f"{n_check_states} check states); the law is the best of the {len(checks)} ({chk.label}), chosen "
+                  f"by their measured costs, and its regret to the family's optimum is not vouched for. remedy: a "
+                  f"larger budget (budget={2 * B}), or a family box about a better nominal design", TrustWarning,
+                  stacklevel=find_stack_level())
 
 
 def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, progress, synthesize_options):
@@ -335,6 +374,7 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
     from kncontrol._progress import progress_bar
     from kncontrol.data.snapshots import sample_box
     from kncontrol.synthesis.plant_data import box_snapshots as _snapshots
+    from kncontrol._validation import TrustWarning
     from kncontrol.synthesis.trust import TRUST_LIMITS
 
     t0 = time.perf_counter()
@@ -352,13 +392,14 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
     checks, history = [], []
     est = res = None
 
-    def run_check(v, label):
+    def run_check(v, label, est):
         nonlocal used
         if any(np.max(np.abs(v - c.params) / width) <= SAME_POLICY for c in checks):
             return
         if used + Xc.shape[0] * steps > B:
             return
-        chk, snaps, spent = _measure(plant, family, cost, np.asarray(v, float), Xc, wc, steps, label)
+        before = _on_check_states(est, family, cost, v, Xc, wc, steps)
+        chk, snaps, spent = _measure(plant, family, cost, np.asarray(v, float), Xc, wc, steps, label, before)
         checks.append(chk)
         used += spent
         if snaps is not None:
@@ -381,12 +422,14 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
                 parts.append(_snapshots(plant, family, n_loc, box, seed + 1000 * r, method="sobol"))
                 used += n_loc
         searched = fb if box is None else box
-        est, res = _fit_and_synthesize(model, _concat(parts, family, np.vstack([plant.x_bounds, fb])), val, family,
-                                       box, cost, X0, seed, synthesize_options)
+        with warnings.catch_warnings():     # a round's warnings are its record's; the plant's checks judge the law
+            warnings.simplefilter("ignore", TrustWarning)
+            est, res = _fit_and_synthesize(model, _concat(parts, family, np.vstack([plant.x_bounds, fb])), val,
+                                           family, box, cost, X0, seed, synthesize_options)
         if r == 0:                  # the family's nominal design (its box centre) is checked once
-            run_check(fb.mean(axis=1), "centre")
+            run_check(fb.mean(axis=1), "centre", est)
         n_before = len(checks)
-        run_check(res.params, f"round {r}")
+        run_check(res.params, f"round {r}", est)
         i, rows = incumbent(est)
         new = len(checks) > n_before
         if r > 0 and not (new and i == len(checks) - 1):
@@ -398,7 +441,7 @@ def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, pr
     i, rows = incumbent(est)
     chk = checks[i]
     final = _returned_law(res, chk, rows[i][1], family)
-    _warn_if_off(chk, rows[i][2], Xc.shape[0], len(checks), B, TRUST_LIMITS["holdout_cost_error"])
+    _warn_if_off(checks, chk, Xc.shape[0], B, TRUST_LIMITS["holdout_cost_error"])
     if used > B:                                           # the accounting above forbids it
         raise RuntimeError(f"refine_synthesis spent {used} plant transitions of a budget of {B}")
     history[-1] = _last_round(history[-1], checks, rows, Xc, used, TRUST_LIMITS["holdout_cost_error"])

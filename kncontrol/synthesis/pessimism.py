@@ -26,6 +26,8 @@ class Bound:
     std: float | None = None
     upper: float | None = None
     calibrated: bool | None = None
+    cheapest: float | None = None              # the smallest predicted mean over the screened pool ...
+    cheapest_params: np.ndarray | None = None  # ... and its law: what the bound gave up, if it chose another
 
 
 def _pool(V_ok, J, stage_points, v_mean, stage_mean, n_screen):
@@ -56,12 +58,13 @@ def pessimistic_choice(model, family, cost, X0, objective, confidence, n_screen,
     The support term counts only a deficit beyond the pool's median (``deadband="pool"`` of
     :func:`~kncontrol.learning.uncertainty.calibrated_std`): where every candidate is thinly
     supported, thinness does not decide between them.
+    With ``confidence=None`` (objective ``"mean"``) no std is stated and no cost ensemble is fitted.
     With ``exact`` (the candidates' costs ``J`` were screened on a subsample of ``X0``) the pool is
     judged on all of ``X0`` for either objective, and the answer always comes from that judgement.
     """
     no_std = not model.predicts_cost_std
     form = eval_kw.get("formulation", model.resolve_formulation(cost.horizon))
-    if no_std or model.cost_ensemble(cost, formulation=form) is None:      # a model that states no uncertainty
+    if no_std or confidence is None or model.cost_ensemble(cost, formulation=form) is None:   # no uncertainty
         return _mean_on_all_states(model, family, cost, X0, eval_kw, V_ok, J, stage_points, v_mean, stage_mean,
                                    n_screen) if exact else Bound("mean")
     if objective == "mean" and not exact:           # the std at the mean's answer, for the diagnostics
@@ -79,9 +82,12 @@ def pessimistic_choice(model, family, cost, X0, objective, confidence, n_screen,
     ub = upper_bound(Jm, sd, confidence) if objective == "upper" else Jm.copy()
     ub = np.where(np.isfinite(ub), ub, np.inf)
     k = int(np.argmin(ub))
+    finite = np.where(np.isfinite(Jm), Jm, np.inf)
+    j = int(np.argmin(finite))
+    low = dict(cheapest=float(finite[j]), cheapest_params=pts[j].copy()) if np.isfinite(finite[j]) else {}
     if exact:
         return Bound(objective, pts[k], names[k], float(Jm[k]), float(sd[k]),
-                     float(ub[k]) if objective == "upper" else None, bool(ens.calibrated))
+                     float(ub[k]) if objective == "upper" else None, bool(ens.calibrated), **low)
     if k == 0:       # the mean's answer stands: keep its point and predicted cost exactly as computed
-        return Bound("upper", None, stage_mean, None, float(sd[0]), None, bool(ens.calibrated))
-    return Bound("upper", pts[k], names[k], float(Jm[k]), float(sd[k]), float(ub[k]), bool(ens.calibrated))
+        return Bound("upper", None, stage_mean, None, float(sd[0]), None, bool(ens.calibrated), **low)
+    return Bound("upper", pts[k], names[k], float(Jm[k]), float(sd[k]), float(ub[k]), bool(ens.calibrated), **low)

@@ -112,8 +112,10 @@ def refine_synthesis(plant, family, cost, x0, rounds: int | None = None, m_per_r
         ``stage``. With ``budget``, ``true_cost`` is the round's answer measured from the check
         states (``None`` if it repeated a policy already checked), and the last round also lists
         ``check_states`` and ``checked``: per checked policy its ``label``, ``measured_cost``,
-        ``predicted_cost`` (mean over ``x0``), ``predicted_cost_check_states``, ``measured_error``
-        and ``corrected_cost`` (the smallest is the answer).
+        ``predicted_cost`` (mean over ``x0``), ``predicted_cost_check_states``, ``measured_error``,
+        ``corrected_cost`` and ``predicted_cost_before_check`` (the prediction of the model fitted before
+        the law's check orbits joined the data). The answer has the smallest corrected cost when every
+        check was predicted within 20% beforehand, else the smallest measured cost (``chosen_by``).
 
     Examples
     --------

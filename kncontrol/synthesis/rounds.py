@@ -29,6 +29,9 @@ class CheckedLaw(Result):
     predicted_cost : float — the final model's prediction, mean over ``x0``.
     predicted_cost_check_states : float — the final model's prediction over the check states, weighted alike.
     measured_error : float — ``measured_cost - predicted_cost_check_states``.
+    predicted_cost_before_check : float — the prediction over the check states, weighted alike, by the model
+        fitted before this law's check orbits joined the data: out of sample, so it is what decides whether
+        the model's corrected costs rank the checked laws (the final model has been fitted on every check).
     """
 
     params: np.ndarray
@@ -38,6 +41,7 @@ class CheckedLaw(Result):
     predicted_cost: float
     predicted_cost_check_states: float
     measured_error: float
+    predicted_cost_before_check: float
 
 
 @dataclass(frozen=True)

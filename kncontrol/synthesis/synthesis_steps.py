@@ -30,12 +30,13 @@ SYNTHESIZE_CONSTRAINTS = {
     "sos_options": [Keywords("kernel_sos_minimize")], "progress": ["boolean"],
     "polish_evaluations": [Options(("auto",)), _COUNT], "polish_iterations": [_COUNT],
     "evaluate_options": [Keywords("model.evaluate")], "restrict_to_data": ["boolean"],
-    "objective": [Options(OBJECTIVES)], "confidence": [Interval(float, 0.5, 1, closed="neither")],
+    "objective": [Options(OBJECTIVES)], "confidence": [Interval(float, 0.5, 1, closed="neither"), None],
     "n_screen": [_COUNT],
 }
 
 
-def check_options(model, family, cost, x0, plant, polish_iterations, confidence, n_screen, evaluate_options):
+def check_options(model, family, cost, x0, plant, polish_iterations, confidence, n_screen, evaluate_options,
+                  objective="upper"):
     """Check :func:`~kncontrol.synthesize`'s array and plant arguments: the plant against the family, the
     cost's dimensions, ``x0``'s shape and box (the model and family are checked before, the scalars by the
     declared table ``SYNTHESIZE_CONSTRAINTS`` on the decorator).
@@ -43,6 +44,9 @@ def check_options(model, family, cost, x0, plant, polish_iterations, confidence,
     Returns ``(X0, polish_iterations, confidence, n_screen, eval_kw)``, the last a copy of
     ``evaluate_options``.
     """
+    if confidence is None and objective != "mean":
+        raise ValueError("confidence=None states no uncertainty, so there is no upper bound to minimise: it takes "
+                         f"objective='mean'; got objective={objective!r}")
     if plant is not None:
         check_plant_like(plant, family)
     cost.check_dims(model.n_states_, family.n_actions, "synthesize")
@@ -51,7 +55,8 @@ def check_options(model, family, cost, x0, plant, polish_iterations, confidence,
     if box is not None:
         check_in_box(X0, box, "x0", "error", tol=1e-9)
     # the scalars passed the declared checks (SYNTHESIZE_CONSTRAINTS)
-    return X0, int(polish_iterations), float(confidence), int(n_screen), dict(evaluate_options or {})
+    return (X0, int(polish_iterations), None if confidence is None else float(confidence), int(n_screen),
+            dict(evaluate_options or {}))
 
 
 def evaluation_plan(model, cost, eval_kw, n_candidates, polish_evaluations):

@@ -229,8 +229,12 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
         mean over ``x0``) and returns the smallest bound: a corner that looks cheap only because
         the data do not cover it loses to a supported policy. Models without a cost ensemble (the
         input–state operator, the sparse solver) use ``"mean"``, and the diagnostics say so.
-    confidence : float, default=0.9
-        Confidence level of the upper bound, in ``(0.5, 1)``.
+    confidence : float or None, default=0.9
+        Confidence level of the upper bound, in ``(0.5, 1)``. ``None`` (with ``objective="mean"`` only)
+        states no uncertainty: the cross-fitted cost ensemble is not fitted (it costs ``N_MEMBERS``
+        refits and their calibration), so ``predicted_std`` is ``None`` and the diagnostics judge no
+        std. :func:`~kncontrol.refine_synthesis` does this in its trust-region rounds, whose answers
+        the plant checks.
     n_screen : int, default=32
         Candidates (best by the mean) screened by the upper bound.
     plant : Plant or None, default=None
@@ -266,7 +270,7 @@ def synthesize(model, family, cost, x0, n_candidates: int | str = "auto", optimi
     t0 = time.perf_counter()
     _check_model(model, family)
     X0, polish_iterations, confidence, n_screen, eval_kw = check_options(
-        model, family, cost, x0, plant, polish_iterations, confidence, n_screen, evaluate_options)
+        model, family, cost, x0, plant, polish_iterations, confidence, n_screen, evaluate_options, objective)
     closed_loop = bool(model.policy_indexed)
     formulation, n_candidates, polish_evaluations = evaluation_plan(model, cost, eval_kw, n_candidates,
                                                                     polish_evaluations)

@@ -22,10 +22,13 @@ __all__ = ["TrustDiagnostics", "TRUST_LIMITS", "trust_diagnostics"]
 #: Thresholds above which :func:`synthesize` raises a :class:`~kncontrol.TrustWarning`:
 #: relative gap between the lifted and relift predicted costs at v*, relative held-out
 #: cost-prediction error, share of candidates excluded as non-finite or absurd, and the
-#: spectral radius of the lifted propagator at v* (lifted formulation only), and the calibrated
-#: std of the predicted cost at v* relative to it (objective "upper").
+#: spectral radius of the lifted propagator at v* (lifted formulation only), the calibrated
+#: std of the predicted cost at v* relative to it (objective "upper"), and how much more the upper
+#: bound's law is predicted to cost than the cheapest law it screened (objective "upper": what the
+#: pessimism gave up, which the model cannot vouch for either way; 5%, the regret above which a law
+#: must not come without a warning).
 TRUST_LIMITS = {"relift_gap": 0.2, "holdout_cost_error": 0.2, "excluded_share": 0.1, "spectral_radius": 1.0,
-                "relative_std": 0.2}
+                "relative_std": 0.2, "pessimism_gap": 0.05}
 
 @dataclass(frozen=True)
 class TrustDiagnostics(Result):
@@ -125,6 +128,12 @@ def _remedies(reasons_kind, model, family, cost, v_star, search_box, bound, vali
     if "plant" in reasons_kind:
         out.append("refine_synthesis(plant, family, cost, x0, budget=...): the laws it proposes are checked on the "
                    "plant, and the one returned is the best the plant ran")
+    if "pessimism" in reasons_kind and bound.cheapest_params is not None:
+        c = np.asarray(bound.cheapest_params, float)
+        near = np.stack([np.maximum(c - w, search_box[:, 0]), np.minimum(c + w, search_box[:, 1])], 1)
+        out.append(f"spend {max(m, 500)} more snapshots in the policy box {np.round(near, 6).tolist()} about the "
+                   "cheaper law, whose std kept it out (refine_synthesis(plant, family, cost, x0, budget=...) runs "
+                   "the laws it proposes on the plant)")
     if reasons_kind & {"gap", "holdout", "support", "std", "spectral"}:
         out.append(f"spend {max(m, 500)} more snapshots in the policy box {np.round(local, 6).tolist()} about v* "
                    "(refine_synthesis(plant, family, cost, x0, budget=...) does this adaptively)")
@@ -136,6 +145,21 @@ def _remedies(reasons_kind, model, family, cost, v_star, search_box, bound, vali
         out.append(f"lengthen the validation orbits to the cost's horizon ({cost.horizon} steps; they have "
                    f"{batch.states.shape[1] - 1})")
     return tuple(out)
+
+
+def _bound_reasons(bound, J_star, limits):
+    """``(kind, reason)`` pairs from the upper bound at v*: a std too large, and what the bound gave up."""
+    out = []
+    if bound.std is not None and np.isfinite(J_star) and bound.std > limits["relative_std"] * abs(J_star):
+        out.append(("std", f"the calibrated std of the predicted cost at v* is {bound.std / abs(J_star):.1%} of it "
+                           f"(limit {limits['relative_std']:.0%})"))
+    if (bound.objective == "upper" and bound.cheapest is not None and np.isfinite(J_star)
+            and J_star - bound.cheapest > limits["pessimism_gap"] * abs(bound.cheapest)):
+        out.append(("pessimism", f"the upper bound chose a law predicted to cost {J_star / bound.cheapest - 1:.1%} "
+                                 f"more than the cheapest it screened ({J_star:.4g} against {bound.cheapest:.4g}; "
+                                 f"limit {limits['pessimism_gap']:.0%}), whose std the data could not bring down: "
+                                 "the law returned is supported, but it may be that far from the family's best"))
+    return out
 
 
 def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval_kw, n_excluded, n_candidates,
@@ -197,10 +221,9 @@ def trust_diagnostics(model, family, cost, X0, v_star, J_star, formulation, eval
         kinds.add("support")
         reasons.append("v* lies outside the support of the snapshots' policies")
     bound = bound or Bound("mean")
-    if bound.std is not None and np.isfinite(J_star) and bound.std > limits["relative_std"] * abs(J_star):
-        kinds.add("std")
-        reasons.append(f"the calibrated std of the predicted cost at v* is {bound.std / abs(J_star):.1%} of it "
-                       f"(limit {limits['relative_std']:.0%})")
+    for kind, reason in _bound_reasons(bound, J_star, limits):
+        kinds.add(kind)
+        reasons.append(reason)
     plant_error = None
     if plant_cost is not None:
         plant_cost = float(plant_cost) if np.isfinite(plant_cost) else float("inf")
