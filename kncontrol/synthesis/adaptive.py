@@ -239,13 +239,15 @@ def _region_candidates(formulation, volume_share):
     return int(min(whole, 2 ** int(np.ceil(np.log2(n)))))
 
 
-def _model_off(checks, limit):
-    """Per check: whether the model, before the plant ran it, missed its measured cost by more than ``limit``
-    (relative; a diverged check or a non-finite prediction is a miss)."""
+def _errors_before(checks):
+    """Per check: the relative error ``|before - measured| / |measured|`` of the model's prediction made before
+    the plant ran it (``inf`` for a diverged check or a non-finite prediction; 0 when both are 0)."""
     measured = np.array([c.measured for c in checks])
     before = np.array([c.before for c in checks])
     with np.errstate(all="ignore"):
-        return ~(np.isfinite(measured) & (np.abs(before - measured) <= limit * np.abs(measured)))
+        gap = np.abs(before - measured)
+        err = np.where(measured == 0, np.where(gap == 0, 0.0, np.inf), gap / np.abs(measured))
+    return np.where(np.isfinite(measured) & np.isfinite(err), err, np.inf)
 
 
 def _ranking(rows, checks, limit):
@@ -259,7 +261,7 @@ def _ranking(rows, checks, limit):
     Returns the key per check and ``"corrected"`` or ``"measured"``.
     """
     measured = np.array([c.measured for c in checks])
-    if not np.any(_model_off(checks, limit)):
+    if not np.any(_errors_before(checks) > limit):
         return np.array([r[0] for r in rows]), "corrected"
     return np.where(np.isfinite(measured), measured, np.inf), "measured"
 
@@ -353,16 +355,14 @@ def _warn_if_off(checks, chk, n_check_states, B, limit):
     before the plant ran them, was off by more than ``limit`` on the check orbits of at least one."""
     from kncontrol._validation import TrustWarning, find_stack_level
 
-    def off(c):
-        m = c.measured
-        return abs(c.before - m) / abs(m) if np.isfinite(m) and m != 0 and np.isfinite(c.before) else np.inf
-
-    n_off = int(np.count_nonzero(_model_off(checks, limit)))
+    errors = _errors_before(checks)
+    n_off = int(np.count_nonzero(errors > limit))
     if n_off == 0:
         return
+    err = float(errors[next(i for i, c in enumerate(checks) if c is chk)])
     warnings.warn(f"refine_synthesis: the model was off by more than {limit:.0%} on the plant's check orbits for "
                   f"{n_off} of the {len(checks)} laws the plant ran, each predicted before it ran (the returned "
-                  f"law: off by {off(chk):.0%}, {chk.before:.4g} predicted, {chk.measured:.4g} measured from "
+                  f"law: off by {err:.0%}, {chk.before:.4g} predicted, {chk.measured:.4g} measured from "
                   f"{n_check_states} check states); the law is the best of the {len(checks)} ({chk.label}), chosen "
                   f"by their measured costs, and its regret to the family's optimum is not vouched for. remedy: a "
                   f"larger budget (budget={2 * B}), or a family box about a better nominal design", TrustWarning,
@@ -372,9 +372,9 @@ def _warn_if_off(checks, chk, n_check_states, B, limit):
 def budgeted_refinement(plant, family, cost, X0, budget, model, seed, rounds, progress, synthesize_options):
     """The budgeted refinement of :func:`~kncontrol.refine_synthesis` (see the module docstring)."""
     from kncontrol._progress import progress_bar
+    from kncontrol._validation import TrustWarning
     from kncontrol.data.snapshots import sample_box
     from kncontrol.synthesis.plant_data import box_snapshots as _snapshots
-    from kncontrol._validation import TrustWarning
     from kncontrol.synthesis.trust import TRUST_LIMITS
 
     t0 = time.perf_counter()
